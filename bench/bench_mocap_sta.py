@@ -19,6 +19,7 @@ from common import report
 from core.errors import SkelError
 from core.geometry import invert_transform, rotation_angle_deg
 from core.mocap.correct import bone_poses
+from core.mocap.kinematics import knee_angles
 
 METHODS = [("rigid", {}), ("pct", {}), ("pct-mass", {}),
            ("interval", {"form": "harmonic", "order": 2}),
@@ -40,9 +41,47 @@ def motion_errors(T_est, T_pin, ref):
     return angle, np.linalg.norm(origin_est - T_pin[:, :3, 3], axis=1)
 
 
+COMPONENTS = ("flexion_deg", "adduction_deg", "internal_rotation_deg", "medial_shift_mm",
+              "anterior_drawer_mm", "distraction_mm")
+
+
+def knee_rows(poses, segments):
+    """Knee angle errors per trial and method: each method's thigh and shank motion carries the
+    pins' anatomical frames from the reference frame, and Grood & Suntay angles of those are
+    compared with the pins' own angles (the reference frame being the later of the two
+    segments' references, so both estimates are anchored there)."""
+    by_trial = {}
+    for seg in segments:
+        by_trial.setdefault(seg.trial, {})[seg.kind] = seg
+    rows = []
+    for trial, pair in by_trial.items():
+        if set(pair) != {"thigh", "shank"}:
+            continue
+        thigh, shank = pair["thigh"], pair["shank"]
+        side = "left" if thigh.name.startswith("L") else "right"
+        ref = max(thigh.reference_frame(), shank.reference_frame())
+        truth = knee_angles(thigh.T_world_anat, shank.T_world_anat, side).as_dict()
+        for name in dict.fromkeys(label(m, o) for m, o in METHODS):
+            T_thigh = poses.get((trial, thigh.name, name))
+            T_shank = poses.get((trial, shank.name, name))
+            if T_thigh is None or T_shank is None:
+                continue
+            anat = [T @ invert_transform(T[ref]) @ seg.T_world_anat[ref]
+                    for T, seg in ((T_thigh, thigh), (T_shank, shank))]
+            est = knee_angles(anat[0], anat[1], side).as_dict()
+            row = {"trial": trial, "method": name}
+            for key in COMPONENTS:
+                d = est[key] - truth[key]
+                d = d[np.isfinite(d)]
+                row[key.rsplit("_", 1)[0] + "_rms"] = float(np.sqrt(np.mean(d ** 2))) \
+                    if d.size else float("nan")
+            rows.append(row)
+    return rows
+
+
 def main() -> None:
     segments = sta.load()
-    rows, summary, timings = [], {}, {}
+    rows, summary, timings, poses = [], {}, {}, {}
     for seg in segments:
         ref = seg.reference_frame()
         t = np.arange(len(seg.xyz)) / seg.rate_hz
@@ -61,6 +100,7 @@ def main() -> None:
                 summary.setdefault((seg.kind, name), []).append(rows[-1])
                 continue
             timings.setdefault(name, []).append((time.perf_counter() - start, len(t)))
+            poses[(seg.trial, seg.name, name)] = T
             angle, origin = motion_errors(T, seg.T_world_anat, ref)
             ok = np.isfinite(angle)
             rows.append({"trial": seg.trial, "segment": seg.name, "method": name,
@@ -93,6 +133,26 @@ def main() -> None:
     table.sort(key=lambda r: (r["segment"], r["orient_mean_deg"]))
     report("mocap_sta_summary", "STA summary: mean over segments (negative = better than "
            "rigid)", table)
+
+    knee = knee_rows(poses, segments)
+    report("mocap_sta_knee_trials", "STA knee angles against the pins' (RMS per trial; deg, mm)",
+           knee)
+    knee_table = []
+    rigid = {r["trial"]: r for r in knee if r["method"] == "rigid"}
+    for name in dict.fromkeys(r["method"] for r in knee):
+        group = [r for r in knee if r["method"] == name]
+        keys = [k for k in group[0] if k.endswith("_rms")]
+        row = {"method": name, "trials": len(group)}
+        for key in keys:
+            row[key] = float(np.mean([r[key] for r in group]))
+        # against rigid on the same trials, averaged over the six components
+        row["vs_rigid_%"] = float(100 * np.mean([
+            np.mean([r[k] for r in group]) / np.mean([rigid[r["trial"]][k] for r in group]) - 1
+            for k in keys]))
+        knee_table.append(row)
+    report("mocap_sta_knee", "STA knee angles: mean over trials of the RMS error against the "
+           "pins (deg for angles, mm for translations; vs_rigid_% on the same trials, mean of "
+           "the six components)", knee_table)
 
 
 if __name__ == "__main__":

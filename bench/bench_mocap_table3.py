@@ -7,6 +7,10 @@ method's own):
   true positions, mm per marker per frame (the paper's "RMS 3D reconstruction error");
 - orientation: angle between estimated and true rotation since the reference, deg;
 - position: distance between the estimated and true bone origin, mm.
+
+"interval oracle" is interval deformation given the generator's own artefact as its functional
+form (the temporal modes of the true, noise-free artefact above 1% of the largest): the best any
+form could do, which tells a wrong form from a limit of the method.
 """
 
 from __future__ import annotations
@@ -19,12 +23,13 @@ from common import report
 from core.errors import SkelError
 from core.geometry import invert_transform, rotation_angle_deg, transform_points
 from core.mocap.correct import bone_poses
+from core.mocap.interval import interval_poses
 from core.synth.markers import table3_datasets
 
 METHODS = [("rigid", {}), ("pct", {}), ("pct-mass", {}),
            ("interval", {"form": "harmonic", "order": 2}),
            ("interval", {"form": "poly", "order": 3})] + \
-          [("factor", {"basis": k}) for k in range(1, 6)]
+          [("factor", {"basis": k}) for k in range(1, 6)] + [("interval oracle", {})]
 
 
 def label(method, options):
@@ -43,6 +48,13 @@ def errors(T_est, T_true, clean):
     return float(marker_rms), float(np.nanmean(angle)), float(np.nanmean(origin))
 
 
+def artefact_modes(artefact: np.ndarray, rel: float = 1e-2) -> np.ndarray:
+    """Temporal modes of a known artefact (N, M, 3) above ``rel`` of the largest singular value."""
+    U, S, _ = np.linalg.svd((artefact - artefact[0]).reshape(len(artefact), -1),
+                            full_matrices=False)
+    return U[:, S > rel * S[0]]
+
+
 def main() -> None:
     trials = table3_datasets(20, seed=0)
     results = {}
@@ -58,8 +70,13 @@ def main() -> None:
                     opts["period_s"] = cycle
                 start = time.perf_counter()
                 try:
-                    T = bone_poses(xyz, reference=0, method=method, time=trial.markers.time,
-                                   **opts)
+                    if method == "interval oracle":
+                        T = interval_poses(xyz, reference_frame=0,
+                                           basis=artefact_modes(trial.artefact[segment])
+                                           ).T_world_bone
+                    else:
+                        T = bone_poses(xyz, reference=0, method=method,
+                                       time=trial.markers.time, **opts)
                     err = errors(T, truth.matrix, clean)
                 except SkelError as exc:
                     print(f"  {label(method, options)} on {segment}: {exc.reason}")

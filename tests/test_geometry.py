@@ -167,3 +167,34 @@ def test_fit_rigid_small_cluster_far_from_the_origin():
     T, rms = fit_rigid(local, transform_points(T_true, local))
     np.testing.assert_allclose(T[:, :3, :3], T_true[:, :3, :3], atol=1e-9)
     np.testing.assert_allclose(T[:, :3, 3], T_true[:, :3, 3], atol=1e-7)  # 1e-11 relative to 6 m
+
+
+def test_blocks_of_frames_give_the_one_pass_result():
+    # fit_rigid works through long inputs in blocks (for the cache); the answer must not change.
+    from core.geometry import _CHUNK, _fit_rigid_frames
+
+    rng = np.random.default_rng(5)
+    n, m = _CHUNK * 2 + 17, 6
+    local = rng.normal(scale=50.0, size=(m, 3))
+    observed = np.einsum("nij,mj->nmi", Rotation.random(n, random_state=4).as_matrix(), local)
+    observed += rng.normal(size=observed.shape)
+    observed[rng.random((n, m)) < 0.2] = np.nan
+    weights = rng.uniform(0.5, 2.0, (n, m))
+    T, rms = fit_rigid(local, observed, weights=weights)
+    T_one, rms_one = _fit_rigid_frames(local, observed, weights, 3)
+    np.testing.assert_array_equal(T, T_one)
+    np.testing.assert_array_equal(rms, rms_one)
+
+
+@pytest.mark.parametrize("sigma", [1e-4, 0.01, 1.0])
+def test_rms_equals_the_residuals_of_the_fit(sigma):
+    # rms comes from 2 (e0 - lambda) where that is safe and from the residuals where not; both
+    # must give the RMS distance of the fitted points.
+    rng = np.random.default_rng(6)
+    local = rng.normal(scale=80.0, size=(8, 3))
+    observed = np.einsum("nij,mj->nmi", Rotation.random(500, random_state=5).as_matrix(), local)
+    observed += rng.normal(scale=sigma, size=observed.shape)
+    T, rms = fit_rigid(local, observed)
+    residual = transform_points(T, local) - observed
+    direct = np.sqrt(np.mean(np.sum(residual ** 2, axis=-1), axis=1))
+    np.testing.assert_allclose(rms, direct, rtol=1e-6)

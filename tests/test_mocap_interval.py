@@ -9,6 +9,7 @@ the generator's bone poses carried into that frame.
 
 from __future__ import annotations
 
+import re
 from dataclasses import dataclass
 
 import numpy as np
@@ -323,3 +324,59 @@ def test_reference_frame_must_see_all_markers():
     xyz[10, 2] = np.nan
     with pytest.raises(SkelError, match="must see all"):
         interval_poses(xyz, reference_frame=10)
+
+
+# -- a functional form of one's own (basis=) ---------------------------------------------------
+
+def _artefact_modes(artefact: np.ndarray) -> np.ndarray:
+    """The temporal modes of a known artefact (N, M, 3): the exact functional form."""
+    flat = (artefact - artefact[0]).reshape(len(artefact), -1)
+    U, S, _ = np.linalg.svd(flat, full_matrices=False)
+    return U[:, S > 1e-9 * S[0]]
+
+
+@pytest.mark.parametrize("common_fraction", [0.0, 0.4])
+def test_the_generators_own_artefact_modes_recover_the_bone_exactly(common_fraction):
+    # On core.synth's gait trial (sliding, muscle bulge and a common-mode part tied to flexion),
+    # noise-free, the true temporal modes of the artefact as the basis: eq. 8 is zero at the true
+    # bone motion and the optimiser finds it, so no bug hides behind the bench's misses.
+    from core.synth.markers import gait
+
+    trial = gait(seed=3, artefact_mm=15.0, noise_mm=0.0, jiggle_mm=0.0,
+                 common_fraction=common_fraction)
+    names = trial.segments["thigh"]
+    xyz = trial.markers.select(names).xyz
+    modes = _artefact_modes(trial.artefact["thigh"])
+    res = interval_poses(xyz, reference_frame=0, basis=modes, equal_tol=0.01)
+    truth = trial.T_world_thigh.matrix
+    moved = truth @ invert_transform(truth[0])
+    estimate = res.T_world_bone @ invert_transform(res.T_world_bone[0])
+    rigid = rigid_poses(xyz, xyz[0])
+    rigid_moved = rigid @ invert_transform(rigid[0])
+    assert rotation_angle_deg(rigid_moved[:, :3, :3], moved[:, :3, :3]).mean() > 0.5
+    assert rotation_angle_deg(estimate[:, :3, :3], moved[:, :3, :3]).max() < 1e-5
+    assert res.success and res.residual_rms_mm < 1e-6
+
+
+def test_a_given_basis_is_the_same_as_the_built_in_form():
+    trial = make_trial(seed=4, form="poly", noise_mm=0.1)
+    u = 2.0 * np.arange(len(trial.xyz)) / (len(trial.xyz) - 1) - 1.0
+    built_in = interval_poses(trial.xyz, reference_frame=0, form="poly", order=2,
+                              time=trial.time)
+    given = interval_poses(trial.xyz, reference_frame=0, basis=np.stack([u, u ** 2], axis=1))
+    # the same span (Legendre P1, P2 against u, u^2) gives the same minimum
+    assert errors(given.T_world_bone, built_in.T_world_bone)[0] < 1e-6
+    assert given.chi2 == pytest.approx(built_in.chi2, rel=1e-8)
+
+
+@pytest.mark.parametrize("basis, message", [
+    (np.ones((5, 1)), "of shape (400, K)"),
+    (np.full((400, 2), np.inf), "finite or NaN"),
+    (np.full((400, 1), np.nan), "NaN at the reference frame"),
+    (np.ones((400, 2)), "use fewer functions"),
+])
+def test_a_bad_basis_is_a_clear_error(basis, message):
+    trial = make_trial(seed=0, noise_mm=0.0)
+    with pytest.raises(SkelError, match=re.escape(message)) as info:
+        interval_poses(trial.xyz, reference_frame=0, basis=basis)
+    assert info.value.field == "basis"

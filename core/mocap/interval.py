@@ -292,7 +292,7 @@ def _frame_index(value, n_frames: int, name: str) -> int:
 def interval_poses(xyz, *, reference_frame: int | None = None,
                    reference: np.ndarray | None = None, form: str = "harmonic", order: int = 2,
                    period_s: float | None = None, time=None, flexion_deg=None,
-                   reference_flexion_deg: float | None = None, sigma=1.0,
+                   reference_flexion_deg: float | None = None, basis=None, sigma=1.0,
                    equal_tol: float = 0.05, max_nfev: int | None = None) -> IntervalResult:
     """Bone poses of one segment by interval deformation (paper eq. 2-8).
 
@@ -328,6 +328,10 @@ def interval_poses(xyz, *, reference_frame: int | None = None,
         rigid estimate. NaN frames get no pose.
     reference_flexion_deg : float, optional
         Flexion of the reference posture; default ``flexion_deg[n_ref]``.
+    basis : ndarray of shape (N, K), optional
+        A functional form of one's own instead of ``form``/``order``: B_k(n) for K functions
+        (e.g. muscle activations, or the temporal modes of a known artefact); they are pinned
+        by subtracting their value at n_ref. NaN frames get no pose.
     sigma : float or ndarray broadcastable to (N, M, 3)
         sigma(i, j, n) of eq. 8, mm (> 0).
     equal_tol : float
@@ -351,6 +355,14 @@ def interval_poses(xyz, *, reference_frame: int | None = None,
     if form not in FORMS:
         raise SkelError(f"expected one of {list(FORMS)}, got {form!r}", field="form")
     order = _check_order(order)
+    given = None
+    if basis is not None:
+        given = np.asarray(basis, dtype=float)
+        if given.ndim != 2 or given.shape[0] != n_frames or given.shape[1] < 1 \
+                or np.isinf(given).any():
+            raise SkelError(f"expected basis values of shape ({n_frames}, K), finite or NaN, "
+                            f"got shape {given.shape}", field="basis")
+        form = "given"
     seen = np.isfinite(xyz).all(axis=-1)
     complete = seen.all(axis=1)
 
@@ -445,7 +457,12 @@ def interval_poses(xyz, *, reference_frame: int | None = None,
                                 field="reference_flexion_deg")
     else:
         flexion_ref = None
-    basis = _basis(form, order, n_ref, time, period, flexion, flexion_ref)
+    if given is None:
+        basis = _basis(form, order, n_ref, time, period, flexion, flexion_ref)
+    else:
+        if not np.isfinite(given[n_ref]).all():
+            raise SkelError(f"the basis is NaN at the reference frame {n_ref}", field="basis")
+        basis = given - given[n_ref]
     n_basis = basis.shape[1]
 
     used = frames.valid & np.isfinite(basis).all(axis=1)
@@ -456,9 +473,11 @@ def interval_poses(xyz, *, reference_frame: int | None = None,
     B = basis[used]
     rank = np.linalg.matrix_rank(B, tol=1e-8 * max(1.0, np.abs(B).max()) * len(B))
     if rank < n_basis:
-        raise SkelError(f"order {order} of the {form} form needs {n_basis} independent basis "
-                        f"values over the frames, the {n_used} usable frames give {rank}: "
-                        "lower the order", field="order")
+        what = "the given basis" if given is not None else f"order {order} of the {form} form"
+        raise SkelError(f"{what} needs {n_basis} independent basis values over the frames, "
+                        f"the {n_used} usable frames give {rank}: "
+                        + ("use fewer functions" if given is not None else "lower the order"),
+                        field="basis" if given is not None else "order")
 
     # -- observations (eq. 2) and weights
     w = seen[used].astype(float)

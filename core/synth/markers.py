@@ -80,6 +80,10 @@ class SyntheticTrial:
         "RMS 3D reconstruction error per marker per time step".
     local : dict of str to ndarray (M, 3)
         Each segment's marker positions in its bone frame (mm).
+    artefact : dict of str to ndarray (N, M, 3)
+        Each segment's skin artefact (systematic part plus jiggle, without the noise) in its
+        bone frame (mm): the observed markers are the bone frame applied to ``local + artefact``,
+        plus noise. The exact functional form an artefact model would need.
     side : str
         "right" or "left".
     params : dict
@@ -94,6 +98,7 @@ class SyntheticTrial:
     segments: dict = field(default_factory=dict)
     clean: Markers | None = None
     local: dict = field(default_factory=dict)
+    artefact: dict = field(default_factory=dict)
     side: str = "right"
     params: dict = field(default_factory=dict)
 
@@ -295,7 +300,7 @@ def _build(*, kind, seed, rng, time, side, hip_position, hip_angles, knee, flex_
                       muscles=(np.radians(40.0), np.radians(170.0)),
                       activation=activation["shank"]),
     }
-    names, segments, local, observed, clean = [], {}, {}, [], []
+    names, segments, local, artefact, observed, clean = [], {}, {}, {}, [], []
     for segment, spec in layout.items():
         points, angle = _cluster_on_cylinder(rng, markers_per_segment, spec["radius"],
                                              spec["y_range"], s)
@@ -311,6 +316,7 @@ def _build(*, kind, seed, rng, time, side, hip_position, hip_angles, knee, flex_
         names += seg_names
         segments[segment] = seg_names
         local[segment] = points
+        artefact[segment] = sysd + jig
     noise = rng.normal(scale=noise_mm, size=(n, len(names), 3)) if noise_mm > 0 else 0.0
     xyz = np.concatenate(observed, axis=1) + noise
     keys = ("flexion_deg", "adduction_deg", "internal_rotation_deg", "medial_shift_mm",
@@ -331,6 +337,7 @@ def _build(*, kind, seed, rng, time, side, hip_position, hip_angles, knee, flex_
         segments=segments,
         clean=Markers(names, time, np.concatenate(clean, axis=1)),
         local=local,
+        artefact=artefact,
         side=side,
         params=params,
     )
