@@ -11,6 +11,7 @@ import json
 import os
 import sys
 import warnings
+from pathlib import Path
 
 from . import __version__
 from .errors import SkelError
@@ -39,6 +40,33 @@ def _correct(args) -> int:
         write_correction(out, result, overwrite=args.overwrite)
         print(f"wrote {out}: {len(result.time)} frames, segments {', '.join(result.poses)} "
               f"({args.method})")
+    return 0
+
+
+def _nrsfm(args) -> int:
+    from .pipeline.nrsfm import parse_basis, read_tracks, reconstruct, write_shapes
+
+    k = parse_basis(args.basis)
+    if args.out.exists() and not args.overwrite:   # before the work, not after it
+        raise SkelError("exists already; pass --overwrite to replace it", source=args.out)
+    tracks = read_tracks(args.tracks)
+
+    def progress(done, total):
+        print(f"\rchoosing K: fit {done}/{total}", end="" if done < total else "\n",
+              file=sys.stderr, flush=True)
+
+    if args.max_basis < 1:
+        raise SkelError(f"expected at least 1, got {args.max_basis}", field="--max-basis")
+    n_points = tracks.uv.shape[2]
+    ks = range(1, max(1, min(args.max_basis, n_points // 3)) + 1)
+    result, curve = reconstruct(tracks, basis=k if k is not None else "auto",
+                                method=args.method, ks=ks, progress=progress)
+    write_shapes(args.out, result, curve, overwrite=args.overwrite)
+    n_cam, n_frames, n_points = tracks.visible.shape
+    chosen = f" (chosen by held-out prediction from K = {curve.ks.min()}..{curve.ks.max()})" \
+        if curve is not None else ""
+    print(f"wrote {args.out}: {n_frames} frames x {n_points} points, {n_cam} camera(s), "
+          f"K = {result.shapes.k}{chosen}, {args.method}, residual {result.residual_px:.3g} px")
     return 0
 
 
@@ -93,6 +121,26 @@ def build_parser() -> argparse.ArgumentParser:
                       help="output file (.npz or .csv); repeat for both")
     corr.add_argument("--overwrite", action="store_true", help="replace existing outputs")
     corr.set_defaults(func=_correct)
+
+    nrsfm = commands.add_parser(
+        "nrsfm", help="non-rigid 3D shapes from image tracks",
+        description="Non-rigid structure from motion: the 3D shape of every frame as a "
+                    "combination of K basis shapes, from 2D tracks of one camera or a fixed rig "
+                    "of uncalibrated cameras (scaled orthographic). TRACKS.npz holds 'uv' "
+                    "(C, F, P, 2) or (F, P, 2) pixels and optionally 'visible' (C, F, P).")
+    nrsfm.add_argument("tracks", type=Path, metavar="TRACKS.npz", help="the image tracks")
+    nrsfm.add_argument("--basis", default="auto", metavar="K|auto",
+                       help="number of basis shapes, or 'auto' to choose it by held-out "
+                            "prediction of hidden entries (default)")
+    nrsfm.add_argument("--method", default="bmm", choices=["bmm", "bregler"],
+                       help="bmm: Dai, Li & He 2012 (prior-free, default); bregler: Bregler, "
+                            "Hertzmann & Biermann 2000 with refinement")
+    nrsfm.add_argument("--max-basis", type=int, default=8, metavar="K",
+                       help="largest K tried by --basis auto (default 8)")
+    nrsfm.add_argument("--out", type=Path, required=True, metavar="SHAPES.npz",
+                       help="output: points, rotations, translations, basis, coeffs")
+    nrsfm.add_argument("--overwrite", action="store_true", help="replace an existing output")
+    nrsfm.set_defaults(func=_nrsfm)
     return parser
 
 

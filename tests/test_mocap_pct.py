@@ -7,7 +7,6 @@ exact; with one marker sliding over the bone, mass redistribution must discount 
 
 from __future__ import annotations
 
-import time
 
 import numpy as np
 import pytest
@@ -134,16 +133,6 @@ def test_masses_within_bounds_and_summing_to_the_seen_total():
         R = T[ok, :3, :3]
         np.testing.assert_allclose(np.linalg.det(R), 1.0, atol=1e-9)
         assert np.nanmax(info["angle_to_rigid_deg"]) < 10.0
-
-
-def test_speed_1000_frames_8_markers():
-    xyz, ref, _, _ = trial(3, n_frames=1000, slide=15.0, noise=0.5)
-    pct_poses(xyz[:10], ref, redistribute=True)  # warm-up
-    start = time.perf_counter()
-    T, _, info = pct_poses(xyz, ref, redistribute=True)
-    elapsed = time.perf_counter() - start
-    assert info["valid"].all()
-    assert elapsed < 3.0, elapsed  # ~0.3-0.4 s measured on 2 cores
 
 
 def test_pct_and_rigid_agree_without_artefact_with_noise_free_reference_frame():

@@ -1,7 +1,5 @@
 """Homogeneous factorisation of calibrated 3D markers (core.nrsfm.homogeneous, eq. 15-21)."""
 
-import time
-
 import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
@@ -388,14 +386,13 @@ def test_errors():
 # speed
 
 
-def test_speed_1000_frames_16_markers_k3():
+def test_1000_frames_16_markers_k3_with_gaps_converge_to_the_noise_level():
+    # (speed is measured in bench/, not asserted here)
     rng = np.random.default_rng(60)
     xyz, *_ = generate(rng, 1000, 16, 3, sigma=0.5)
     seen = rng.random((1000, 16)) > 0.05
-    start = time.perf_counter()
     result = homogeneous_factorization(xyz, k=3, mask=seen)
-    elapsed = time.perf_counter() - start
-    print(f"1000 frames x 16 markers, K=3: {elapsed:.2f} s, {result.n_fev} evaluations, "
-          f"init {result.init}, RMS {result.rms_mm:.3f} mm")
     assert result.success
-    assert elapsed < 60.0
+    # 0.5 mm per coordinate: the 3D residual of a seen marker is at most sqrt(3) * 0.5 mm in
+    # RMS (less by the fitted degrees of freedom)
+    assert result.rms_mm < np.sqrt(3) * 0.5

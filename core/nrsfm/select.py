@@ -1,0 +1,138 @@
+"""Choosing the number of basis shapes K from the data (the paper's open problem).
+
+Criterion: prediction of held-out image entries (cross-validation). For each K, a fraction of
+the visible (camera, frame, point) entries is hidden, the model is fitted to the rest, and the
+hidden positions are predicted by the fitted model; the error is the RMS 2D distance between
+prediction and observation, pixels. Too small a K cannot represent the deformation (the error
+stays high); too large a K has the freedom to fit noise and the ambiguities of orthographic
+factorisation, and its predictions of unseen entries get worse. The training residual alone
+would always fall with K, so it cannot choose.
+
+Rule: the smallest K whose mean held-out error is within one standard error (over the folds) of
+the lowest mean, Breiman's "one standard error" rule, which prefers the simpler model when the
+data cannot tell them apart. The curve is returned so that it can be plotted and checked.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Callable
+
+import numpy as np
+
+from ..errors import SkelError
+from .common import Reconstruction, check_tracks
+
+#: Share of the visible entries hidden in each fold.
+HOLDOUT = 0.1
+#: Folds per K (disjoint hidden sets).
+FOLDS = 3
+
+
+@dataclass(frozen=True)
+class KCurve:
+    """Held-out prediction error against K.
+
+    Attributes
+    ----------
+    ks : ndarray of int
+        The K tried.
+    heldout_px : ndarray of shape (len(ks), folds)
+        RMS error of the hidden entries per K and fold, pixels (NaN where the fit failed).
+    train_px : ndarray of shape (len(ks), folds)
+        RMS residual of the fitted entries, pixels.
+    best : int
+        The chosen K (see the module notes).
+    """
+
+    ks: np.ndarray
+    heldout_px: np.ndarray
+    train_px: np.ndarray
+    best: int
+
+    def as_dict(self) -> dict:
+        return {"ks": self.ks, "heldout_px": self.heldout_px, "train_px": self.train_px,
+                "best": self.best}
+
+
+def _folds(visible: np.ndarray, folds: int, share: float, seed: int) -> list[np.ndarray]:
+    """Disjoint hidden sets, each ``share`` of the visible entries; no frame of a camera loses
+    more than half of its seen points to one fold."""
+    rng = np.random.default_rng(seed)
+    cam, frame, point = np.nonzero(visible)
+    order = rng.permutation(len(cam))
+    size = int(round(share * len(cam)))
+    if size < 1:
+        raise SkelError("too few visible entries to hold any out for choosing K", field="uv")
+    masks = []
+    for i in range(folds):
+        pick = order[i * size:(i + 1) * size]
+        hidden = np.zeros_like(visible)
+        hidden[cam[pick], frame[pick], point[pick]] = True
+        # keep at least half of each frame's points
+        seen = visible.sum(axis=2)
+        over = hidden.sum(axis=2) > seen // 2
+        hidden[over] = False
+        masks.append(hidden)
+    return masks
+
+
+def choose_k(fit: Callable[..., Reconstruction], uv, visible=None, *, ks=None,
+             folds: int = FOLDS, share: float = HOLDOUT, seed: int = 0,
+             progress: Callable[[int, int], None] | None = None) -> KCurve:
+    """The number of basis shapes by held-out prediction (see the module notes).
+
+    Parameters
+    ----------
+    fit : callable
+        ``fit(uv, visible, k) -> Reconstruction``, e.g. ``lambda u, v, k: bmm(u, v, k=k)``.
+    uv, visible
+        Tracks as for every factorisation (`core.nrsfm.common.check_tracks`).
+    ks : iterable of int, optional
+        Candidates; default 1 to min(8, P // 3).
+    folds, share, seed
+        Number of disjoint hidden sets, the share of entries each hides, and its seed.
+    progress : callable, optional
+        Called with (done, total) after each fit.
+
+    Returns
+    -------
+    KCurve
+    """
+    uv, visible = check_tracks(uv, visible)
+    n_points = uv.shape[2]
+    ks = np.arange(1, min(8, n_points // 3) + 1) if ks is None else np.asarray(list(ks), int)
+    if ks.size == 0 or np.any(ks < 1) or np.any(3 * ks > n_points):
+        raise SkelError(f"expected candidates K with 1 <= K <= P / 3 = {n_points // 3}, got "
+                        f"{ks.tolist()}", field="basis")
+    masks = _folds(visible, folds, share, seed)
+    heldout = np.full((len(ks), folds), np.nan)
+    train = np.full((len(ks), folds), np.nan)
+    total, done = len(ks) * folds, 0
+    for i, k in enumerate(ks):
+        for j, hidden in enumerate(masks):
+            keep = visible & ~hidden
+            try:
+                result = fit(np.where(keep[..., None], uv, np.nan), keep, int(k))
+            except SkelError:
+                result = None
+            if result is not None:
+                model = result.reproject()
+                d = np.linalg.norm(model - np.nan_to_num(uv), axis=-1)
+                heldout[i, j] = np.sqrt(np.mean(d[hidden] ** 2))
+                train[i, j] = np.sqrt(np.mean(d[keep] ** 2))
+            done += 1
+            if progress is not None:
+                progress(done, total)
+    mean = np.nanmean(heldout, axis=1)
+    if not np.isfinite(mean).any():
+        raise SkelError("no candidate K could be fitted", field="basis")
+    sem = np.nanstd(heldout, axis=1, ddof=1) / np.sqrt(np.isfinite(heldout).sum(axis=1)) \
+        if folds > 1 else np.zeros(len(ks))
+    lowest = int(np.nanargmin(mean))
+    threshold = mean[lowest] + np.nan_to_num(sem[lowest])
+    best = int(ks[np.flatnonzero(mean <= threshold)[0]])
+    return KCurve(ks=ks, heldout_px=heldout, train_px=train, best=best)
+
+
+__all__ = ["KCurve", "choose_k", "HOLDOUT", "FOLDS"]

@@ -1,0 +1,121 @@
+"""Markerless stage: image tracks in, non-rigid 3D shapes out, as `skel nrsfm` runs it.
+
+TRACKS.npz holds ``uv`` (C, F, P, 2) pixels, or (F, P, 2) for one camera, and optionally
+``visible`` (C, F, P) (or (F, P)) booleans; without ``visible`` every entry must be finite.
+SHAPES.npz holds ``points`` (F, P, 3) in the object frame, ``rotations`` (C, F, 2, 3),
+``translations`` (C, F, 2), ``basis`` (K, P, 3), ``coeffs`` (F, K), ``residual_px``, ``method``,
+``k``, and with ``--basis auto`` the curve that chose K (``k_candidates``, ``k_heldout_px``).
+"""
+
+from __future__ import annotations
+
+import zipfile
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Callable
+
+import numpy as np
+
+from ..errors import SkelError
+from ..io.atomic import atomic_path
+from ..nrsfm.common import Reconstruction, check_tracks
+from ..nrsfm.select import KCurve, choose_k
+
+METHODS = ("bmm", "bregler")
+
+
+@dataclass(frozen=True)
+class Tracks2D:
+    uv: np.ndarray        # (C, F, P, 2)
+    visible: np.ndarray   # (C, F, P)
+
+
+def read_tracks(path) -> Tracks2D:
+    """Read TRACKS.npz (see the module notes); never unpickles."""
+    path = Path(path)
+    if not path.is_file():
+        raise SkelError("no such file", source=path)
+    try:
+        with np.load(path, allow_pickle=False) as data:
+            if "uv" not in data.files:
+                raise SkelError(f"expected an array 'uv' (C, F, P, 2) pixels, found "
+                                f"{sorted(data.files)}", source=path, field="uv")
+            uv = np.asarray(data["uv"])
+            visible = np.asarray(data["visible"]) if "visible" in data.files else None
+    except SkelError:
+        raise
+    except (OSError, ValueError, zipfile.BadZipFile, EOFError) as exc:
+        raise SkelError(f"not a readable NPZ file ({exc})", source=path) from None
+    if not np.issubdtype(uv.dtype, np.number):
+        raise SkelError(f"expected numbers, got dtype {uv.dtype}", source=path, field="uv")
+    try:
+        uv, visible = check_tracks(uv, visible)
+    except SkelError as exc:
+        raise SkelError(exc.reason, source=path, field=exc.field) from None
+    return Tracks2D(uv, visible)
+
+
+def fitter(method: str, *, screening: bool = False) -> Callable[..., Reconstruction]:
+    """``fit(uv, visible, k) -> Reconstruction`` for a method name; ``screening`` gives the
+    faster variant used to compare K (Bregler without its joint polish)."""
+    if method == "bregler":
+        from ..nrsfm.bregler import bregler
+        return lambda uv, visible, k: bregler(uv, visible, k=k, polish=not screening)
+    if method == "bmm":
+        from ..nrsfm.bmm import bmm
+        return lambda uv, visible, k: bmm(uv, visible, k=k)
+    raise SkelError(f"expected one of {list(METHODS)}, got {method!r}", field="--method")
+
+
+def parse_basis(value) -> int | None:
+    """``"auto"`` -> None, ``"3"`` -> 3."""
+    if isinstance(value, str) and value.strip().lower() == "auto":
+        return None
+    try:
+        k = int(value)
+    except (TypeError, ValueError):
+        raise SkelError(f"expected a number of basis shapes or 'auto', got {value!r}",
+                        field="--basis") from None
+    if k < 1:
+        raise SkelError(f"expected K >= 1, got {k}", field="--basis")
+    return k
+
+
+def reconstruct(tracks: Tracks2D, *, basis, method: str = "bmm", ks=None,
+                progress: Callable[[int, int], None] | None = None):
+    """Fit the method with K basis shapes, K given or chosen by held-out prediction.
+
+    Returns ``(Reconstruction, KCurve or None)``.
+    """
+    fit = fitter(method)
+    k = parse_basis(basis) if not isinstance(basis, (int, np.integer)) else int(basis)
+    curve = None
+    if k is None:
+        curve = choose_k(fitter(method, screening=True), tracks.uv, tracks.visible, ks=ks,
+                         progress=progress)
+        k = curve.best
+    return fit(tracks.uv, tracks.visible, k), curve
+
+
+def write_shapes(path, result: Reconstruction, curve: KCurve | None = None, *,
+                 overwrite: bool = False) -> None:
+    """Write SHAPES.npz (see the module notes) through a temporary file."""
+    path = Path(path)
+    if path.suffix.lower() != ".npz":
+        raise SkelError(f"unsupported suffix {path.suffix or '(none)'!r}, expected .npz",
+                        source=path)
+    arrays = {"points": result.points, "rotations": result.rotations,
+              "translations": result.translations, "basis": result.shapes.basis,
+              "coeffs": result.shapes.coeffs, "residual_px": np.array(result.residual_px),
+              "method": np.array(result.method), "k": np.array(result.shapes.k),
+              "history_px": np.asarray(result.history, dtype=float)}
+    if curve is not None:
+        arrays.update({"k_candidates": curve.ks, "k_heldout_px": curve.heldout_px,
+                       "k_train_px": curve.train_px})
+    with atomic_path(path, overwrite=overwrite) as tmp:
+        with open(tmp, "wb") as f:
+            np.savez(f, **arrays)
+
+
+__all__ = ["Tracks2D", "read_tracks", "reconstruct", "write_shapes", "parse_basis", "METHODS",
+           "fitter"]
