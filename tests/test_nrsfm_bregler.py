@@ -115,3 +115,23 @@ def test_degenerate_tracks_are_a_clear_error():
     assert info.value.field == "visible"
     with pytest.raises(SkelError, match="at least 2 frames"):
         bregler(uv[:, :1], k=1)
+
+
+def _scene_error(result, truth):
+    true_scale = np.linalg.norm(truth.rotations[0], axis=-1).mean()
+    own = np.linalg.norm(result.rotations[0], axis=-1).mean()
+    return shape_error(result.points * own / true_scale, truth.points)
+
+
+def test_the_table_2_trend_on_the_synthetic_torso():
+    # The paper's Table 2: the error falls as K approaches the true K (4 for the torso), far
+    # below a rigid fit; a second camera of the rig helps where one camera's K is too small.
+    from core.synth.nrsfm import scene
+
+    one = scene("torso", cameras=1, noise_px=0.5, frames=100, seed=0)
+    two = scene("torso", cameras=2, noise_px=0.5, frames=100, seed=0)
+    e1 = [_scene_error(bregler(one.uv, one.visible, k=k), one) for k in (1, 2, 4)]
+    e2 = _scene_error(bregler(two.uv, two.visible, k=2), two)
+    assert e1[2] < e1[1] < e1[0]
+    assert e1[2] < 0.1 * e1[0]
+    assert e2 < 0.5 * e1[1]
