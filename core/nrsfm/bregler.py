@@ -401,7 +401,7 @@ def _refine(model: _Model, max_iter: int, tol: float):
 # ---------------------------------------------------------------------------------------------
 
 def bregler(uv, visible=None, *, k: int, max_iter: int = 50, tol: float = 1e-8,
-            init: str = "best", polish: bool = True, max_nfev: int = 200) -> Reconstruction:
+            init: str = "best", polish: bool = True, max_nfev: int = 50) -> Reconstruction:
     """Non-rigid shapes from one camera or a fixed rig of uncalibrated cameras (eq. 9-14).
 
     Parameters

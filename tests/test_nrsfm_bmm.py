@@ -1,0 +1,172 @@
+"""Dai, Li & He's prior-free block-matrix method (core.nrsfm.bmm)."""
+
+import numpy as np
+import pytest
+import scipy.io
+from scipy.spatial.transform import Rotation
+
+from core.errors import SkelError
+from core.nrsfm.bmm import bmm
+from core.nrsfm.metrics import shape_error, stacked_to_points
+
+#: Published error of Dai et al. on drink (K = 12), by the comment in their released code.
+DRINK_PUBLISHED = 0.0266
+
+
+def generate(rng, n_frames, n_points, k, *, n_cameras=1, sigma=0.0, amp=0.3):
+    """Rank-K ground truth and its images.
+
+    A mean shape (unit normal coordinates) and K - 1 modes of amplitude ``amp`` with standard
+    normal coefficients, centred; one random rotation per camera and frame (no temporal order),
+    orthographic projection, random image translations, Gaussian noise of ``sigma`` per image
+    coordinate. Returns uv (C, F, P, 2) and the true points (F, P, 3).
+    """
+    basis = np.concatenate([rng.normal(size=(1, n_points, 3)),
+                            amp * rng.normal(size=(k - 1, n_points, 3))])
+    basis -= basis.mean(axis=1, keepdims=True)
+    coeffs = np.concatenate([np.ones((n_frames, 1)), rng.normal(size=(n_frames, k - 1))], axis=1)
+    points = np.einsum("fk,kpa->fpa", coeffs, basis)
+    R = Rotation.random(n_cameras * n_frames, random_state=rng).as_matrix()[:, :2]
+    R = R.reshape(n_cameras, n_frames, 2, 3)
+    t = rng.uniform(-5.0, 5.0, (n_cameras, n_frames, 2))
+    uv = np.einsum("cfia,fpa->cfpi", R, points) + t[:, :, None, :]
+    if sigma:
+        uv = uv + rng.normal(scale=sigma, size=uv.shape)
+    return uv, points
+
+
+def shape_scale(points):
+    """The normalisation of `shape_error`: mean over coordinates of the std across points."""
+    return float(np.mean(np.std(points, axis=1)))
+
+
+EXACT = dict(refine="full", refine_iter=1000, refine_tol=1e-12)
+
+
+@pytest.mark.parametrize("k", [1, 2, 3])
+def test_exact_recovery_without_noise(k):
+    rng = np.random.default_rng(10 + k)
+    uv, truth = generate(rng, 150, 20, k)
+    # the rank-K model fits noise-free rank-K data exactly: the refinement converges to it
+    exact = bmm(uv[0], k=k, **EXACT)
+    assert shape_error(exact.points, truth) < 1e-7
+    assert exact.residual_px < 1e-7
+    # the default stops its convex shape step at relative primal/dual residuals of tol = 1e-3,
+    # which bounds the relative error of the shapes at that order
+    default = bmm(uv[0], k=k)
+    assert shape_error(default.points, truth) < 1e-3
+
+
+@pytest.mark.parametrize("k", [1, 3])
+def test_small_noise(k):
+    rng = np.random.default_rng(20 + k)
+    n_frames, n_points, sigma = 150, 20, 1e-3
+    uv, truth = generate(rng, n_frames, n_points, k, sigma=sigma)
+    # per frame, K coefficients and 3 rotation angles are fitted to 2P noisy coordinates: the
+    # shape error per point is about sigma sqrt(3 (K + 3) / 2P) (the basis, fitted to all frames,
+    # adds little); allow twice that
+    bound = 2.0 * sigma * np.sqrt(3 * (k + 3) / (2 * n_points)) / shape_scale(truth)
+    result = bmm(uv, k=k)
+    assert shape_error(result.points, truth) < bound
+    assert shape_error(bmm(uv, k=k, refine="full").points, truth) < bound
+    # the residual is the noise, not more: about sigma sqrt(2) per point (2D), less the fit
+    assert result.residual_px < 1.5 * sigma * np.sqrt(2)
+
+
+@pytest.mark.parametrize("k", [1, 3])
+def test_missing_entries(k):
+    rng = np.random.default_rng(30 + k)
+    uv, truth = generate(rng, 150, 20, k)
+    visible = rng.random(uv.shape[:3]) >= 0.2
+    holes = np.where(visible[..., None], uv, np.nan)
+    exact = bmm(holes, visible, k=k, **EXACT)
+    assert shape_error(exact.points, truth) < 1e-7
+    # unseen points still get a shape (all of them, every frame)
+    assert np.isfinite(exact.points).all() and exact.points.shape == truth.shape
+    default = bmm(holes, visible, k=k)
+    assert shape_error(default.points, truth) < 2e-3
+    # the unseen image positions are predicted too
+    model = default.reproject()
+    scale = np.sqrt(np.mean((uv - uv.mean(axis=2, keepdims=True)) ** 2))
+    assert np.sqrt(np.mean((model - uv)[~visible] ** 2)) < 2e-3 * scale
+
+
+def test_two_cameras():
+    rng = np.random.default_rng(40)
+    uv, truth = generate(rng, 100, 20, 2, n_cameras=2)
+    result = bmm(uv, k=2)
+    assert result.rotations.shape == (2, 100, 2, 3)
+    assert result.translations.shape == (2, 100, 2)
+    assert shape_error(result.points, truth) < 1e-3
+    exact = bmm(uv, k=2, **EXACT)
+    assert shape_error(exact.points, truth) < 1e-7
+    # both cameras see the same shape: each camera alone reprojects it
+    for c in range(2):
+        d = exact.rotations[c] @ np.swapaxes(exact.points, 1, 2)
+        assert np.allclose(np.swapaxes(d, 1, 2) + exact.translations[c][:, None], uv[c],
+                           atol=1e-6)
+
+
+def test_reprojection_identity_and_gauge():
+    rng = np.random.default_rng(50)
+    uv, truth = generate(rng, 120, 18, 3, sigma=1e-3)
+    r = bmm(uv[0], k=3)
+    # uv ~ rotations @ points + translations, to the stated residual
+    model = np.einsum("cfij,fpj->cfpi", r.rotations, r.points) + r.translations[:, :, None, :]
+    rms = np.sqrt(np.mean(np.sum((model - uv) ** 2, axis=-1)))
+    assert rms == pytest.approx(r.residual_px, rel=1e-9)
+    assert np.allclose(model, r.reproject())
+    # the shape model is exact
+    assert np.allclose(np.einsum("fk,kpa->fpa", r.shapes.coeffs, r.shapes.basis), r.points,
+                       atol=1e-12 * np.abs(r.points).max())
+    # centred shapes, mean shape first, zero-mean mode coefficients
+    assert np.allclose(r.points.mean(axis=1), 0.0, atol=1e-12)
+    assert r.shapes.coeffs[:, 0].mean() == pytest.approx(1.0)
+    assert np.allclose(r.shapes.coeffs[:, 1:].mean(axis=0), 0.0, atol=1e-9)
+    assert np.allclose(r.shapes.basis[0], r.points.mean(axis=0), atol=1e-9)
+    # scaled orthographic cameras: orthogonal rows of equal norm, mean scale 1 per frame
+    rows = r.rotations
+    assert np.allclose(np.sum(rows[..., 0, :] * rows[..., 1, :], axis=-1), 0.0, atol=1e-9)
+    norms = np.linalg.norm(rows, axis=-1)
+    assert np.allclose(norms[..., 0], norms[..., 1])
+    assert np.allclose(norms[..., 0].mean(axis=0), 1.0)
+    assert r.method == "bmm" and len(r.history) == max(r.n_iterations, 1)
+
+
+def test_bad_input_names_the_field():
+    rng = np.random.default_rng(60)
+    uv, _ = generate(rng, 30, 20, 2)
+    with pytest.raises(SkelError) as info:
+        bmm(uv, k=7)                      # 3K = 21 > 20 points
+    assert info.value.field == "basis"
+    with pytest.raises(SkelError) as info:
+        bmm(uv, k=0)
+    assert info.value.field == "basis"
+    visible = np.ones(uv.shape[:3], dtype=bool)
+    visible[0, 4] = False                 # frame 4 has no visible point
+    with pytest.raises(SkelError) as info:
+        bmm(uv, visible, k=2)
+    assert info.value.field == "visible"
+    assert "frame 4" in str(info.value)
+    holes = uv.copy()
+    holes[0, 3, 5] = np.nan               # a NaN without a mask
+    with pytest.raises(SkelError) as info:
+        bmm(holes, k=2)
+    assert info.value.field == "uv"
+    for option, value in (("shape", "svd"), ("refine", "some"), ("tol", 0.0),
+                          ("max_iter", 0), ("reweight", -1)):
+        with pytest.raises(SkelError) as info:
+            bmm(uv, k=2, **{option: value})
+        assert info.value.field == option
+
+
+def test_real_drink_sequence(data_dir):
+    """Dai et al. report 0.0266 on drink with K = 12; their method as published must do that
+    here, and the default (with the camera refinement) stays within 1% of it."""
+    data = scipy.io.loadmat(data_dir / "nrsfm" / "drink.mat")
+    W, truth = data["W"], stacked_to_points(data["S"])
+    uv = np.stack([W[0::2], W[1::2]], axis=-1)               # (F, P, 2)
+    published = bmm(uv, k=12, refine="none")
+    assert shape_error(published.points, truth) < DRINK_PUBLISHED
+    default = bmm(uv, k=12)
+    assert shape_error(default.points, truth) < 1.01 * DRINK_PUBLISHED
