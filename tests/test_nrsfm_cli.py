@@ -28,8 +28,8 @@ def test_writes_shapes_that_reproject_onto_the_tracks(tmp_path, shoe, capsys):
     assert "K = 2" in capsys.readouterr().out
     with np.load(out, allow_pickle=False) as data:
         points, rotations, translations = data["points"], data["rotations"], data["translations"]
-        assert points.shape == (60, shoe.n_points, 3)
-        assert rotations.shape == (1, 60, 2, 3) and data["basis"].shape == (2, shoe.n_points, 3)
+        assert points.shape == (60, shoe.tracks.n_points, 3)
+        assert rotations.shape == (1, 60, 2, 3) and data["basis"].shape == (2, shoe.tracks.n_points, 3)
         np.testing.assert_allclose(np.einsum("fk,kpj->fpj", data["coeffs"], data["basis"]),
                                    points, atol=1e-8)
         model = np.einsum("cfij,fpj->cfpi", rotations, points) + translations[:, :, None]

@@ -26,7 +26,7 @@ def full_rotations(rows):
 def test_shapes_and_dtypes(name, cameras):
     s = scene(name, cameras=cameras, **FAST)
     assert isinstance(s, NrsfmScene) and s.name == name
-    C, F, P, K = cameras, 60, s.n_points, K_TRUE[name]
+    C, F, P, K = cameras, 60, s.tracks.n_points, K_TRUE[name]
     assert 60 <= P <= 120 and s.k == K and s.image_size == (640, 480)
     assert s.uv.shape == (C, F, P, 2) and s.uv.dtype == np.float64
     assert s.visible.shape == (C, F, P) and s.visible.dtype == bool and s.visible.all()
@@ -35,7 +35,7 @@ def test_shapes_and_dtypes(name, cameras):
     assert s.rotations.shape == (C, F, 2, 3) and s.translations.shape == (C, F, 2)
     assert s.normals.shape == (F, P, 3)
     np.testing.assert_allclose(np.linalg.norm(s.normals, axis=-1), 1.0, atol=1e-12)
-    assert (s.n_cameras, s.n_frames, s.n_points) == (C, F, P)
+    assert (s.tracks.n_cameras, s.tracks.n_frames, s.tracks.n_points) == (C, F, P)
     assert isinstance(s.shapes, Shapes) and s.shapes.k == K
     assert s.params["name"] == name and len(s.params["modes"]) == K - 1
     with pytest.raises(dataclasses.FrozenInstanceError):
@@ -46,9 +46,9 @@ def test_shapes_and_dtypes(name, cameras):
 
 
 def test_default_sizes():
-    assert [scene(n, frames=2).n_points for n in SCENES] == [100, 100, 80]
-    assert shoe(frames=2, points=64).n_points == 64
-    assert face().n_frames == 300
+    assert [scene(n, frames=2).tracks.n_points for n in SCENES] == [100, 100, 80]
+    assert shoe(frames=2, points=64).tracks.n_points == 64
+    assert face().tracks.n_frames == 300
 
 
 @pytest.mark.parametrize("name", SCENES)
@@ -117,7 +117,7 @@ def test_the_second_camera_is_a_fixed_rig():
 def test_rank_of_the_centred_measurement_matrix_is_3k(name):
     s = scene(name, **FAST)
     W = to_matrix(s.uv)
-    assert W.shape == (2 * 60, s.n_points)
+    assert W.shape == (2 * 60, s.tracks.n_points)
     sv = np.linalg.svd(W - W.mean(axis=1, keepdims=True), compute_uv=False)
     K = s.k
     assert sv[3 * K - 1] > 1e-6 * sv[0], sv[:3 * K + 1] / sv[0]

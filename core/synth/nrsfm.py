@@ -85,7 +85,7 @@ from scipy.interpolate import CubicSpline
 from scipy.spatial.transform import Rotation
 
 from ..errors import SkelError
-from ..types import Shapes
+from ..types import Shapes, Tracks
 
 SCENES = ("shoe", "torso", "face")
 IMAGE_SIZE = (640, 480)
@@ -146,16 +146,9 @@ class NrsfmScene:
     params: dict = field(default_factory=dict)
 
     @property
-    def n_cameras(self) -> int:
-        return self.uv.shape[0]
-
-    @property
-    def n_frames(self) -> int:
-        return self.uv.shape[1]
-
-    @property
-    def n_points(self) -> int:
-        return self.uv.shape[2]
+    def tracks(self) -> Tracks:
+        """The observed tracks as a `core.types.Tracks` (its sizes: ``n_cameras``, ...)."""
+        return Tracks(self.uv, self.visible)
 
     @property
     def shapes(self) -> Shapes:
