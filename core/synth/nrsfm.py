@@ -366,7 +366,6 @@ def _face_model(jaw_deg: float, smile_mm: float, brow_mm: float) -> _Model:
         x = x + 7.0 * np.exp(-(y / 25.0) ** 2 - ((z + 92.0) / 14.0) ** 2)        # chin
         x = x + 5.0 * _pair(y, 42.0, 18.0) * np.exp(-((z + 15.0) / 18.0) ** 2)   # cheeks
         rest = np.stack([x, y, z], axis=-1)
-        zeros = np.zeros_like(z)
         below = 0.5 * (1 - np.tanh((z - mouth_z) / 5.0))
         lower = np.exp(-((z + 40.0) / 30.0) ** 2)
         mode_jaw = np.stack([jaw * below * (z - pivot_z), -0.08 * jaw_deg / 15.0 * y * lower,
