@@ -142,9 +142,10 @@ def speed():
     rows.append({"what": "rank-36 factors of drink W: Gram eigh (used)", "frames": uv.shape[1],
                  "points": uv.shape[2], "seconds": gram, "s_per_1000_frames": float("nan")})
     for frames in (1_000, 5_000, 50_000):
-        sc = scene("torso", frames=frames, points=110, noise_px=0.5, seed=1)
+        # two cameras: bmm's single-camera rotation search is much slower (see the notes)
+        sc = scene("torso", frames=frames, points=110, cameras=2, noise_px=0.5, seed=1)
         _, seconds = timed(lambda: bmm(sc.uv, sc.visible, k=4))
-        rows.append({"what": "torso bmm K=4", "frames": frames, "points": 110,
+        rows.append({"what": "torso, 2 cameras, bmm K=4", "frames": frames, "points": 110,
                      "seconds": seconds, "s_per_1000_frames": 1000 * seconds / frames})
     report("nrsfm_speed", "NRSfM speed", rows)
 
