@@ -331,7 +331,7 @@ def _refine_joint(model: _Model, max_nfev: int, tol: float):
         _, _, t, _, _, scale, _, _, _, Z = pieces(x)
         return (scale[cam, None] * Z[:, :2] + t[cam, frame] - u).ravel()
 
-    rows2 = np.repeat(np.arange(2 * n_vis).reshape(n_vis, 2, 1), 1, axis=2)
+    rows2 = np.arange(2 * n_vis).reshape(n_vis, 2, 1)                        # row of each entry
 
     def jac(x):
         omega, l, t, B, rig, scale, R, C, Y, Z = pieces(x)
@@ -357,7 +357,7 @@ def _refine_joint(model: _Model, max_nfev: int, tol: float):
         cols.append(offsets[3] + (np.arange(k)[None, :, None] * n_points
                                   + point[:, None, None]) * 3 + np.arange(3))
         cols[-1] = cols[-1].reshape(n_vis, 3 * k)
-        parts = [(b, c) for b, c in zip(blocks, cols)]
+        parts = list(zip(blocks, cols))
         if n_cam > 1:
             sel = cam > 0
             c_rig = cam[sel] - 1
