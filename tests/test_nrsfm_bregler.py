@@ -135,3 +135,13 @@ def test_the_table_2_trend_on_the_synthetic_torso():
     assert e1[2] < e1[1] < e1[0]
     assert e1[2] < 0.1 * e1[0]
     assert e2 < 0.5 * e1[1]
+
+
+def test_pixel_units_only_scale_the_shapes():
+    # Every tolerance and ridge is relative: tracks in other units give the same cameras and
+    # shapes scaled by the same factor (to rounding).
+    uv, _ = make(k=2, noise=0.1)
+    a, b = bregler(uv, k=2), bregler(10.0 * uv, k=2)
+    np.testing.assert_allclose(b.points, 10.0 * a.points, atol=1e-8 * np.abs(b.points).max())
+    np.testing.assert_allclose(b.rotations, a.rotations, atol=1e-8)
+    assert b.residual_px == pytest.approx(10.0 * a.residual_px, rel=1e-8)
