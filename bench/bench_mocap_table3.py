@@ -24,7 +24,7 @@ from core.errors import SkelError
 from core.geometry import invert_transform, rotation_angle_deg, transform_points
 from core.mocap.correct import bone_poses
 from core.mocap.interval import interval_poses
-from core.synth.markers import table3_datasets
+from core.synth.markers import artefact_modes, table3_datasets
 
 METHODS = [("rigid", {}), ("pct", {}), ("pct-mass", {}),
            ("interval", {"form": "harmonic", "order": 2}),
@@ -48,13 +48,6 @@ def errors(T_est, T_true, clean):
     return float(marker_rms), float(np.nanmean(angle)), float(np.nanmean(origin))
 
 
-def artefact_modes(artefact: np.ndarray, rel: float = 1e-2) -> np.ndarray:
-    """Temporal modes of a known artefact (N, M, 3) above ``rel`` of the largest singular value."""
-    U, S, _ = np.linalg.svd((artefact - artefact[0]).reshape(len(artefact), -1),
-                            full_matrices=False)
-    return U[:, S > rel * S[0]]
-
-
 def main() -> None:
     trials = table3_datasets(20, seed=0)
     results = {}
@@ -72,7 +65,7 @@ def main() -> None:
                 try:
                     if method == "interval oracle":
                         T = interval_poses(xyz, reference_frame=0,
-                                           basis=artefact_modes(trial.artefact[segment])
+                                           basis=artefact_modes(trial.artefact[segment], 1e-2)
                                            ).T_world_bone
                     else:
                         T = bone_poses(xyz, reference=0, method=method,

@@ -47,6 +47,8 @@ def _nrsfm(args) -> int:
     from .pipeline.nrsfm import parse_basis, read_tracks, reconstruct, write_shapes
 
     k = parse_basis(args.basis)
+    if args.max_basis < 1:
+        raise SkelError(f"expected at least 1, got {args.max_basis}", field="--max-basis")
     if args.out.exists() and not args.overwrite:   # before the work, not after it
         raise SkelError("exists already; pass --overwrite to replace it", source=args.out)
     tracks = read_tracks(args.tracks)
@@ -55,14 +57,10 @@ def _nrsfm(args) -> int:
         print(f"\rchoosing K: fit {done}/{total}", end="" if done < total else "\n",
               file=sys.stderr, flush=True)
 
-    if args.max_basis < 1:
-        raise SkelError(f"expected at least 1, got {args.max_basis}", field="--max-basis")
-    n_points = tracks.uv.shape[2]
-    ks = range(1, max(1, min(args.max_basis, n_points // 3)) + 1)
-    result, curve = reconstruct(tracks, basis=k if k is not None else "auto",
-                                method=args.method, ks=ks, progress=progress)
+    ks = range(1, max(1, min(args.max_basis, tracks.n_points // 3)) + 1)
+    result, curve = reconstruct(tracks, basis=k, method=args.method, ks=ks, progress=progress)
     write_shapes(args.out, result, curve, overwrite=args.overwrite)
-    n_cam, n_frames, n_points = tracks.visible.shape
+    n_cam, n_frames, n_points = tracks.n_cameras, tracks.n_frames, tracks.n_points
     chosen = f" (chosen by held-out prediction from K = {curve.ks.min()}..{curve.ks.max()})" \
         if curve is not None else ""
     print(f"wrote {args.out}: {n_frames} frames x {n_points} points, {n_cam} camera(s), "

@@ -328,25 +328,18 @@ def test_reference_frame_must_see_all_markers():
 
 # -- a functional form of one's own (basis=) ---------------------------------------------------
 
-def _artefact_modes(artefact: np.ndarray) -> np.ndarray:
-    """The temporal modes of a known artefact (N, M, 3): the exact functional form."""
-    flat = (artefact - artefact[0]).reshape(len(artefact), -1)
-    U, S, _ = np.linalg.svd(flat, full_matrices=False)
-    return U[:, S > 1e-9 * S[0]]
-
-
 @pytest.mark.parametrize("common_fraction", [0.0, 0.4])
 def test_the_generators_own_artefact_modes_recover_the_bone_exactly(common_fraction):
     # On core.synth's gait trial (sliding, muscle bulge and a common-mode part tied to flexion),
     # noise-free, the true temporal modes of the artefact as the basis: eq. 8 is zero at the true
     # bone motion and the optimiser finds it, so no bug hides behind the bench's misses.
-    from core.synth.markers import gait
+    from core.synth.markers import artefact_modes, gait
 
     trial = gait(seed=3, artefact_mm=15.0, noise_mm=0.0, jiggle_mm=0.0,
                  common_fraction=common_fraction)
     names = trial.segments["thigh"]
     xyz = trial.markers.select(names).xyz
-    modes = _artefact_modes(trial.artefact["thigh"])
+    modes = artefact_modes(trial.artefact["thigh"])
     res = interval_poses(xyz, reference_frame=0, basis=modes, equal_tol=0.01)
     truth = trial.T_world_thigh.matrix
     moved = truth @ invert_transform(truth[0])

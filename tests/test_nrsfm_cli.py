@@ -38,6 +38,17 @@ def test_writes_shapes_that_reproject_onto_the_tracks(tmp_path, shoe, capsys):
         assert float(data["residual_px"]) < 0.5
 
 
+def test_reads_a_skel_tracks_container(tmp_path, shoe, capsys):
+    from core.io.npz import write_npz
+
+    tracks = tmp_path / "tracks.npz"
+    write_npz(tracks, shoe.tracks)
+    out = tmp_path / "shapes.npz"
+    assert main(["nrsfm", str(tracks), "--basis", "1", "--method", "bregler",
+                 "--out", str(out)]) == 0
+    assert "60 frames x 100 points, 1 camera(s)" in capsys.readouterr().out
+
+
 def test_auto_basis_writes_the_curve_that_chose_k(tmp_path, shoe, capsys):
     tracks = _tracks(tmp_path, uv=shoe.uv[0], visible=shoe.visible[0])   # (F, P, 2) accepted
     out = tmp_path / "shapes.npz"

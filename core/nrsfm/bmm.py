@@ -102,11 +102,12 @@ are orthonormal (Frobenius) modes; ``points[f] = sum_k coeffs[f, k] basis[k]`` e
 from __future__ import annotations
 
 import numpy as np
+from scipy.spatial.transform import Rotation
 
 from ..errors import SkelError
 from ..types import Shapes
-from .common import (Reconstruction, centre, check_tracks, from_matrix, low_rank, project,
-                     residual_rms, scaled_orthographic, to_matrix)
+from .common import (Reconstruction, centre, check_tracks, complete_rotation, from_matrix,
+                     low_rank, project, residual_rms, scaled_orthographic, skew, to_matrix)
 
 SHAPE_SOLVERS = ("nuclear", "rank")
 REFINE_MODES = ("none", "cameras", "full")
@@ -423,33 +424,9 @@ def _combine(coeffs, basis):
     return (coeffs @ basis.reshape(len(basis), -1)).reshape(len(coeffs), *basis.shape[1:])
 
 
-def _project(R, points, t):
-    """`common.project` through matrix products: (C, F, P, 2)."""
-    return points[None] @ np.swapaxes(R, -1, -2) + t[:, :, None, :]
-
-
-def _skew(w):
-    z = np.zeros(w.shape[:-1])
-    return np.stack([np.stack([z, -w[..., 2], w[..., 1]], -1),
-                     np.stack([w[..., 2], z, -w[..., 0]], -1),
-                     np.stack([-w[..., 1], w[..., 0], z], -1)], -2)
-
-
-def _rodrigues(w):
-    theta = np.linalg.norm(w, axis=-1)[..., None, None]
-    K = _skew(w)
-    small = theta < 1e-8
-    t = np.where(small, 1.0, theta)
-    a = np.where(small, 1.0, np.sin(t) / t)
-    b = np.where(small, 0.5, (1 - np.cos(t)) / t ** 2)
-    return np.eye(3) + a * K + b * (K @ K)
-
-
-def _full_rotation(R2):
-    """Proper 3 x 3 rotations whose top rows are the (orthonormalised) 2 x 3 ``R2``."""
-    U, _, Vt = np.linalg.svd(R2, full_matrices=False)
-    Q = U @ Vt
-    return np.concatenate([Q, np.cross(Q[..., 0, :], Q[..., 1, :])[..., None, :]], axis=-2)
+def _rotvec_matrix(w):
+    """Rotation matrices (..., 3, 3) of rotation vectors (..., 3)."""
+    return Rotation.from_rotvec(w.reshape(-1, 3)).as_matrix().reshape(w.shape + (3,))
 
 
 def _update_cameras(R, S, Wc, visible, n_steps=2):
@@ -467,8 +444,8 @@ def _update_cameras(R, S, Wc, visible, n_steps=2):
     B = (np.swapaxes(v * Wc, -1, -2) @ S[None]
          - n[..., None] * w_mean[..., :, None] * s_mean[..., None, :])
     sigma = np.linalg.norm(R, axis=-1).mean(axis=-1)                 # (C, F)
-    Rot = _full_rotation(R)
-    E = _skew(np.eye(3))                                             # [e_i]x, (3, 3, 3)
+    Rot = complete_rotation(R)
+    E = skew(np.eye(3))                                             # [e_i]x, (3, 3, 3)
     for _ in range(n_steps):
         Q = Rot[..., :2, :]
         Rc = sigma[..., None, None] * Q
@@ -482,7 +459,7 @@ def _update_cameras(R, S, Wc, visible, n_steps=2):
         H += 1e-12 * np.trace(H, axis1=-2, axis2=-1)[..., None, None] * np.eye(4)
         step = -np.linalg.solve(H, g[..., None])[..., 0]
         sigma = sigma + step[..., 0]
-        Rot = Rot @ _rodrigues(step[..., 1:])
+        Rot = Rot @ _rotvec_matrix(step[..., 1:])
     R = sigma[..., None, None] * Rot[..., :2, :]
     return R, w_mean - (R @ s_mean[..., None])[..., 0]
 
@@ -547,13 +524,13 @@ def _refine(R, t, coeffs, basis, uv, visible, *, max_iter, tol):
     history = []
     converged = False
     it = 0
-    previous = residual_rms(uv, visible, _project(R, _combine(coeffs, basis), t))
+    previous = residual_rms(uv, visible, project(R, _combine(coeffs, basis), t))
     for it in range(1, max_iter + 1):
         R, t = _update_cameras(R, _combine(coeffs, basis), uv, visible)
         R, coeffs = _normalise_scale(R, coeffs)
         coeffs = _update_coeffs(R, t, basis, uv, visible)
         basis = _update_basis(R, t, coeffs, uv, visible)
-        rms = residual_rms(uv, visible, _project(R, _combine(coeffs, basis), t))
+        rms = residual_rms(uv, visible, project(R, _combine(coeffs, basis), t))
         history.append(rms)
         if previous - rms <= tol * max(previous, 1e-300):
             converged = True

@@ -53,8 +53,8 @@ from scipy.spatial.transform import Rotation
 
 from ..errors import SkelError
 from ..types import Shapes
-from .common import (Reconstruction, basis_from_points, centre, check_tracks, low_rank, project,
-                     residual_rms)
+from .common import (Reconstruction, basis_from_points, centre, check_tracks, complete_rotation,
+                     low_rank, project, residual_rms, skew)
 
 #: Gauss-Newton steps on the rotations per alternation.
 ROTATION_STEPS = 2
@@ -69,27 +69,12 @@ RIDGE = 1e-9
 # ---------------------------------------------------------------------------------------------
 # small linear algebra
 
-def _hat(v: np.ndarray) -> np.ndarray:
-    """Skew matrices [v]x of vectors (..., 3)."""
-    z = np.zeros(v.shape[:-1])
-    return np.stack([np.stack([z, -v[..., 2], v[..., 1]], -1),
-                     np.stack([v[..., 2], z, -v[..., 0]], -1),
-                     np.stack([-v[..., 1], v[..., 0], z], -1)], -2)
-
-
 def _solve(A: np.ndarray, b: np.ndarray) -> np.ndarray:
     """Batched symmetric solve with a small relative ridge."""
     n = A.shape[-1]
     scale = np.trace(A, axis1=-2, axis2=-1)[..., None, None] / n
     A = A + (RIDGE * np.where(scale > 0, scale, 1.0)) * np.eye(n)
     return np.linalg.solve(A, b[..., None])[..., 0]
-
-
-def _complete(M: np.ndarray) -> np.ndarray:
-    """Proper rotations (..., 3, 3) whose first two rows are nearest to the rows of M (..., 2, 3)."""
-    U, _, Vt = np.linalg.svd(M, full_matrices=False)
-    rows = U @ Vt
-    return np.concatenate([rows, np.cross(rows[..., 0, :], rows[..., 1, :])[..., None, :]], -2)
 
 
 def _metric_upgrade(blocks: np.ndarray) -> np.ndarray:
@@ -214,7 +199,7 @@ class _Model:
                 g = np.zeros(4)
                 g[:3] = self.s[c] * np.cross(Z, v).sum(axis=(0, 1))
                 # scale part: d r / d s = Z_(1,2); d r / d delta = -s [Z]x rows 1, 2
-                Jr = -self.s[c] * _hat(Z)[..., :2, :]                         # (F, P, 2, 3)
+                Jr = -self.s[c] * skew(Z)[..., :2, :]                         # (F, P, 2, 3)
                 Zs = Z[..., :2] * self.w[c][..., None]
                 N[3, 3] = np.sum(Zs * Z[..., :2])
                 N[:3, 3] = N[3, :3] = np.einsum("fpia,fpi->a", Jr, Zs)
@@ -239,7 +224,7 @@ def _rig_from_blocks(Rt: np.ndarray):
     """Object rotations R_f, rig rotations C_c and scales s_c from upgraded 2 x 3 blocks
     Rt (C, F, 2, 3) ~ s_c [C_c R_f]_(rows 1, 2)."""
     norms = np.linalg.norm(Rt, axis=-1).mean(axis=(1, 2))                    # (C,)
-    full = _complete(Rt)
+    full = complete_rotation(Rt)
     R = full[0]
     C = np.repeat(np.eye(3)[None], len(Rt), axis=0)
     for c in range(1, len(Rt)):
@@ -339,7 +324,7 @@ def _refine_joint(model: _Model, max_nfev: int, tol: float):
         CE = C[cam][:, :2]                                                    # (V, 2, 3)
         blocks, cols = [], []
         # rotations of the object
-        J = -s * CE @ _hat(Y) @ _left_jacobian(omega)[frame]
+        J = -s * CE @ skew(Y) @ _left_jacobian(omega)[frame]
         blocks.append(J)
         cols.append(offsets[0] + 3 * frame[:, None] + np.arange(3))
         # coefficients: s [C R B_kp]_(1,2)
@@ -362,7 +347,7 @@ def _refine_joint(model: _Model, max_nfev: int, tol: float):
             sel = cam > 0
             c_rig = cam[sel] - 1
             Jr = np.zeros((n_vis, 2, 4))
-            Jr[sel, :, :3] = -s[sel] * _hat(Z[sel])[:, :2] @ _left_jacobian(rig)[c_rig]
+            Jr[sel, :, :3] = -s[sel] * skew(Z[sel])[:, :2] @ _left_jacobian(rig)[c_rig]
             Jr[sel, :, 3] = Z[sel, :2]
             colr = np.zeros((n_vis, 4), dtype=int)
             colr[sel, :3] = offsets[4] + 3 * c_rig[:, None] + np.arange(3)

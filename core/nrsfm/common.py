@@ -215,6 +215,22 @@ def centre(uv: np.ndarray, visible: np.ndarray, rank: int):
     return translations, W - t[:, None]
 
 
+def skew(v: np.ndarray) -> np.ndarray:
+    """Skew matrices [v]x (..., 3, 3) of vectors (..., 3): ``skew(a) @ b = a x b``."""
+    z = np.zeros(v.shape[:-1])
+    return np.stack([np.stack([z, -v[..., 2], v[..., 1]], -1),
+                     np.stack([v[..., 2], z, -v[..., 0]], -1),
+                     np.stack([-v[..., 1], v[..., 0], z], -1)], -2)
+
+
+def complete_rotation(rows: np.ndarray) -> np.ndarray:
+    """Proper rotations (..., 3, 3) whose first two rows are the orthonormalised (nearest, by SVD)
+    rows of ``rows`` (..., 2, 3); the third row is their cross product."""
+    U, _, Vt = np.linalg.svd(rows, full_matrices=False)
+    Q = U @ Vt
+    return np.concatenate([Q, np.cross(Q[..., 0, :], Q[..., 1, :])[..., None, :]], axis=-2)
+
+
 def scaled_orthographic(M: np.ndarray) -> np.ndarray:
     """Nearest scaled orthographic cameras to 2 x 3 matrices ``M`` (..., 2, 3): s U V^T with
     ``M = U S V^T`` and s the mean singular value (Frobenius-nearest for the given row space)."""
@@ -246,5 +262,6 @@ def basis_from_points(points: np.ndarray, k: int):
 
 
 __all__ = ["Reconstruction", "project", "residual_rms", "check_tracks", "to_matrix",
-           "from_matrix", "low_rank", "impute", "centre", "scaled_orthographic",
+           "from_matrix", "low_rank", "impute", "centre", "skew", "complete_rotation",
+           "scaled_orthographic",
            "basis_from_points"]

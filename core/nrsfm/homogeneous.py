@@ -132,6 +132,7 @@ from scipy.spatial.transform import Rotation
 from ..errors import SkelError
 from ..geometry import fit_rigid, invert_transform, make_transform, transform_points
 from ..types import Poses, Shapes
+from .common import skew
 
 #: A frame needs this many seen, non-collinear markers for its pose to be defined.
 MIN_MARKERS_PER_FRAME = 3
@@ -211,14 +212,6 @@ def _project_so3(A: np.ndarray) -> np.ndarray:
     return U @ Vt
 
 
-def _hat(v: np.ndarray) -> np.ndarray:
-    out = np.zeros(v.shape[:-1] + (3, 3))
-    out[..., 0, 1], out[..., 0, 2] = -v[..., 2], v[..., 1]
-    out[..., 1, 0], out[..., 1, 2] = v[..., 2], -v[..., 0]
-    out[..., 2, 0], out[..., 2, 1] = -v[..., 1], v[..., 0]
-    return out
-
-
 def _left_jacobian(omega: np.ndarray) -> np.ndarray:
     """SO(3) left Jacobian: exp([w + d]x) ~ exp([J_l(w) d]x) exp([w]x) for small d."""
     theta2 = np.einsum("ni,ni->n", omega, omega)
@@ -227,7 +220,7 @@ def _left_jacobian(omega: np.ndarray) -> np.ndarray:
     safe = np.where(small, 1.0, theta)
     a = np.where(small, 0.5 - theta2 / 24.0, (1.0 - np.cos(safe)) / safe**2)
     b = np.where(small, 1.0 / 6.0 - theta2 / 120.0, (safe - np.sin(safe)) / safe**3)
-    W = _hat(omega)
+    W = skew(omega)
     return np.eye(3) + a[:, None, None] * W + b[:, None, None] * (W @ W)
 
 
@@ -637,10 +630,10 @@ class _Problem:
         D = np.einsum("nk,kpj->npj", l, B[1:])
         D_c = D - D.mean(axis=1, keepdims=True)
         C = np.cross(mean_c[None], B[1:]).sum(axis=1)            # (k-1, 3): d rot / d l_k
-        hat_mean = np.swapaxes(_hat(mean_c), 0, 1)               # (3, p, 3)
+        hat_mean = np.swapaxes(skew(mean_c), 0, 1)               # (3, p, 3)
         data = np.empty((n, 3, k - 1 + 3 * p * k))
         data[:, :, :k - 1] = C.T[None]
-        data[:, :, k - 1:k - 1 + 3 * p] = np.swapaxes(-_hat(D_c), 1, 2).reshape(n, 3, 3 * p)
+        data[:, :, k - 1:k - 1 + 3 * p] = np.swapaxes(-skew(D_c), 1, 2).reshape(n, 3, 3 * p)
         for j in range(k - 1):
             start = k - 1 + 3 * p * (j + 1)
             data[:, :, start:start + 3 * p] = (l[:, j, None, None, None]
@@ -669,7 +662,7 @@ class _Problem:
         RY = np.einsum("oij,oj->oi", Ro, Y)
         n_obs = len(self.ti)
         data = np.empty((n_obs, 3, 4 * k + 3))
-        data[:, :, 0:3] = -_hat(RY) @ Jl[self.ti]
+        data[:, :, 0:3] = -skew(RY) @ Jl[self.ti]
         data[:, :, 3] = 1.0
         if k > 1:
             data[:, :, 4:3 + k] = np.einsum("oij,koj->oik", Ro, B[1:, self.pi])

@@ -10,7 +10,6 @@ SHAPES.npz holds ``points`` (F, P, 3) in the object frame, ``rotations`` (C, F, 
 from __future__ import annotations
 
 import zipfile
-from dataclasses import dataclass
 from pathlib import Path
 from typing import Callable
 
@@ -18,25 +17,24 @@ import numpy as np
 
 from ..errors import SkelError
 from ..io.atomic import atomic_path
+from ..io.npz import read_npz
 from ..nrsfm.common import Reconstruction, check_tracks
 from ..nrsfm.select import KCurve, choose_k
+from ..types import Tracks
 
 METHODS = ("bmm", "bregler")
 
 
-@dataclass(frozen=True)
-class Tracks2D:
-    uv: np.ndarray        # (C, F, P, 2)
-    visible: np.ndarray   # (C, F, P)
-
-
-def read_tracks(path) -> Tracks2D:
-    """Read TRACKS.npz (see the module notes); never unpickles."""
+def read_tracks(path) -> Tracks:
+    """Read TRACKS.npz (see the module notes), plain arrays or a `core.io.write_npz` Tracks
+    container; never unpickles."""
     path = Path(path)
     if not path.is_file():
         raise SkelError("no such file", source=path)
     try:
         with np.load(path, allow_pickle=False) as data:
+            if "skel_kind" in data.files:
+                return _checked(read_npz(path), path)
             if "uv" not in data.files:
                 raise SkelError(f"expected an array 'uv' (C, F, P, 2) pixels, found "
                                 f"{sorted(data.files)}", source=path, field="uv")
@@ -49,10 +47,20 @@ def read_tracks(path) -> Tracks2D:
     if not np.issubdtype(uv.dtype, np.number):
         raise SkelError(f"expected numbers, got dtype {uv.dtype}", source=path, field="uv")
     try:
-        uv, visible = check_tracks(uv, visible)
+        return _checked(Tracks(*check_tracks(uv, visible)), path)
     except SkelError as exc:
         raise SkelError(exc.reason, source=path, field=exc.field) from None
-    return Tracks2D(uv, visible)
+
+
+def _checked(tracks, path) -> Tracks:
+    """The factorisations' own checks (frames, points, empty frames) on a Tracks container."""
+    if not isinstance(tracks, Tracks):
+        raise SkelError(f"expected Tracks, the file holds {type(tracks).__name__}", source=path)
+    try:
+        check_tracks(tracks.uv, tracks.visible)
+    except SkelError as exc:
+        raise SkelError(exc.reason, source=path, field=exc.field) from None
+    return tracks
 
 
 def fitter(method: str, *, screening: bool = False) -> Callable[..., Reconstruction]:
@@ -81,14 +89,15 @@ def parse_basis(value) -> int | None:
     return k
 
 
-def reconstruct(tracks: Tracks2D, *, basis, method: str = "bmm", ks=None,
+def reconstruct(tracks: Tracks, *, basis: int | None, method: str = "bmm", ks=None,
                 progress: Callable[[int, int], None] | None = None):
-    """Fit the method with K basis shapes, K given or chosen by held-out prediction.
+    """Fit the method with K = ``basis`` basis shapes, or with K chosen by held-out prediction
+    among ``ks`` when ``basis`` is None (see `parse_basis`).
 
     Returns ``(Reconstruction, KCurve or None)``.
     """
     fit = fitter(method)
-    k = parse_basis(basis) if not isinstance(basis, (int, np.integer)) else int(basis)
+    k = basis
     curve = None
     if k is None:
         curve = choose_k(fitter(method, screening=True), tracks.uv, tracks.visible, ks=ks,
@@ -117,5 +126,5 @@ def write_shapes(path, result: Reconstruction, curve: KCurve | None = None, *,
             np.savez(f, **arrays)
 
 
-__all__ = ["Tracks2D", "read_tracks", "reconstruct", "write_shapes", "parse_basis", "METHODS",
+__all__ = ["read_tracks", "reconstruct", "write_shapes", "parse_basis", "METHODS",
            "fitter"]

@@ -526,6 +526,15 @@ def table3_datasets(n: int = 20, seed: int = 0) -> list[SyntheticTrial]:
     return trials
 
 
+def artefact_modes(artefact: np.ndarray, rel: float = 1e-9) -> np.ndarray:
+    """The temporal modes of a known artefact (N, M, 3), e.g. ``trial.artefact["thigh"]``: the
+    left singular vectors of its change since frame 0 above ``rel`` of the largest singular
+    value, (N, r). As an interval-deformation basis they are the exact functional form."""
+    U, S, _ = np.linalg.svd((artefact - artefact[0]).reshape(len(artefact), -1),
+                            full_matrices=False)
+    return U[:, S > rel * S[0]]
+
+
 def knee_flexion_trial(*, seed: int = 0, duration_s: float = 4.0,
                        rate_hz: float = 100.0, **options) -> Markers:
     """The markers of `knee_flexion` alone (the sample scene `knee_markers`)."""
@@ -537,6 +546,6 @@ def gait_trial(*, seed: int = 0, **options) -> Markers:
     return gait(seed=seed, **options).markers
 
 
-__all__ = ["SyntheticTrial", "knee_flexion", "knee_flexion_trial", "gait", "gait_trial",
-           "gait_knee_flexion", "table3_datasets", "THIGH_LENGTH_MM", "SHANK_LENGTH_MM",
+__all__ = ["SyntheticTrial", "artefact_modes", "knee_flexion", "knee_flexion_trial", "gait",
+           "gait_trial", "gait_knee_flexion", "table3_datasets", "THIGH_LENGTH_MM", "SHANK_LENGTH_MM",
            "HIP_HEIGHT_MM", "SEGMENTS", "R_LAB_ISB"]
