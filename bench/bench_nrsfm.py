@@ -29,7 +29,9 @@ from core.nrsfm.bregler import bregler
 from core.nrsfm.common import low_rank, to_matrix
 from core.nrsfm.metrics import shape_error, stacked_to_points
 from core.nrsfm.select import choose_k
+from core.pipeline.nrsfm import candidate_ks
 from core.synth.nrsfm import scene
+from core.types import Tracks
 
 DATA = Path(os.environ.get("SKEL_DATA", Path(__file__).resolve().parents[2] / "shared" / "data"))
 SEQUENCES = {"drink": (12, 0.0266), "pickup": (12, 0.1731), "yoga": (10, 0.1150),
@@ -82,8 +84,8 @@ def sequences():
             rows.append({"sequence": name, "method": method, "K": k, "error": error,
                          "dai_2012": dai, "vs_dai_%": 100 * (error / dai - 1),
                          "residual": result.residual_px, "seconds": seconds})
-        curve, seconds = timed(lambda: choose_k(METHODS["bmm"], uv, None,
-                                                ks=range(1, uv.shape[2] // 3 + 1)))
+        ks = candidate_ks("bmm", Tracks(uv, np.ones(uv.shape[:3], bool)), uv.shape[2] // 3)
+        curve, seconds = timed(lambda: choose_k(METHODS["bmm"], uv, None, ks=ks))
         result = METHODS["bmm"](uv, None, curve.best)
         error = shape_error(result.points, truth)
         rows.append({"sequence": name, "method": "bmm auto K", "K": curve.best, "error": error,

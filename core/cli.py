@@ -44,7 +44,7 @@ def _correct(args) -> int:
 
 
 def _nrsfm(args) -> int:
-    from .pipeline.nrsfm import parse_basis, read_tracks, reconstruct, write_shapes
+    from .pipeline.nrsfm import candidate_ks, parse_basis, read_tracks, reconstruct, write_shapes
 
     k = parse_basis(args.basis)
     if args.max_basis < 1:
@@ -57,7 +57,7 @@ def _nrsfm(args) -> int:
         print(f"\rchoosing K: fit {done}/{total}", end="" if done < total else "\n",
               file=sys.stderr, flush=True)
 
-    ks = range(1, max(1, min(args.max_basis, tracks.n_points // 3)) + 1)
+    ks = candidate_ks(args.method, tracks, args.max_basis)
     result, curve = reconstruct(tracks, basis=k, method=args.method, ks=ks, progress=progress)
     write_shapes(args.out, result, curve, overwrite=args.overwrite)
     n_cam, n_frames, n_points = tracks.n_cameras, tracks.n_frames, tracks.n_points

@@ -6,7 +6,7 @@ import scipy.io
 from scipy.spatial.transform import Rotation
 
 from core.errors import SkelError
-from core.nrsfm.bmm import bmm
+from core.nrsfm.bmm import bmm, max_basis
 from core.nrsfm.metrics import shape_error, stacked_to_points
 
 #: Published error of Dai et al. on drink (K = 12), by the comment in their released code.
@@ -170,3 +170,33 @@ def test_real_drink_sequence(data_dir):
     assert shape_error(published.points, truth) < DRINK_PUBLISHED
     default = bmm(uv, k=12)
     assert shape_error(default.points, truth) < 1.01 * DRINK_PUBLISHED
+
+
+def test_max_basis_counts_the_equations_of_the_rotation_step():
+    """K is determined when 2 C F >= 3K(3K + 1) / 2 (and 3K <= P); beyond it bmm warns."""
+    for n_blocks, n_points in ((307, 41), (357, 41), (1102, 41), (20, 60), (5, 4)):
+        k = max_basis(n_blocks, n_points)
+        assert 3 * k <= n_points and 3 * k * (3 * k + 1) <= 4 * n_blocks
+        assert 3 * (k + 1) > n_points or 3 * (k + 1) * (3 * k + 4) > 4 * n_blocks
+    assert max_basis(307, 41) == 11 and max_basis(1102, 41) == 13
+    rng = np.random.default_rng(61)
+    uv, _ = generate(rng, 12, 30, 3)      # 24 equations for 45 unknowns at K = 3
+    assert max_basis(12, 30) == 2
+    with pytest.warns(UserWarning, match="not determined"):
+        bmm(uv, k=3)
+
+
+def test_auto_candidates_stop_at_the_determined_k(data_dir):
+    """On yoga (307 frames) the largest determined K is 11 and it reconstructs well (at K = 12
+    the depth is lost, 0.46, the reason for the bound); `skel nrsfm --basis auto` compares only
+    K <= 11 with BMM (Bregler's rotation step has no such count)."""
+    from core.pipeline.nrsfm import candidate_ks
+    from core.types import Tracks
+
+    data = scipy.io.loadmat(data_dir / "nrsfm" / "yoga.mat")
+    W, truth = data["W"], stacked_to_points(data["S"])
+    uv = np.stack([W[0::2], W[1::2]], axis=-1)
+    tracks = Tracks(uv[None], np.ones((1,) + uv.shape[:2], bool))
+    assert candidate_ks("bmm", tracks, 13) == range(1, 12)
+    assert candidate_ks("bregler", tracks, 13) == range(1, 14)
+    assert shape_error(bmm(uv, k=11).points, truth) < 0.15

@@ -101,6 +101,8 @@ are orthonormal (Frobenius) modes; ``points[f] = sum_k coeffs[f, k] basis[k]`` e
 
 from __future__ import annotations
 
+import warnings
+
 import numpy as np
 from scipy.spatial.transform import Rotation
 
@@ -123,6 +125,24 @@ REWEIGHT_EPS = 1e-2
 
 # ----------------------------------------------------------------------------------------------
 # Step 2: rotations from the corrective triple
+
+
+def max_basis(n_blocks: int, n_points: int) -> int:
+    """The largest K whose rotation step is determined by the data.
+
+    The corrective triple is started from the least-squares solution of the orthonormality
+    constraints, two linear equations per camera-frame block (``n_blocks`` = C F of them) in
+    the 3K(3K + 1) / 2 entries of the symmetric ``Q = G_k G_k^T``. With fewer equations than
+    unknowns the constraints' normal matrix has exact null directions that carry no information
+    about the cameras, and the eigenvector starts are arbitrary members of them: on the standard
+    sequences (41 points) yoga (307 frames) collapses from 0.139 at K = 11 to 0.46 at K = 12
+    and pickup (357 frames) from 0.169 at K = 12 to 0.49 at K = 13, both with a 2D residual
+    that *rises* with K. The bound also keeps 3K <= P.
+    """
+    k = max(0, n_points // 3)
+    while k > 0 and 3 * k * (3 * k + 1) // 2 > 2 * n_blocks:
+        k -= 1
+    return k
 
 
 def _sym_index(n: int):
@@ -615,7 +635,8 @@ def bmm(uv, visible=None, *, k: int, shape: str = "nuclear", refine="cameras",
     visible : ndarray of bool, shape (C, F, P) or (F, P), optional
         Which entries were seen; default all (then ``uv`` must be finite).
     k : int
-        Number of basis shapes K (3K <= P and 3K <= 2CF).
+        Number of basis shapes K (3K <= P and 3K <= 2CF); above `max_basis` the rotation step
+        is not determined and a warning says so.
     shape : {"nuclear", "rank"}
         Shape step: the minimum nuclear norm of S# (Dai et al.), or that followed by the
         fixed-rank-K variant.
@@ -655,6 +676,12 @@ def bmm(uv, visible=None, *, k: int, shape: str = "nuclear", refine="cameras",
                             refine_iter, refine_tol, n_starts)
     uv, visible = check_tracks(uv, visible, k=k)
     n_cameras = visible.shape[0]
+    if k > max_basis(visible.shape[0] * visible.shape[1], visible.shape[2]):
+        n_eq, n_unknown = 2 * visible.shape[0] * visible.shape[1], 3 * k * (3 * k + 1) // 2
+        warnings.warn(f"K = {k}: the rotation step has {n_eq} equations for {n_unknown} "
+                      f"unknowns and is not determined by the data; expect wrong depth (K <= "
+                      f"{max_basis(visible.shape[0] * visible.shape[1], visible.shape[2])} "
+                      "is determined)", stacklevel=2)
     complete = bool(visible.all())
 
     # 1. translations and the centred, filled W
@@ -721,4 +748,4 @@ def bmm(uv, visible=None, *, k: int, shape: str = "nuclear", refine="cameras",
                           converged=bool(converged), history=tuple(float(h) for h in history))
 
 
-__all__ = ["bmm", "SHAPE_SOLVERS", "REFINE_MODES"]
+__all__ = ["bmm", "max_basis", "SHAPE_SOLVERS", "REFINE_MODES"]

@@ -89,6 +89,16 @@ def parse_basis(value) -> int | None:
     return k
 
 
+def candidate_ks(method: str, tracks: Tracks, upper: int) -> range:
+    """The K that ``--basis auto`` compares: 1 to ``upper``, at most P / 3, and for BMM at most
+    the K its rotation step can determine (`core.nrsfm.bmm.max_basis`)."""
+    top = min(upper, tracks.n_points // 3)
+    if method == "bmm":
+        from ..nrsfm.bmm import max_basis
+        top = min(top, max_basis(tracks.n_cameras * tracks.n_frames, tracks.n_points))
+    return range(1, max(1, top) + 1)
+
+
 def reconstruct(tracks: Tracks, *, basis: int | None, method: str = "bmm", ks=None,
                 progress: Callable[[int, int], None] | None = None):
     """Fit the method with K = ``basis`` basis shapes, or with K chosen by held-out prediction
@@ -126,5 +136,5 @@ def write_shapes(path, result: Reconstruction, curve: KCurve | None = None, *,
             np.savez(f, **arrays)
 
 
-__all__ = ["read_tracks", "reconstruct", "write_shapes", "parse_basis", "METHODS",
+__all__ = ["read_tracks", "candidate_ks", "reconstruct", "write_shapes", "parse_basis", "METHODS",
            "fitter"]
