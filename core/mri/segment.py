@@ -1,0 +1,202 @@
+"""Bone segmentation by seeded region growing (paper section 2.1).
+
+The model
+---------
+A bone's marrow is a connected region of similar intensity bounded by a sharp edge (the dark
+cortex in fat-suppressed and DESS images). From seed voxels inside it:
+
+1. the intensity window is the seeds' robust statistics, ``median +- tolerance * sd`` with
+   ``sd = 1.4826 MAD`` over the seeds and their 26 neighbours (a Gaussian's sd when the seeds are
+   marrow and the noise Gaussian);
+2. a voxel may join when its intensity is in the window and, with a gradient stop, the image
+   gradient there (Gaussian derivatives at one voxel, in intensity per mm) is below
+   ``gradient_stop``; the default stop is a change of the whole window width within 1 mm, an edge
+   sharper than any intensity variation inside marrow that the window admits;
+3. the region is the union of the 6-connected components of the admitted voxels that hold a
+   seed (a seed on an edge moves to the nearest admitted voxel within one voxel); the voxels
+   in the window within the gradient's reach (two voxels) of that region are given back, so the
+   stop does not erode the region's border;
+4. holes are filled: a morphological closing by a ball of ``close_mm`` (vessels, noise) and
+   ``binary_fill_holes`` (enclosed cavities);
+5. optionally the cortex is added: the region grows by up to ``cortex_mm`` into voxels darker
+   than the window (the cortical shell is dark in these contrasts).
+
+Only voxels inside ``within`` (e.g. the dilated bone of a registered template) are considered,
+which is how the template keeps the growth from leaking through a gap in the cortex.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+from scipy import ndimage
+
+from ..errors import SkelError
+from ..types import Volume
+
+#: Window half-width in seed standard deviations (2.5 sd admits 98.8% of Gaussian marrow).
+TOLERANCE = 2.5
+#: Closing radius that fills vessels and noise holes, mm.
+CLOSE_MM = 1.0
+
+
+def spacing_mm(affine: np.ndarray) -> np.ndarray:
+    """Voxel size along i, j, k (mm): the lengths of the affine's columns."""
+    return np.linalg.norm(np.asarray(affine, float)[:3, :3], axis=0)
+
+
+def to_voxels(points_mm, affine) -> np.ndarray:
+    """World mm (N, 3) -> continuous voxel indices (N, 3)."""
+    points = np.atleast_2d(np.asarray(points_mm, float))
+    inverse = np.linalg.inv(np.asarray(affine, float))
+    return points @ inverse[:3, :3].T + inverse[:3, 3]
+
+
+def to_world(index, affine) -> np.ndarray:
+    """Voxel indices (N, 3) -> world mm (N, 3)."""
+    index = np.atleast_2d(np.asarray(index, float))
+    affine = np.asarray(affine, float)
+    return index @ affine[:3, :3].T + affine[:3, 3]
+
+
+def ball(radius_mm: float, spacing) -> np.ndarray:
+    """A boolean ball of ``radius_mm`` on a grid of the given spacing (at least 3 voxels wide)."""
+    half = np.maximum(1, np.floor(radius_mm / np.asarray(spacing, float)).astype(int))
+    axes = [np.arange(-h, h + 1) * s for h, s in zip(half, spacing)]
+    grid = np.meshgrid(*axes, indexing="ij")
+    return sum(g ** 2 for g in grid) <= max(radius_mm, float(np.min(spacing))) ** 2
+
+
+def gradient_magnitude(data: np.ndarray, spacing, sigma_vox: float = 1.0) -> np.ndarray:
+    """|grad I| in intensity per mm, Gaussian derivatives of ``sigma_vox`` voxels per axis."""
+    data = np.asarray(data, np.float32)
+    total = np.zeros(data.shape, np.float32)
+    for axis, step in enumerate(spacing):
+        order = [0, 0, 0]
+        order[axis] = 1
+        total += (ndimage.gaussian_filter(data, sigma_vox, order=order) / step) ** 2
+    return np.sqrt(total)
+
+
+def _seed_voxels(seeds, volume: Volume) -> np.ndarray:
+    """Seeds as integer voxel indices (N, 3); world mm (N, 3) or a boolean mask."""
+    seeds = np.asarray(seeds)
+    if seeds.dtype == bool:
+        if seeds.shape != volume.shape:
+            raise SkelError(f"expected a seed mask of the volume's shape {volume.shape}, got "
+                            f"{seeds.shape}", field="seeds")
+        index = np.argwhere(seeds)
+    else:
+        if seeds.ndim != 2 or seeds.shape[1] != 3 or not np.isfinite(seeds).all():
+            raise SkelError(f"expected finite seed points (N, 3) in world mm, got shape "
+                            f"{seeds.shape}", field="seeds")
+        index = np.rint(to_voxels(seeds, volume.affine)).astype(int)
+        outside = np.any((index < 0) | (index >= np.array(volume.shape)), axis=1)
+        if outside.any():
+            first = seeds[np.flatnonzero(outside)[0]]
+            raise SkelError(f"{int(outside.sum())} of {len(seeds)} seeds lie outside the volume "
+                            f"(e.g. {np.round(first, 1).tolist()} mm; the volume spans "
+                            f"{_extent(volume)})", field="seeds")
+    if len(index) == 0:
+        raise SkelError("expected at least one seed", field="seeds")
+    return index
+
+
+def _extent(volume: Volume) -> str:
+    corners = np.array(np.meshgrid(*[[0, n - 1] for n in volume.shape], indexing="ij"))
+    world = to_world(corners.reshape(3, -1).T, volume.affine)
+    return " x ".join(f"[{lo:.1f}, {hi:.1f}]" for lo, hi in zip(world.min(0), world.max(0))) \
+        + " mm"
+
+
+def _window(data: np.ndarray, index: np.ndarray, tolerance: float) -> tuple[float, float]:
+    """The intensity window from the seeds and their 26 neighbours (robust mean and sd)."""
+    offsets = np.array(np.meshgrid(*[[-1, 0, 1]] * 3, indexing="ij")).reshape(3, -1).T
+    near = (index[:, None, :] + offsets[None]).reshape(-1, 3)
+    near = np.clip(near, 0, np.array(data.shape) - 1)
+    values = data[tuple(near.T)].astype(float)
+    centre = float(np.median(values))
+    sd = 1.4826 * float(np.median(np.abs(values - centre)))
+    if sd == 0.0:
+        sd = float(np.std(values))
+    if sd == 0.0:
+        raise SkelError(f"the image is constant ({centre:g}) around the seeds; expected marrow "
+                        "with noise and an edge", field="Volume.data")
+    return centre - tolerance * sd, centre + tolerance * sd
+
+
+def grow_region(volume: Volume, seeds, *, tolerance: float = TOLERANCE,
+                gradient_stop: float | None = None, use_gradient: bool = True,
+                within: np.ndarray | None = None, close_mm: float = CLOSE_MM,
+                cortex_mm: float = 0.0) -> np.ndarray:
+    """The region grown from ``seeds`` (see the module notes), a boolean mask of the volume.
+
+    Parameters
+    ----------
+    volume : Volume
+        The scan.
+    seeds : ndarray (N, 3) of world mm, or a boolean mask of the volume's shape
+        Points inside the structure.
+    tolerance : float
+        Half-width of the intensity window in seed standard deviations.
+    gradient_stop : float, optional
+        Largest admitted gradient, intensity per mm; default the window width per mm.
+    use_gradient : bool
+        False grows on intensity alone.
+    within : ndarray of bool, optional
+        Voxels the region may occupy (default all).
+    close_mm, cortex_mm : float
+        Closing radius for hole filling, and how far to grow into darker voxels (the cortex).
+
+    Returns
+    -------
+    ndarray of bool, the volume's shape.
+    """
+    if tolerance <= 0 or close_mm < 0 or cortex_mm < 0:
+        raise SkelError(f"expected tolerance > 0, close_mm >= 0 and cortex_mm >= 0, got "
+                        f"{tolerance}, {close_mm}, {cortex_mm}", field="grow_region")
+    data = np.asarray(volume.data, np.float32)
+    spacing = spacing_mm(volume.affine)
+    index = _seed_voxels(seeds, volume)
+    low, high = _window(data, index, tolerance)
+    admitted = (data >= low) & (data <= high)
+    if use_gradient:
+        stop = (high - low) if gradient_stop is None else float(gradient_stop)
+        admitted &= gradient_magnitude(data, spacing) <= stop
+    if within is not None:
+        within = np.asarray(within, bool)
+        if within.shape != data.shape:
+            raise SkelError(f"expected a mask of shape {data.shape}, got {within.shape}",
+                            field="within")
+        admitted &= within
+    components, _ = ndimage.label(admitted)
+    # a seed on an edge moves to the nearest admitted voxel within one voxel
+    near = ndimage.maximum_filter(components, size=3)
+    ids = np.where(components[tuple(index.T)] > 0, components[tuple(index.T)],
+                   near[tuple(index.T)])
+    ids = np.unique(ids[ids > 0])
+    if ids.size == 0:
+        raise SkelError(f"no seed lies in an admitted voxel (window [{low:.4g}, {high:.4g}]); "
+                        "expected seeds inside the structure", field="seeds")
+    region = np.isin(components, ids)
+    if use_gradient:
+        # the Gaussian derivative reaches two voxels into each side of an edge: give back the
+        # window's voxels within that reach of the region
+        window = (data >= low) & (data <= high)
+        if within is not None:
+            window &= within
+        region |= ndimage.binary_dilation(region, iterations=2) & window
+    if close_mm > 0:
+        region = ndimage.binary_closing(region, structure=ball(close_mm, spacing))
+    region = ndimage.binary_fill_holes(region)
+    if cortex_mm > 0:
+        shell = ndimage.binary_dilation(region, structure=ball(cortex_mm, spacing))
+        darker = data < low
+        if within is not None:
+            darker &= within
+        region |= shell & darker
+        region = ndimage.binary_fill_holes(region)
+    return region
+
+
+__all__ = ["grow_region", "spacing_mm", "to_voxels", "to_world", "ball", "gradient_magnitude",
+           "TOLERANCE", "CLOSE_MM"]

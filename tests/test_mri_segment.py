@@ -1,0 +1,95 @@
+"""Seeded region growing and meshing (core.mri.segment, core.mri.surface)."""
+
+import numpy as np
+import pytest
+
+from core.errors import SkelError
+from core.mri.segment import grow_region, spacing_mm, to_voxels, to_world
+from core.mri.surface import mask_volume_mm3, mesh_from_mask
+from core.types import Volume
+
+#: An anisotropic, rotated grid with a reversed axis (negative determinant), as scanners give.
+SPACING = np.array([0.7, 0.5, 1.3])
+
+
+def grid_affine():
+    c, s = np.cos(0.3), np.sin(0.3)
+    R = np.array([[c, -s, 0], [s, c, 0], [0, 0, 1]]) @ np.diag([1, -1, 1])
+    affine = np.eye(4)
+    affine[:3, :3] = R * SPACING
+    affine[:3, 3] = [-20.0, 15.0, -30.0]
+    return affine
+
+
+def world_grid(shape, affine):
+    index = np.stack(np.meshgrid(*[np.arange(n) for n in shape], indexing="ij"), -1)
+    return to_world(index.reshape(-1, 3), affine).reshape(shape + (3,))
+
+
+def two_balls(rng, sigma=3.0):
+    """A marrow-like ball (100) with a dark rim (20) and, 3 mm away, a second ball of the same
+    intensity; background 50; Gaussian noise ``sigma``."""
+    shape, affine = (70, 90, 36), grid_affine()
+    world = world_grid(shape, affine)
+    centre = to_world([[30, 40, 18]], affine)[0]
+    other = centre + np.array([0.0, 0.0, 25.0]) @ np.eye(3)
+    r1 = np.linalg.norm(world - centre, axis=-1)
+    r2 = np.linalg.norm(world - other, axis=-1)
+    data = np.full(shape, 50.0)
+    data[r1 <= 10.0] = 20.0                           # cortex 10 mm .. 8.5 mm
+    data[r1 <= 8.5] = 100.0                           # marrow
+    data[r2 <= 7.0] = 100.0                           # another bone, not connected
+    data += rng.normal(scale=sigma, size=shape)
+    return Volume(data, affine), centre, r1, r2
+
+
+def test_grows_the_seeded_component_and_its_cortex_only():
+    volume, centre, r1, r2 = two_balls(np.random.default_rng(0))
+    marrow = grow_region(volume, centre[None])
+    voxel = float(np.max(spacing_mm(volume.affine)))
+    assert not marrow[r2 <= 7.0].any()                # the other ball is not reached
+    assert marrow[r1 <= 8.5 - voxel].all()            # the marrow is filled
+    assert not marrow[r1 >= 8.5 + voxel].any()        # stopped at the rim
+    bone = grow_region(volume, centre[None], cortex_mm=2.0)
+    assert bone[r1 <= 10.0 - voxel].all() and not bone[r1 >= 10.0 + voxel].any()
+
+
+def test_seeds_outside_and_constant_volumes_are_refused():
+    volume, centre, _, _ = two_balls(np.random.default_rng(1))
+    with pytest.raises(SkelError, match="outside the volume") as info:
+        grow_region(volume, np.array([[500.0, 0.0, 0.0]]))
+    assert info.value.field == "seeds"
+    flat = Volume(np.full((10, 10, 10), 7.0), np.eye(4))
+    with pytest.raises(SkelError, match="constant"):
+        grow_region(flat, np.array([[5.0, 5.0, 5.0]]))
+    with pytest.raises(SkelError, match="seed points"):
+        grow_region(volume, np.array([1.0, 2.0]))
+
+
+def test_mesh_of_a_ball_is_closed_outward_and_does_not_shrink():
+    """Radius within a quarter voxel after Taubin smoothing, so the volume within 3 times that
+    relative to the radius."""
+    shape, affine = (60, 80, 34), grid_affine()
+    world = world_grid(shape, affine)
+    centre = to_world([[30, 40, 17]], affine)[0]
+    radius = 14.0
+    mask = np.linalg.norm(world - centre, axis=-1) <= radius
+    mesh = mesh_from_mask(mask, affine, name="ball")
+    offsets = mesh.vertices - centre
+    distance = np.linalg.norm(offsets, axis=1)
+    voxel = float(np.mean(SPACING))
+    assert abs(distance.mean() - radius) < 0.25 * voxel
+    assert np.all(np.einsum("ij,ij->i", mesh.normals, offsets / distance[:, None]) > 0.5)
+    import trimesh
+    surface = trimesh.Trimesh(mesh.vertices, mesh.faces, process=False)
+    assert surface.is_watertight and surface.volume > 0
+    assert surface.volume == pytest.approx(4 / 3 * np.pi * radius ** 3,
+                                           rel=3 * 0.25 * voxel / radius)
+    assert mask_volume_mm3(mask, affine) == pytest.approx(4 / 3 * np.pi * radius ** 3, rel=0.02)
+    # the crop does not move the surface: a mask touching the border still closes
+    assert np.allclose(to_voxels(mesh.vertices, affine).min(axis=0) >= -1, True)
+
+
+def test_empty_mask_is_refused():
+    with pytest.raises(SkelError, match="empty"):
+        mesh_from_mask(np.zeros((5, 5, 5), bool), np.eye(4))
