@@ -68,6 +68,28 @@ def _nrsfm(args) -> int:
     return 0
 
 
+def _mri(args) -> int:
+    from .io import read_volume
+    from .pipeline.mri import STRUCTURES, segment_knee, write_outputs
+
+    if args.out.exists() and not args.overwrite:   # before the work, not after it
+        raise SkelError("exists already; pass --overwrite to replace it", source=args.out)
+    subject = read_volume(args.subject)
+    template = read_volume(args.template_scan)
+    labels = read_volume(args.template_labels)
+
+    def progress(step, done, total):
+        print(f"\rmri: [{done}/{total}] {step:<22}", end="" if done < total else "\n",
+              file=sys.stderr, flush=True)
+
+    result = segment_knee(subject, template, labels, markers=args.markers, progress=progress)
+    write_outputs(args.out, result, overwrite=args.overwrite)
+    found = [name for name in STRUCTURES.values() if name in result.meshes]
+    print(f"wrote {args.out}: labels.nii.gz, {len(found)} structures ({', '.join(found)}), "
+          f"{len(result.markers_mm)} markers")
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
         prog="skel", description="Skel: bone motion from MRI, skin markers and video.")
@@ -139,6 +161,26 @@ def build_parser() -> argparse.ArgumentParser:
                        help="output: points, rotations, translations, basis, coeffs")
     nrsfm.add_argument("--overwrite", action="store_true", help="replace an existing output")
     nrsfm.set_defaults(func=_nrsfm)
+
+    mri = commands.add_parser(
+        "mri", help="bone and cartilage meshes of a knee MRI",
+        description="Subject-specific femur, tibia and patella with their cartilage from a "
+                    "knee MRI, by registering a labelled template scan (elastic), region "
+                    "growing the bones, and finding each cartilage's outer edge under a "
+                    "Gaussian prior from the template. Writes DIR/labels.nii.gz (OAI codes 1-6),"
+                    " a PLY and an STL per structure, thickness.csv, markers.csv (gadolinium "
+                    "skin markers) and registration.json.")
+    mri.add_argument("subject", type=Path, metavar="SUBJECT",
+                     help="the subject's scan: DICOM folder, NIfTI or NPZ volume")
+    mri.add_argument("--template-scan", type=Path, required=True, metavar="T",
+                     help="the template's scan (DICOM folder, NIfTI or NPZ)")
+    mri.add_argument("--template-labels", type=Path, required=True, metavar="TL",
+                     help="the template's labels on its grid, OAI codes 1-6")
+    mri.add_argument("--markers", type=int, default=None, metavar="N",
+                     help="number of gadolinium markers to expect (default: find any)")
+    mri.add_argument("--out", type=Path, required=True, metavar="DIR", help="output folder")
+    mri.add_argument("--overwrite", action="store_true", help="replace an existing folder")
+    mri.set_defaults(func=_mri)
     return parser
 
 

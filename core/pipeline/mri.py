@@ -1,0 +1,343 @@
+"""MRI stage: a subject's knee scan in, its bone and cartilage labels and meshes out (`skel mri`).
+
+The template is another knee: a scan with manual labels in the OAI codes (1 femur, 2 femoral
+cartilage, 3 tibia, 4 tibial cartilage, 5 patella, 6 patellar cartilage). The steps, each in
+`core.mri`:
+
+1. pre-alignment: the template's foreground (Otsu) centroid onto the subject's, no rotation (both
+   scans in patient coordinates, RAS);
+2. elastic registration of the template scan to the subject's (`core.mri.elastic`), and the
+   template's labels warped with it;
+3. each bone by region growing in the subject (`core.mri.segment`): seeds are the warped bone
+   eroded by ``SEED_DEPTH_MM``, growth is confined to the warped bone dilated by ``MARGIN_MM``
+   (the registration's expected error), and the dark cortex is added up to ``CORTEX_MM``;
+4. each bone's surface by marching cubes (`core.mri.surface`) and a rigid point-to-plane
+   registration of the template's bone surface onto it (`core.mri.rigid`), whose residual says
+   how well the two bones agree;
+5. cartilage (`core.mri.cartilage`): the template's bone-cartilage interface and its thickness
+   are carried through the registration onto the subject's bone surface; along each normal the
+   Gaussian prior picks the outer edge; the shell between is the cartilage;
+6. gadolinium skin markers (`core.mri.markers`) when the scan has them.
+"""
+
+from __future__ import annotations
+
+import csv
+import json
+import os
+import shutil
+import tempfile
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Callable
+
+import numpy as np
+from scipy import ndimage
+from scipy.spatial import cKDTree
+from skimage.filters import threshold_otsu
+
+from ..errors import SkelError
+from ..types import Mesh, Volume
+
+#: OAI label codes.
+STRUCTURES = {1: "femur", 2: "femoral_cartilage", 3: "tibia", 4: "tibial_cartilage",
+              5: "patella", 6: "patellar_cartilage"}
+#: Each bone's cartilage.
+CARTILAGE_OF = {1: 2, 3: 4, 5: 6}
+#: Depth inside the warped bone where seeds are taken, mm (beyond the registration's error).
+SEED_DEPTH_MM = 3.0
+#: How far outside the warped bone a bone may grow, mm (the registration's expected error).
+MARGIN_MM = 4.0
+#: Cortical thickness at the knee's epiphyses (1-2 mm): how far the bone grows into dark cortex.
+CORTEX_MM = 2.0
+#: Longest cartilage ray, as a multiple of the template's thickness.
+RAY_FACTOR = 2.0
+#: An interface point of the template maps onto the subject's bone surface within this, mm.
+MATCH_MM = 3.0
+
+
+@dataclass
+class MriResult:
+    """What `segment_knee` found, all in the subject's world mm."""
+
+    labels: Volume
+    meshes: dict[str, Mesh]
+    thickness: dict[str, dict]
+    thickness_maps: dict[str, tuple[np.ndarray, np.ndarray]]
+    markers_mm: np.ndarray
+    registration: dict = field(default_factory=dict)
+
+
+def _progress(progress, step: str, done: int, total: int) -> None:
+    if progress is not None:
+        progress(step, done, total)
+
+
+def _same_grid(a: Volume, b: Volume) -> bool:
+    return a.shape == b.shape and np.allclose(a.affine, b.affine, atol=1e-4)
+
+
+def check_inputs(subject: Volume, template: Volume, template_labels: Volume) -> None:
+    """Refuse what the pipeline cannot use, naming the argument."""
+    for name, volume in (("SUBJECT", subject), ("--template-scan", template)):
+        data = np.asarray(volume.data)
+        if float(data.max()) == float(data.min()):
+            raise SkelError(f"the volume is constant ({float(data.min()):g}); expected an MRI "
+                            "scan", field=name)
+    if not _same_grid(template, template_labels):
+        raise SkelError(f"expected the labels on the template scan's grid (shape "
+                        f"{template.shape}), got shape {template_labels.shape} and another "
+                        "affine", field="--template-labels")
+    labels = np.asarray(template_labels.data)
+    if not np.issubdtype(labels.dtype, np.integer) and not np.all(labels == np.round(labels)):
+        raise SkelError("expected integer label codes", field="--template-labels")
+    present = set(np.unique(labels).astype(int).tolist())
+    missing = [f"{code} ({STRUCTURES[code]})" for code in STRUCTURES if code not in present]
+    if missing:
+        raise SkelError(f"the template has no {', '.join(missing)}; expected the OAI codes 1-6",
+                        field="--template-labels")
+
+
+def foreground_centroid_mm(volume: Volume) -> np.ndarray:
+    """Centroid (world mm) of the voxels above Otsu's threshold."""
+    data = np.asarray(volume.data, np.float32)
+    index = np.argwhere(data > threshold_otsu(data[::2, ::2, ::2]))
+    centre = index.mean(axis=0)
+    return np.asarray(volume.affine)[:3, :3] @ centre + np.asarray(volume.affine)[:3, 3]
+
+
+def prealign(subject: Volume, template: Volume) -> np.ndarray:
+    """``T_subject_template``: the foreground centroids made to coincide."""
+    T = np.eye(4)
+    T[:3, 3] = foreground_centroid_mm(subject) - foreground_centroid_mm(template)
+    return T
+
+
+def _voxel_ball_distance(mask: np.ndarray, spacing) -> np.ndarray:
+    """Distance (mm) from each voxel inside ``mask`` to its outside."""
+    return ndimage.distance_transform_edt(mask, sampling=spacing)
+
+
+def grow_bone(subject: Volume, warped: np.ndarray, others: np.ndarray) -> np.ndarray:
+    """One bone by region growing from the warped template bone (module notes, step 3)."""
+    from ..mri.segment import ball, grow_region, spacing_mm
+
+    spacing = spacing_mm(subject.affine)
+    depth = _voxel_ball_distance(warped, spacing)
+    seeds = depth >= min(SEED_DEPTH_MM, 0.5 * float(depth.max()))
+    if not seeds.any():
+        raise SkelError("the registered template leaves no voxel inside this bone",
+                        field="--template-labels")
+    within = ndimage.binary_dilation(warped, structure=ball(MARGIN_MM, spacing)) & ~others
+    return grow_region(subject, seeds, within=within, cortex_mm=CORTEX_MM)
+
+
+def interface(bone: Mesh, cartilage: np.ndarray, grid: Volume, max_mm: float = 8.0):
+    """The bone vertices that carry cartilage, and its thickness along their normals.
+
+    Along each outward vertex normal the cartilage mask is sampled (nearest voxel, steps of a
+    quarter of the finest voxel): a vertex is on the interface when cartilage starts within one
+    voxel of it; the thickness is where it ends. Returns (points (N, 3), normals, thickness)."""
+    from ..mri.segment import spacing_mm, to_voxels
+
+    step = 0.25 * float(spacing_mm(grid.affine).min())
+    s = np.arange(0.0, max_mm, step)
+    # only vertices with cartilage within two voxels can start a run within one voxel
+    near = ndimage.binary_dilation(cartilage, iterations=2)
+    candidate = ndimage.map_coordinates(near.astype(np.uint8), to_voxels(bone.vertices,
+                                        grid.affine).T, order=0, mode="constant").astype(bool)
+    vertices, normals = bone.vertices[candidate], bone.normals[candidate]
+    rays = vertices[:, None, :] + s[None, :, None] * normals[:, None, :]
+    index = to_voxels(rays.reshape(-1, 3), grid.affine)
+    inside = ndimage.map_coordinates(cartilage.astype(np.uint8), index.T, order=0,
+                                     mode="constant").reshape(rays.shape[:2]).astype(bool)
+    start_limit = int(np.ceil(float(spacing_mm(grid.affine).max()) / step))
+    starts = inside[:, :start_limit + 1].any(axis=1)
+    first = np.argmax(inside, axis=1)
+    # end of the first run of cartilage along the ray
+    after = np.where(np.arange(len(s))[None, :] >= first[:, None], ~inside, False)
+    end = np.where(after.any(axis=1), np.argmax(after, axis=1), len(s) - 1)
+    thickness = s[end]
+    keep = starts & (thickness > step)
+    return vertices[keep], normals[keep], thickness[keep]
+
+
+def _carry(points, normals, T, deformation):
+    """Template interface points and normals into the subject: pre-alignment, then the field."""
+    from ..mri.elastic import warp_normals, warp_points
+
+    moved = points @ T[:3, :3].T + T[:3, 3]
+    turned = normals @ T[:3, :3].T
+    return warp_points(moved, deformation), warp_normals(moved, turned, deformation)
+
+
+def _onto_subject(carried, bone: Mesh, prior):
+    """Each carried interface point moves to the nearest vertex of the subject's bone surface
+    (within MATCH_MM); vertices hit several times take the mean prior thickness."""
+    distance, nearest = cKDTree(bone.vertices).query(carried, distance_upper_bound=MATCH_MM)
+    hit = np.isfinite(distance)
+    vertex = nearest[hit]
+    order = np.unique(vertex)
+    total = np.bincount(vertex, weights=prior[hit], minlength=len(bone.vertices))
+    count = np.bincount(vertex, minlength=len(bone.vertices))
+    return bone.vertices[order], bone.normals[order], total[order] / count[order]
+
+
+def segment_knee(subject: Volume, template: Volume, template_labels: Volume, *,
+                 markers: int | None = None,
+                 progress: Callable[[str, int, int], None] | None = None) -> MriResult:
+    """Bones, cartilage and markers of ``subject`` (module notes).
+
+    Parameters
+    ----------
+    subject, template : Volume
+        The two scans (any grids; world mm, RAS).
+    template_labels : Volume
+        The template's labels in the OAI codes, on the template's grid.
+    markers : int, optional
+        How many gadolinium markers to expect (an error if fewer are found); None finds what is
+        there (possibly none).
+    progress : callable, optional
+        ``progress(step, done, total)``.
+    """
+    from ..mri.cartilage import find_outer_surface, shell_mask, thickness_summary
+    from ..mri.elastic import jacobian_determinant, register_elastic, resample, warp_volume
+    from ..mri.rigid import register_rigid
+    from ..mri.surface import mesh_from_mask
+
+    check_inputs(subject, template, template_labels)
+    total = 6
+    _progress(progress, "pre-alignment", 0, total)
+    T_subject_template = prealign(subject, template)
+    moving = resample(template, subject, T_fixed_moving=T_subject_template, order=1)
+    labels_moving = resample(template_labels, subject, T_fixed_moving=T_subject_template,
+                             order=0)
+    _progress(progress, "elastic registration", 1, total)
+    deformation = register_elastic(moving, subject)
+    warped = np.asarray(warp_volume(labels_moving, deformation, order=0).data).astype(np.uint8)
+    det = jacobian_determinant(deformation)
+    registration = {"T_subject_template": T_subject_template.tolist(),
+                    "folded_fraction": float(np.mean(det <= 0)),
+                    "min_jacobian": float(det.min())}
+
+    _progress(progress, "bones", 2, total)
+    labels = np.zeros(subject.shape, np.uint8)
+    bones = {}
+    for code in CARTILAGE_OF:
+        mask = grow_bone(subject, warped == code, labels > 0)      # earlier bones excluded
+        labels[mask & (labels == 0)] = code
+        bones[code] = labels == code
+
+    _progress(progress, "surfaces", 3, total)
+    meshes, rigid = {}, {}
+    template_meshes = {}
+    for code in CARTILAGE_OF:
+        meshes[STRUCTURES[code]] = mesh_from_mask(bones[code], subject.affine,
+                                                  name=STRUCTURES[code])
+        template_meshes[code] = mesh_from_mask(np.asarray(template_labels.data) == code,
+                                               template.affine, name=STRUCTURES[code])
+        source = template_meshes[code]
+        fit = register_rigid(source.vertices, source.normals, meshes[STRUCTURES[code]].vertices,
+                             meshes[STRUCTURES[code]].normals, init="identity",
+                             T_init=T_subject_template)
+        rigid[STRUCTURES[code]] = {"rms_mm": float(fit.rms_mm),
+                                   "inlier_fraction": float(fit.inlier_fraction),
+                                   "T_subject_template": np.asarray(fit.T_fixed_moving).tolist()}
+    registration["rigid"] = rigid
+
+    _progress(progress, "cartilage", 4, total)
+    any_bone = labels > 0
+    thickness, maps = {}, {}
+    for code, cart in CARTILAGE_OF.items():
+        name = STRUCTURES[cart]
+        points, normals, prior = interface(template_meshes[code],
+                                           np.asarray(template_labels.data) == cart, template)
+        if len(points) == 0:
+            raise SkelError(f"the template's {name} touches no {STRUCTURES[code]} surface",
+                            field="--template-labels")
+        carried, _ = _carry(points, normals, T_subject_template, deformation)
+        inner, inner_normals, prior = _onto_subject(carried, meshes[STRUCTURES[code]], prior)
+        if len(inner) == 0:
+            raise SkelError(f"no {name} interface point reached the subject's "
+                            f"{STRUCTURES[code]}", field="SUBJECT")
+        outer = find_outer_surface(subject, inner, inner_normals, prior,
+                                   max_mm=RAY_FACTOR * float(prior.max()))
+        shell = shell_mask(subject, inner, inner_normals, outer.thickness_mm,
+                           outside=~any_bone & (labels == 0))
+        labels[shell] = cart
+        maps[name] = (inner, outer.thickness_mm)
+        summary = thickness_summary(outer.thickness_mm)
+        summary["volume_mm3"] = float(np.count_nonzero(shell)
+                                      * abs(np.linalg.det(subject.affine[:3, :3])))
+        summary["edges_found"] = float(np.mean(outer.found))
+        thickness[name] = summary
+        if shell.any():
+            meshes[name] = mesh_from_mask(shell, subject.affine, name=name)
+
+    _progress(progress, "markers", 5, total)
+    markers_mm = _markers(subject, markers)
+    _progress(progress, "done", total, total)
+    return MriResult(labels=Volume(labels, subject.affine), meshes=meshes, thickness=thickness,
+                     thickness_maps=maps, markers_mm=markers_mm, registration=registration)
+
+
+def _markers(subject: Volume, expected: int | None) -> np.ndarray:
+    """Gadolinium marker centres; none is not an error unless some were expected."""
+    from ..mri.markers import find_markers
+
+    try:
+        return np.asarray(find_markers(subject, n=expected), float).reshape(-1, 3)
+    except SkelError:
+        if expected:
+            raise
+        return np.zeros((0, 3))
+
+
+def write_outputs(out_dir, result: MriResult, *, overwrite: bool = False) -> list[Path]:
+    """DIR/labels.nii.gz, a PLY and an STL per structure, thickness.csv, markers.csv and
+    registration.json, written into a temporary folder beside DIR and renamed, so DIR is never
+    half-written."""
+    from ..io import write_mesh, write_volume
+
+    out_dir = Path(out_dir)
+    if out_dir.exists() and not overwrite:
+        raise SkelError("exists already; pass --overwrite to replace it", source=out_dir)
+    parent = out_dir.parent if str(out_dir.parent) else Path(".")
+    if not parent.is_dir():
+        raise SkelError(f"folder {parent} does not exist", source=out_dir)
+    tmp = Path(tempfile.mkdtemp(prefix=f".{out_dir.name}.", suffix=".tmp", dir=parent))
+    try:
+        write_volume(tmp / "labels.nii.gz", result.labels)
+        for name, mesh in result.meshes.items():
+            write_mesh(tmp / f"{name}.ply", mesh)
+            write_mesh(tmp / f"{name}.stl", mesh)
+        with open(tmp / "thickness.csv", "w", newline="") as handle:
+            keys = ["mean_mm", "sd_mm", "p5_mm", "p25_mm", "p50_mm", "p75_mm", "p95_mm",
+                    "volume_mm3", "edges_found"]
+            writer = csv.writer(handle)
+            writer.writerow(["structure"] + keys)
+            for name, summary in result.thickness.items():
+                writer.writerow([name] + [f"{summary[k]:.4f}" for k in keys])
+        with open(tmp / "markers.csv", "w", newline="") as handle:
+            writer = csv.writer(handle)
+            writer.writerow(["name", "x_mm", "y_mm", "z_mm"])
+            for i, xyz in enumerate(result.markers_mm):
+                writer.writerow([f"MRI{i + 1}"] + [f"{v:.3f}" for v in xyz])
+        with open(tmp / "registration.json", "w") as handle:
+            json.dump(result.registration, handle, indent=1)
+        os.chmod(tmp, 0o755)
+        if out_dir.exists():
+            old = out_dir.with_name(f".{out_dir.name}.old")
+            out_dir.rename(old)
+            tmp.rename(out_dir)
+            shutil.rmtree(old)
+        else:
+            tmp.rename(out_dir)
+    except BaseException:
+        shutil.rmtree(tmp, ignore_errors=True)
+        raise
+    return sorted(out_dir.iterdir())
+
+
+__all__ = ["segment_knee", "write_outputs", "check_inputs", "prealign", "interface",
+           "MriResult", "STRUCTURES", "CARTILAGE_OF"]
