@@ -1,4 +1,9 @@
-"""Run every bench/bench_*.py in turn; each prints a table and writes bench/results/*.json."""
+"""Run every bench/bench_*.py in turn; each prints a table and writes bench/results/*.json.
+
+Includes bench_mocap_global (thigh + shank with a knee model against the STA pins; it reuses
+bench_mocap_sta's methods and error definitions). `python bench/run_all.py mocap_global` runs it
+alone.
+"""
 
 from __future__ import annotations
 

@@ -34,6 +34,8 @@ def _correct(args) -> int:
     markers = load_markers(args.markers)
     options = {"form": args.form, "order": args.order, "basis": args.basis,
                "period_s": args.period}
+    if args.method == "global":
+        options.update(inner=args.inner, joint=args.joint)
     result = correct(markers, segments, reference=args.reference, method=args.method,
                      side=args.side, lab_axes=args.lab_axes, **options)
     for out in args.out:
@@ -90,7 +92,9 @@ def build_parser() -> argparse.ArgumentParser:
         "correct", help="bone poses from skin markers, corrected for skin motion",
         description="Bone poses of each segment's marker cluster by a rigid fit (Spoor & "
                     "Veldpaus), the point cluster technique (with or without mass "
-                    "redistribution), interval deformation or homogeneous factorisation. The "
+                    "redistribution), interval deformation or homogeneous factorisation; or "
+                    "'global': a thigh and a shank together with a knee joint model "
+                    "(functional knee centre and flexion axis from the trial). The "
                     "bone frame is the cluster frame in the reference posture. Writes NPZ "
                     "(time, T_world_<segment> (N, 4, 4) in mm) and/or CSV.")
     corr.add_argument("markers", metavar="MARKERS", help="C3D or TRC trial")
@@ -100,7 +104,13 @@ def build_parser() -> argparse.ArgumentParser:
                       help="reference posture: a frame index of the trial (default 0) or a "
                            "static trial file whose mean posture is used")
     corr.add_argument("--method", default="rigid",
-                      choices=["rigid", "pct", "pct-mass", "interval", "factor"])
+                      choices=["rigid", "pct", "pct-mass", "interval", "factor", "global"])
+    corr.add_argument("--inner", default="rigid",
+                      choices=["rigid", "pct", "pct-mass", "interval", "factor"],
+                      help="with --method global: each segment's own fit inside the knee model")
+    corr.add_argument("--joint", default="hinge", choices=["hinge", "spherical"],
+                      help="with --method global: the knee model (centre with 5 mm laxity, "
+                           "plus for hinge a flexion axis with 5 deg laxity)")
     corr.add_argument("--form", default="harmonic", choices=["harmonic", "poly", "flexion"],
                       help="functional form of the interval deformation")
     corr.add_argument("--order", type=int, default=2,

@@ -162,17 +162,26 @@ class _Problem:
         return np.concatenate(parts, axis=1).ravel()
 
     def sparsity(self):
-        """Block-diagonal structure: frame n's residuals depend on its 12 unknowns only."""
-        rows_a, rows_b = (3 * len(s["L"]) for s in self.segs)
-        rows_j = 6 if self.joint == "hinge" else 3
-        m = rows_a + rows_b
-        block = np.zeros((m + 6 + rows_j, 12), dtype=bool)
-        block[:rows_a, :6] = True
-        block[rows_a:m, 6:] = True
-        block[m:m + 3, :3] = True          # twist priors
-        block[m + 3:m + 6, 6:9] = True
-        block[m + 6:] = True
-        return csr_matrix(block_diag([csr_matrix(block)] * self.n, format="csr"))
+        return jacobian_sparsity(self.n, len(self.segs[0]["L"]), len(self.segs[1]["L"]),
+                                 self.joint)
+
+
+def jacobian_sparsity(n_frames: int, n_thigh: int, n_shank: int, joint: str = "hinge"):
+    """The Jacobian's structure, sparse (rows, 12 n_frames): block diagonal over frames.
+
+    Frame n's residuals (3 per thigh marker, 3 per shank marker, 3 + 3 twist priors, 3 knee
+    centre, 3 more for the hinge) depend only on its 12 unknowns (thigh rotation, translation,
+    shank rotation, translation); markers and twist of one segment only on that segment's 6.
+    """
+    rows_a, rows_b = 3 * n_thigh, 3 * n_shank
+    m = rows_a + rows_b
+    block = np.zeros((m + 6 + (6 if joint == "hinge" else 3), 12), dtype=bool)
+    block[:rows_a, :6] = True
+    block[rows_a:m, 6:] = True
+    block[m:m + 3, :3] = True          # twist priors
+    block[m + 3:m + 6, 6:9] = True
+    block[m + 6:] = True               # the knee couples the two segments
+    return csr_matrix(block_diag([csr_matrix(block)] * n_frames, format="csr"))
 
 
 def _segment(xyz, T0, posture, T_world_bone_ref, sigma, tau, virtual):
@@ -313,5 +322,5 @@ def _axis_gap(T_thigh, T_shank, cal):
     return np.degrees(np.arccos(np.clip(cos, -1.0, 1.0)))
 
 
-__all__ = ["GlobalFit", "global_poses", "JOINTS", "SIGMA_MM", "TAU_DEG", "SIGMA_KNEE_MM",
+__all__ = ["GlobalFit", "global_poses", "jacobian_sparsity", "JOINTS", "SIGMA_MM", "TAU_DEG", "SIGMA_KNEE_MM",
            "SIGMA_AXIS_DEG"]

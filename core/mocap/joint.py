@@ -36,6 +36,10 @@ from ..errors import SkelError
 # A functional calibration needs the joint to move: below this spread of the relative rotation
 # (far below any gait or flexion trial) the centre and axis are noise.
 MIN_RANGE_DEG = 5.0
+# Below a micrometre of residual the poses are noise-free for any lab; the floor keeps the data's
+# weight finite there, low enough that round-off along a hinge's axis (about N * 1e-16 in A^T A)
+# stays far below the prior's information (1 / prior_sd^2).
+VARIANCE_FLOOR_MM2 = 1e-6
 
 
 @dataclass(frozen=True)
@@ -158,13 +162,17 @@ def score_centre(T_world_a, T_world_b, *, prior=None, prior_sd_mm: float = 50.0)
                         field="prior")
     A2, b2 = A.reshape(-1, 6), b.reshape(-1)
     # The data's own residual variance (least squares, minimum norm) weighs them against the
-    # prior; a floor keeps noise-free data finite (the prior then only acts on null directions).
+    # prior (which then acts only where the data say nothing).
     c_ls = np.linalg.lstsq(A2, b2, rcond=None)[0]
     dof = max(len(b2) - 6, 1)
-    var = max(float(np.sum((A2 @ c_ls - b2) ** 2)) / dof, (1e-9 * prior_sd_mm) ** 2)
-    info = A2.T @ A2 / var + np.eye(6) / prior_sd_mm ** 2
-    covariance = np.linalg.inv(info)
-    c = covariance @ (A2.T @ b2 / var + prior / prior_sd_mm ** 2)
+    var = max(float(np.sum((A2 @ c_ls - b2) ** 2)) / dof, VARIANCE_FLOOR_MM2)
+    # The posterior mode as one whitened least-squares problem (SVD: the normal equations would
+    # square a condition number of up to 1e6 between the data and the prior).
+    M = np.vstack([A2 / np.sqrt(var), np.eye(6) / prior_sd_mm])
+    y = np.concatenate([b2 / np.sqrt(var), prior / prior_sd_mm])
+    _, sv, Vt = np.linalg.svd(M, full_matrices=False)
+    c = np.linalg.lstsq(M, y, rcond=None)[0]
+    covariance = (Vt.T / sv ** 2) @ Vt
     gap = np.linalg.norm((A @ c) - b, axis=1)
     return c[:3], c[3:], float(np.sqrt(np.mean(gap ** 2))), covariance
 

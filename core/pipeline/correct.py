@@ -24,6 +24,9 @@ class Correction:
     poses: dict[str, Poses]
     method: str
     knee: dict[str, np.ndarray] = field(default_factory=dict)
+    # What the joint model forced (method "global"): per segment, rotation (deg) and centroid
+    # displacement (mm) away from its own best fit, keyed "<segment>_deg" / "<segment>_mm".
+    forced: dict[str, np.ndarray] = field(default_factory=dict)
 
 
 def parse_segments(specs) -> dict[str, list[str]]:
@@ -59,13 +62,16 @@ TIBIA_NAMES = ("shank", "tibia")
 
 
 def knee_from_reference(T_world_thigh, T_world_shank, ref: int, *, side: str,
-                        lab_axes: str = "x,z,-y") -> dict[str, np.ndarray]:
+                        lab_axes: str = "x,z,-y", centre_thigh=None,
+                        centre_shank=None) -> dict[str, np.ndarray]:
     """Knee angles (Grood & Suntay) with anatomical axes taken from the standing reference.
 
     Without palpated landmarks the anatomical frames of both bones are taken as aligned with the
     lab in the reference frame (the subject stands facing the lab's anterior axis), so the angles
-    are zero there and describe the motion from that posture. Translations need joint centres
-    and are not reported this way.
+    are zero there and describe the motion from that posture. Translations need joint centres:
+    they are added when the knee centre is given in both bone frames (``centre_thigh``,
+    ``centre_shank``, mm, e.g. a functional calibration), as the tibia's displacement from the
+    femur's knee centre (zero when the two copies of the centre coincide).
     """
     from ..geometry import invert_transform, make_transform
     from ..mocap.kinematics import axes_matrix, knee_angles
@@ -76,7 +82,18 @@ def knee_from_reference(T_world_thigh, T_world_shank, ref: int, *, side: str,
     for T in (T_world_thigh, T_world_shank):
         T_world_anat_ref = make_transform(R_world_anat, T[ref, :3, 3])
         T_bones.append(T @ (invert_transform(T[ref]) @ T_world_anat_ref))
-    angles = knee_angles(T_bones[0], T_bones[1], side)
+    points = {}
+    if centre_thigh is not None and centre_shank is not None:
+        # The centre in each anatomical frame: T_anat_bone c, with T_anat_bone fixed (ref).
+        for key, T_bone, T_anat, c in (("femur_point", T_world_thigh[ref], T_bones[0][ref],
+                                        centre_thigh),
+                                       ("tibia_point", T_world_shank[ref], T_bones[1][ref],
+                                        centre_shank)):
+            T = invert_transform(T_anat) @ T_bone
+            points[key] = T[:3, :3] @ np.asarray(c, float) + T[:3, 3]
+    angles = knee_angles(T_bones[0], T_bones[1], side, **points)
+    if points:
+        return angles.as_dict()
     return {"flexion_deg": angles.flexion, "adduction_deg": angles.adduction,
             "internal_rotation_deg": angles.internal_rotation}
 
@@ -88,10 +105,20 @@ def correct(markers: Markers, segments: dict[str, list[str]], *, reference="0",
 
     When a thigh (femur) and a shank (tibia) are both given and the reference is a frame of the
     trial, knee angles are added (see `knee_from_reference`).
+
+    ``method="global"`` estimates the thigh and the shank together with a knee model
+    (`core.mocap.global_fit.global_poses`; options ``inner`` (a single-segment method for each
+    segment's own fit, default rigid), ``joint`` ("hinge" or "spherical"), and the inner
+    method's options). It needs a thigh (or femur) and a shank (or tibia) segment; any other
+    segment gets the inner method alone. The knee translations are then reported about the
+    calibrated knee centre, and ``forced`` says how far the knee model moved each segment.
     """
     femur = next((n for n in FEMUR_NAMES if n in segments), None)
     tibia = next((n for n in TIBIA_NAMES if n in segments), None)
     ref_frame = int(reference) if str(reference).lstrip("-").isdigit() else None
+    if method == "global":
+        return _correct_global(markers, segments, femur, tibia, reference, ref_frame,
+                               side=side, lab_axes=lab_axes, **options)
     if method == "interval" and options.get("form") == "flexion" \
             and options.get("flexion_deg") is None:
         # The flexion form needs the knee angle before the correction: take it from rigid fits.
@@ -118,6 +145,48 @@ def correct(markers: Markers, segments: dict[str, list[str]], *, reference="0",
     return result
 
 
+def _correct_global(markers, segments, femur, tibia, reference, ref_frame, *, side, lab_axes,
+                    inner="rigid", joint="hinge", **options) -> Correction:
+    from ..mocap.global_fit import global_poses
+
+    if not (femur and tibia):
+        raise SkelError(f"method 'global' estimates a thigh and a shank together: name one "
+                        f"segment {' or '.join(FEMUR_NAMES)} and one {' or '.join(TIBIA_NAMES)}"
+                        f" (got {', '.join(segments)})", field="--segment")
+    if inner == "interval" and options.get("form") == "flexion":
+        raise SkelError("the flexion form is not available inside the global fit; use "
+                        "harmonic or poly", field="--form")
+    fit = global_poses(markers.select(segments[femur]).xyz, markers.select(segments[tibia]).xyz,
+                       reference_thigh=reference_markers(markers, reference, segments[femur]),
+                       reference_shank=reference_markers(markers, reference, segments[tibia]),
+                       inner=inner, joint=joint, time=markers.time, **options)
+    others = {n: labels for n, labels in segments.items() if n not in (femur, tibia)}
+    result = correct(markers, others, reference=reference, method=inner, side=side,
+                     lab_axes=lab_axes, **options) if others else None
+    poses = {}
+    for name in segments:
+        if name == femur:
+            T = fit.T_world_thigh
+        elif name == tibia:
+            T = fit.T_world_shank
+        else:
+            poses[name] = result.poses[name]
+            continue
+        poses[name] = Poses(markers.time, T, parent="world", child=name)
+    out = Correction(markers.time, poses, "global")
+    for name, kind in ((femur, "thigh"), (tibia, "shank")):
+        out.forced[f"{name}_deg"] = fit.forced_deg[kind]
+        out.forced[f"{name}_mm"] = fit.forced_mm[kind]
+    out.forced["knee_gap_own_mm"] = fit.knee_gap_mm["own"]
+    out.forced["knee_gap_global_mm"] = fit.knee_gap_mm["global"]
+    if ref_frame is not None:
+        out.knee = knee_from_reference(fit.T_world_thigh, fit.T_world_shank, ref_frame,
+                                       side=side, lab_axes=lab_axes,
+                                       centre_thigh=fit.calibration.centre_a,
+                                       centre_shank=fit.calibration.centre_b)
+    return out
+
+
 def write_correction(path, result: Correction, *, overwrite: bool = False) -> None:
     """NPZ (``time``, ``T_world_<segment>`` (N, 4, 4) mm, knee angles) or CSV by suffix.
 
@@ -133,6 +202,7 @@ def write_correction(path, result: Correction, *, overwrite: bool = False) -> No
         arrays = {"time": result.time, "method": np.array(result.method)}
         arrays.update({f"T_world_{n}": p.matrix for n, p in result.poses.items()})
         arrays.update({f"knee_{k}": v for k, v in result.knee.items()})
+        arrays.update({f"forced_{k}": v for k, v in result.forced.items()})
         with atomic_path(path, overwrite=overwrite) as tmp:
             with open(tmp, "wb") as f:
                 np.savez(f, **arrays)
@@ -151,6 +221,9 @@ def write_correction(path, result: Correction, *, overwrite: bool = False) -> No
         if value.ndim == 1:
             columns.append(value)
             header.append(f"knee_{key}")
+    for key, value in result.forced.items():
+        columns.append(np.asarray(value))
+        header.append(f"forced_{key}")
     with atomic_path(path, overwrite=overwrite) as tmp:
         np.savetxt(tmp, np.column_stack(columns), delimiter=",", header=",".join(header),
                    comments="", fmt="%.9g")
