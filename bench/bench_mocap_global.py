@@ -19,10 +19,10 @@ import sys
 import time
 
 import numpy as np
-
 import sta
 from bench_mocap_sta import COMPONENTS, METHODS, label, motion_errors
 from common import best_of, report
+
 from core.errors import SkelError
 from core.geometry import invert_transform
 from core.mocap.correct import bone_poses
@@ -71,11 +71,12 @@ def run_methods(thigh, shank, quick):
         except SkelError as exc:
             out[name] = (None, None, 0.0, exc.reason[:50])
             continue
-        out[name] = (fit.T_world_thigh, fit.T_world_shank, time.perf_counter() - start,
-                     f"knee gap {np.nanmean(fit.knee_gap_mm['own']):.1f}->"
-                     f"{np.nanmean(fit.knee_gap_mm['global']):.1f} mm, moved thigh "
-                     f"{np.nanmean(fit.forced_deg['thigh']):.1f} deg shank "
-                     f"{np.nanmean(fit.forced_deg['shank']):.1f} deg")
+        seconds = time.perf_counter() - start
+        note = (f"knee gap {np.nanmean(fit.knee_gap_mm['own']):.1f}->"
+                f"{np.nanmean(fit.knee_gap_mm['global']):.1f} mm, moved thigh "
+                f"{np.nanmean(fit.forced_deg['thigh']):.1f} deg shank "
+                f"{np.nanmean(fit.forced_deg['shank']):.1f} deg")
+        out[name] = (fit.T_world_thigh, fit.T_world_shank, seconds, note)
     return ref, out
 
 

@@ -17,7 +17,12 @@ from core.errors import SkelError
 from core.geometry import invert_transform, make_transform, rotation_angle_deg
 from core.io import write_markers
 from core.mocap.correct import bone_poses
-from core.mocap.global_fit import SIGMA_KNEE_MM, SIGMA_MM, global_poses, jacobian_sparsity
+from core.mocap.global_fit import (
+    SIGMA_KNEE_MM,
+    SIGMA_MM,
+    global_poses,
+    jacobian_sparsity,
+)
 from core.synth.clusters import smooth_motion
 from core.types import Markers
 
@@ -175,7 +180,7 @@ def test_bad_input_is_refused_with_the_field_named():
 
 
 def test_unknown_frames_keep_their_own_poses_and_the_rest_is_fitted():
-    xyz_t, xyz_s, T_t, _ = hinge_trial(n=150, slide_mm=10.0)
+    xyz_t, xyz_s, _, _ = hinge_trial(n=150, slide_mm=10.0)
     xyz_s = xyz_s.copy()
     xyz_s[40:45] = np.nan            # the shank is lost for 5 frames
     fit = global_poses(xyz_t, xyz_s, reference_thigh=0, reference_shank=0)

@@ -59,7 +59,7 @@ def test_sara_recovers_a_hinge_axis_and_the_centre_lies_on_it():
     assert abs(s_a - s_b) < 1e-6
     # ... and the prior decides where: the point of the axis nearest the guess.
     prior = np.r_[C_A + 30 * axis_a + [5, 0, 0], C_B + 30 * AXIS_B]
-    c_a, c_b, _, _ = score_centre(T_a, T_b, prior=prior)
+    c_a, _, _, _ = score_centre(T_a, T_b, prior=prior)
     np.testing.assert_allclose((c_a - C_A) @ axis_a, (30 + 5 * axis_a[0] + 30) / 2, atol=1e-4)
     assert cal.along_axis_sd_mm > 10   # reported: the trial does not locate it
 

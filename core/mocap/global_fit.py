@@ -241,8 +241,8 @@ def global_poses(xyz_thigh, xyz_shank, *, reference_thigh, reference_shank, inne
     -------
     GlobalFit
     """
-    from .correct import METHODS, bone_poses, reference_posture
     from .cluster import principal_frame
+    from .correct import METHODS, bone_poses, reference_posture
     from .rigid import REFERENCE_EQUAL_TOL
 
     if inner not in METHODS:
@@ -322,5 +322,13 @@ def _axis_gap(T_thigh, T_shank, cal):
     return np.degrees(np.arccos(np.clip(cos, -1.0, 1.0)))
 
 
-__all__ = ["GlobalFit", "global_poses", "jacobian_sparsity", "JOINTS", "SIGMA_MM", "TAU_DEG", "SIGMA_KNEE_MM",
-           "SIGMA_AXIS_DEG"]
+__all__ = [
+    "JOINTS",
+    "SIGMA_AXIS_DEG",
+    "SIGMA_KNEE_MM",
+    "SIGMA_MM",
+    "TAU_DEG",
+    "GlobalFit",
+    "global_poses",
+    "jacobian_sparsity",
+]

@@ -194,4 +194,4 @@ def calibrate_joint(T_world_a, T_world_b, *, prior=None,
     return JointCalibration(c_a, c_b, u_a, u_b, centre_rms, axis_rms, along, range_deg, frames)
 
 
-__all__ = ["JointCalibration", "calibrate_joint", "score_centre", "sara_axis", "MIN_RANGE_DEG"]
+__all__ = ["MIN_RANGE_DEG", "JointCalibration", "calibrate_joint", "sara_axis", "score_centre"]
