@@ -52,7 +52,8 @@ def case():
     f = _texture()
     d_true = _smooth_field(x)
     moving, fixed = Volume(f(x), affine), Volume(f(x - d_true), affine)
-    deformation = register_elastic(moving, fixed, spacing_mm=0.8, iterations=(40, 40, 100))
+    deformation = register_elastic(moving, fixed, levels=3, spacing_mm=0.8,
+                                   iterations=(40, 40, 100))
     return {"x": x, "f": f, "d_true": d_true, "moving": moving, "fixed": fixed,
             "deformation": deformation}
 
@@ -107,7 +108,7 @@ def test_identical_images_give_the_identity():
     assert calls[-1] == (10, 10) and all(t == 10 for _, t in calls)
 
 
-# --- the point and normal maps ----------------------------------------------------------------------
+# --- the point and normal maps -------------------------------------------------------------------
 
 def test_warp_points_inverts_the_map_of_warp_volume(case):
     d = case["deformation"]
@@ -165,7 +166,7 @@ def test_folding_shows_as_a_negative_jacobian():
     np.testing.assert_allclose(jacobian_determinant(d), -1.5, rtol=1e-4)
 
 
-# --- resampling --------------------------------------------------------------------------------------
+# --- resampling ----------------------------------------------------------------------------------
 
 def _blob(x, centre=(2.0, -3.0, 1.0), width_mm=8.0):
     return np.exp(-np.sum((x - np.array(centre)) ** 2, axis=-1) / (2 * width_mm ** 2))
@@ -214,7 +215,7 @@ def test_resample_keeps_labels_integer_with_order_0():
     np.testing.assert_array_equal(out.data[2:, 3:, 1:], labels[:-2, :-3, :-1])
 
 
-# --- errors ----------------------------------------------------------------------------------------
+# --- errors --------------------------------------------------------------------------------------
 
 def test_mismatched_grids_and_bad_options_are_refused():
     affine = _grid_affine()

@@ -176,7 +176,7 @@ def resample(moving: Volume, fixed_grid: Volume, *, T_fixed_moving=None, order: 
     return Volume(out.astype(bool) if moving.data.dtype == bool else out, fixed_grid.affine)
 
 
-# --- the pyramid -----------------------------------------------------------------------------------
+# --- the pyramid ---------------------------------------------------------------------------------
 
 @dataclass(frozen=True)
 class _Level:
@@ -227,7 +227,7 @@ def _regrid_field(v: np.ndarray, shape) -> np.ndarray:
     return np.stack([_zoom_to(c, shape) for c in v])
 
 
-# --- demons ----------------------------------------------------------------------------------------
+# --- demons --------------------------------------------------------------------------------------
 
 def _gradient_world(image: np.ndarray, A_inv_T: np.ndarray) -> np.ndarray:
     """grad in world mm, (3, ...): A^-T times the index gradient."""
@@ -319,6 +319,8 @@ def _normalise(M: np.ndarray, S: np.ndarray, mask, how: str):
 
 
 def _iterations(iterations, levels: int) -> tuple[int, ...]:
+    if iterations is None:
+        return tuple(min(60, 20 * 2 ** (levels - 1 - k)) for k in range(levels))
     if np.isscalar(iterations):
         iterations = (iterations,) * levels
     iterations = tuple(iterations)
@@ -342,9 +344,9 @@ def _check_options(levels, spacing_mm, sigma_fluid_mm, sigma_diffusion_mm, norma
                         field="normalize")
 
 
-def register_elastic(moving: Volume, fixed: Volume, *, levels: int = 3, spacing_mm: float = 1.0,
+def register_elastic(moving: Volume, fixed: Volume, *, levels: int = 4, spacing_mm: float = 1.0,
                      sigma_fluid_mm: float = 1.0, sigma_diffusion_mm: float = 1.0,
-                     iterations: int | Sequence[int] = (60, 40, 20), mask=None,
+                     iterations: int | Sequence[int] | None = None, mask=None,
                      normalize: str = "histogram",
                      progress: Callable[[int, int], None] | None = None) -> Deformation:
     """Diffeomorphic demons, coarse to fine: d(u) with M(u - d(u)) ~ S(u).
@@ -358,7 +360,9 @@ def register_elastic(moving: Volume, fixed: Volume, *, levels: int = 3, spacing_
         The subject image S.
     levels : int
         Pyramid levels; level k (0 = coarsest) has voxels of ``spacing_mm * 2**(levels-1-k)``
-        (never finer than the scan along an axis).
+        (never finer than the scan along an axis). Default 4: the coarsest voxel (8 mm) is about
+        the displacement left between two knees after a rigid pre-alignment (bone sizes differ
+        by ~10% over 50-80 mm), where the demons linearisation still holds.
     spacing_mm : float
         Voxel size of the finest level. 1 mm keeps a 160x384x384 knee scan to ~2 M voxels per
         level (a few seconds per pass on 2 cores) and is below the 2-3 mm cartilage thickness.
@@ -368,8 +372,9 @@ def register_elastic(moving: Volume, fixed: Volume, *, levels: int = 3, spacing_
         Defaults: one voxel of the finest level each (ITK's demons defaults). More diffusion
         biases the field: each smoothing scales a field component of wavelength L by
         exp(-2 pi^2 sigma^2 / L^2) and the forces must restore it every iteration.
-    iterations : int or sequence of int
+    iterations : int or sequence of int, optional
         Maximum iterations per level, coarse to fine (a level stops when its residual stalls).
+        Default 20 at the finest level, doubling per coarser level (8x cheaper each) up to 60.
     mask : ndarray of bool, shape of the fixed grid, optional
         Where image forces act and where the residual is measured (e.g. the dilated bones).
     normalize : {'histogram', 'zscore', 'none'}
@@ -436,7 +441,7 @@ def register_elastic(moving: Volume, fixed: Volume, *, levels: int = 3, spacing_
                        min_jacobian=float(det.min()), folded_fraction=float(np.mean(det <= 0)))
 
 
-# --- using the field -------------------------------------------------------------------------------
+# --- using the field -----------------------------------------------------------------------------
 
 def _blocks(n: int):
     for a in range(0, n, BLOCK_SLICES):
