@@ -1,0 +1,1 @@
+"""Knee MRI -> subject-specific bone and cartilage meshes (paper section 2.1)."""
