@@ -28,7 +28,7 @@ winner is refined coarse to fine: first on a random subset of the moving points,
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from itertools import permutations, product
 
 import numpy as np
@@ -67,6 +67,9 @@ RACE_POINTS = 300
 RACE_FIXED_POINTS = 3000
 RACE_ITERATIONS = 4
 COARSE_POINTS = 5000
+# The coarse level only has to hand the last level a start inside its basin: it stops at this
+# multiple of the final step tolerance.
+COARSE_TOL_FACTOR = 10.0
 # A sigma of residuals below this (mm) counts as zero: noise-free data.
 SIGMA_FLOOR_MM = 1e-9
 
@@ -132,8 +135,9 @@ def _check_cloud(points, normals, name: str) -> tuple[np.ndarray, np.ndarray]:
                         f"{normals.shape}", field=f"{name}_normals")
     err = np.abs(np.linalg.norm(normals, axis=1) - 1.0)
     if err.max() > UNIT_TOL:
-        raise SkelError(f"expected unit normals (within {UNIT_TOL}), {np.count_nonzero(err > UNIT_TOL)}"
-                        f" are not (worst length error {err.max():.3g})", field=f"{name}_normals")
+        raise SkelError(f"expected unit normals (within {UNIT_TOL}), "
+                        f"{np.count_nonzero(err > UNIT_TOL)} are not (worst length error "
+                        f"{err.max():.3g})", field=f"{name}_normals")
     return points, normals
 
 
@@ -280,11 +284,10 @@ def _robust_sqrt_weights(r, loss, f_scale_mm):
     return np.sqrt(u)
 
 
-def _truncated_cost(fixed: _Fixed, p, n_moving, cos_max):
-    """Mean over the points of min(r^2, g^2), unpaired points counted as g^2; mm^2."""
-    g = fixed.truncate_mm
-    _, ok, _, r = _pairs(fixed, p, n_moving, cos_max, g)
-    return float(np.mean(np.where(ok, np.minimum(r * r, g * g), g * g)))
+def _truncated_cost(r, ok, d, g):
+    """Mean over the points of min(r^2, g^2), unpaired ones (or farther than g) counting g^2."""
+    paired = ok & (d <= g)
+    return float(np.mean(np.where(paired, np.minimum(r * r, g * g), g * g)))
 
 
 # --- ICP ----------------------------------------------------------------------------------------
@@ -298,40 +301,52 @@ class _Options:
     tol_mm: float
 
 
+def _select(fixed: _Fixed, p, n, opt: _Options, gate_mm):
+    """Pairs of the moving points p (normals n) with the fixed cloud, gated and trimmed.
+
+    Returns the fixed index, the mask of kept pairs, distances, point-to-plane residuals (mm) and
+    the updated gate (mm).
+    """
+    # query a little beyond the last gate, so that the gate can also grow again
+    idx, ok, d, r = _pairs(fixed, p, n, opt.cos_max, 2.0 * gate_mm)
+    if np.count_nonzero(ok) >= MIN_POINTS:
+        gate_mm = max(GATE_MEDIANS * float(np.median(d[ok])), GATE_SPACINGS * fixed.spacing_mm)
+        ok &= d <= gate_mm
+    if opt.trim is not None and np.count_nonzero(ok) > MIN_POINTS:
+        keep = max(MIN_POINTS, int(opt.trim * np.count_nonzero(ok)))
+        ok &= np.abs(r) <= np.sort(np.abs(r[ok]))[keep - 1]
+    return idx, ok, d, r, gate_mm
+
+
+def _moved(T, points, normals):
+    return points @ T[:3, :3].T + T[:3, 3], normals @ T[:3, :3].T
+
+
 def _icp(fixed: _Fixed, p0, n0, T, opt: _Options, max_iter, gate_mm):
-    """Outer ICP loop from T on the moving points p0 (normals n0); returns the state at the end."""
+    """Outer ICP loop from T on the moving points p0 (normals n0).
+
+    Returns T, the iterations run, whether the last step was below ``opt.tol_mm``, the cost per
+    iteration and the last gate.
+    """
     extent = float(np.max(np.linalg.norm(p0 - p0.mean(axis=0), axis=1)))
     history, converged, it = [], False, 0
     for it in range(1, max_iter + 1):
-        p = p0 @ T[:3, :3].T + T[:3, 3]
-        n = n0 @ T[:3, :3].T
-        # query a little beyond the last gate, so that the gate can also grow again
-        idx, ok, d, r = _pairs(fixed, p, n, opt.cos_max, 2.0 * gate_mm)
-        if np.count_nonzero(ok) >= MIN_POINTS:
-            gate_mm = max(GATE_MEDIANS * float(np.median(d[ok])), GATE_SPACINGS * fixed.spacing_mm)
-            ok &= d <= gate_mm
-        if opt.trim is not None and np.count_nonzero(ok) > MIN_POINTS:
-            keep = max(MIN_POINTS, int(opt.trim * np.count_nonzero(ok)))
-            worst = np.sort(np.abs(r[ok]))[keep - 1]
-            ok &= np.abs(r) <= worst
-        history.append(_truncated_cost_from(fixed, r, ok, d))
+        p, n = _moved(T, p0, n0)
+        idx, ok, d, r, gate_mm = _select(fixed, p, n, opt, gate_mm)
+        history.append(_truncated_cost(r, ok, d, fixed.truncate_mm))
         if np.count_nonzero(ok) < MIN_POINTS:
             break
         sqrt_u = _robust_sqrt_weights(r[ok], opt.loss, opt.f_scale_mm)
         step, _ = _lm_step(p[ok], fixed.normals[idx[ok]], fixed.points[idx[ok]], sqrt_u)
         T = step @ T
-        moved = np.linalg.norm(step[:3, :3] - np.eye(3), 2) * extent + np.linalg.norm(
-            step[:3, :3] @ p.mean(axis=0) + step[:3, 3] - p.mean(axis=0))
+        # largest displacement of a moving point: |(R - I) c + t| + ||R - I|| max |p - c|
+        c = p.mean(axis=0)
+        moved = np.linalg.norm(step[:3, :3] @ c + step[:3, 3] - c) \
+            + np.linalg.norm(step[:3, :3] - np.eye(3), 2) * extent
         if moved < opt.tol_mm:
             converged = True
             break
     return T, it, converged, history, gate_mm
-
-
-def _truncated_cost_from(fixed: _Fixed, r, ok, d):
-    g = fixed.truncate_mm
-    paired = ok & (d <= g)
-    return float(np.mean(np.where(paired, np.minimum(r * r, g * g), g * g)))
 
 
 # --- initialisation -----------------------------------------------------------------------------
@@ -394,9 +409,11 @@ def _race(fixed_pts, fixed_normals, moving, normals, starts, opt, rng):
     p, n = moving[sub], normals[sub]
     gate = np.inf
     best = None
+    g = fixed.truncate_mm
     for name, T0 in starts:
         T, *_ = _icp(fixed, p, n, T0, opt, RACE_ITERATIONS, gate)
-        cost = _truncated_cost(fixed, p @ T[:3, :3].T + T[:3, 3], n @ T[:3, :3].T, opt.cos_max)
+        _, ok, d, r = _pairs(fixed, *_moved(T, p, n), opt.cos_max, g)
+        cost = _truncated_cost(r, ok, d, g)
         if best is None or cost < best[0]:
             best = (cost, name, T)
     return best[1], best[2]
@@ -407,7 +424,7 @@ def _race(fixed_pts, fixed_normals, moving, normals, starts, opt, rng):
 def register_rigid(moving_mm, moving_normals, fixed_mm, fixed_normals, *, init: str = "moments",
                    max_iter: int = 50, loss: str = "huber", f_scale_mm: float | None = None,
                    trim: float | None = None, T_init=None, max_normal_angle_deg: float = 60.0,
-                   tol_mm: float = 1e-4, seed: int = 0) -> RigidFit:
+                   tol_mm: float = 1e-3, seed: int = 0) -> RigidFit:
     """Rigid transform carrying a moving surface onto a fixed one (point-to-plane ICP, LM).
 
     Model: fixed_j ~ R moving_i + t for the pairs (i, j) of nearest neighbours, minimising
@@ -438,7 +455,8 @@ def register_rigid(moving_mm, moving_normals, fixed_mm, fixed_normals, *, init: 
     max_normal_angle_deg : float
         Pairs whose normals differ by more are rejected.
     tol_mm : float
-        Converged when a step moves every moving point by less than this, mm.
+        Converged when a step moves every moving point by less than this, mm (default 1 um, far
+        below any MRI voxel; the coarse level stops at 10 x this, the last level decides).
     seed : int
         Seed of the random subsets (the result is deterministic for a seed).
 
@@ -482,16 +500,15 @@ def register_rigid(moving_mm, moving_normals, fixed_mm, fixed_normals, *, init: 
     history, n_iter, gate = [], 0, np.inf
     levels = [COARSE_POINTS] if len(moving) > 2 * COARSE_POINTS else []
     for size in levels + [len(moving)]:
-        sub = rng.choice(len(moving), size, replace=False) if size < len(moving) \
-            else slice(None)
-        T, it, converged, h, gate = _icp(fixed, moving[sub], n_moving[sub], T, opt,
+        last = size == len(moving)
+        sub = slice(None) if last else rng.choice(len(moving), size, replace=False)
+        level = opt if last else replace(opt, tol_mm=COARSE_TOL_FACTOR * tol_mm)
+        T, it, converged, h, gate = _icp(fixed, moving[sub], n_moving[sub], T, level,
                                          int(max_iter), gate)
         history += h
         n_iter += it
 
-    p = moving @ T[:3, :3].T + T[:3, 3]
-    n = n_moving @ T[:3, :3].T
-    _, ok, d, r = _pairs(fixed, p, n, opt.cos_max, gate)
+    _, ok, _, r, _ = _select(fixed, *_moved(T, moving, n_moving), opt, gate)
     rms = float(np.sqrt(np.mean(r[ok] ** 2))) if ok.any() else float("nan")
     return RigidFit(T, rms, float(np.mean(ok)), n_iter, bool(converged), tuple(history), start)
 
