@@ -23,8 +23,8 @@ from scipy.spatial.transform import Rotation
 from skimage.measure import marching_cubes
 
 from core.errors import SkelError
-from core.mri.rigid import (RigidFit, moment_starts, point_to_plane, register_rigid,
-                            surface_points)
+from core.mri.rigid import (RigidFit, initial_alignment, moment_starts, point_to_plane,
+                            register_rigid, surface_points)
 
 SHAFT_RADIUS_MM = 8.0
 GRID_MM = 1.0
@@ -254,6 +254,18 @@ def test_identity_and_given_starts(bone):
     for fit in (by_identity, given):
         angle, shift = errors(fit, R, t, centre)
         assert angle < 1e-6 and shift < 1e-6
+
+
+def test_moments_init_is_initial_alignment_then_refinement(bone):
+    points, normals = surface_points(*bone, 2000, seed=14)
+    target, target_normals = surface_points(*bone, 2000, seed=15)
+    R, t = known_transform(14, centre=points.mean(axis=0))
+    fixed, fixed_normals = moved(target, target_normals, R, t)
+    name, T0 = initial_alignment(points, normals, fixed, fixed_normals)
+    by_moments = register_rigid(points, normals, fixed, fixed_normals)
+    from_start = register_rigid(points, normals, fixed, fixed_normals, T_init=T0)
+    assert by_moments.start == name and from_start.start == "T_init"
+    np.testing.assert_array_equal(by_moments.T_fixed_moving, from_start.T_fixed_moving)
 
 
 # --- errors --------------------------------------------------------------------------------------

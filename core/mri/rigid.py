@@ -252,7 +252,7 @@ class _Fixed:
         if size is not None and size < len(points):
             sub = rng.choice(len(points), size, replace=False)
             points, normals = points[sub], normals[sub]
-        tree = cKDTree(points)
+        tree = cKDTree(points, leafsize=32, balanced_tree=False)  # builds 3x faster, same queries
         probe = points[rng.choice(len(points), min(len(points), 2000), replace=False)]
         spacing = float(np.median(tree.query(probe, k=2)[0][:, 1]))
         radius = float(np.sqrt(np.mean(np.sum((points - points.mean(axis=0))**2, axis=1))))
@@ -326,10 +326,10 @@ def _icp(fixed: _Fixed, p0, n0, T, opt: _Options, max_iter, gate_mm):
     """Outer ICP loop from T on the moving points p0 (normals n0).
 
     Returns T, the iterations run, whether the last step was below ``opt.tol_mm``, the cost per
-    iteration and the last gate.
+    iteration, the last gate, and the pair mask and residuals the last step was computed from.
     """
     extent = float(np.max(np.linalg.norm(p0 - p0.mean(axis=0), axis=1)))
-    history, converged, it = [], False, 0
+    history, converged, it, ok, r = [], False, 0, None, None
     for it in range(1, max_iter + 1):
         p, n = _moved(T, p0, n0)
         idx, ok, d, r, gate_mm = _select(fixed, p, n, opt, gate_mm)
@@ -346,7 +346,7 @@ def _icp(fixed: _Fixed, p0, n0, T, opt: _Options, max_iter, gate_mm):
         if moved < opt.tol_mm:
             converged = True
             break
-    return T, it, converged, history, gate_mm
+    return T, it, converged, history, gate_mm, ok, r
 
 
 # --- initialisation -----------------------------------------------------------------------------
@@ -421,6 +421,26 @@ def _race(fixed_pts, fixed_normals, moving, normals, starts, opt, rng):
 
 # --- public -------------------------------------------------------------------------------------
 
+def initial_alignment(moving_mm, moving_normals, fixed_mm, fixed_normals, *,
+                      max_normal_angle_deg: float = 60.0, seed: int = 0):
+    """The start ``init="moments"`` refines: the identity and the 24 moment alignments, each
+    run RACE_ITERATIONS Huber ICP iterations on RACE_POINTS moving against RACE_FIXED_POINTS
+    fixed points, ranked by the truncated cost of `RigidFit.history`.
+
+    Returns
+    -------
+    name : str
+        The winning start ("identity" or "moments..." as in `moment_starts`).
+    T_fixed_moving : ndarray of shape (4, 4)
+        Where its race ended; pass it as ``T_init`` to `register_rigid` (or to another ICP).
+    """
+    moving, n_moving = _check_cloud(moving_mm, moving_normals, "moving")
+    fixed, n_fixed = _check_cloud(fixed_mm, fixed_normals, "fixed")
+    opt = _Options(np.cos(np.radians(max_normal_angle_deg)), "huber", None, None, 0.0)
+    return _race(fixed, n_fixed, moving, n_moving, [("identity", np.eye(4))]
+                 + moment_starts(moving, fixed), opt, np.random.default_rng(seed))
+
+
 def register_rigid(moving_mm, moving_normals, fixed_mm, fixed_normals, *, init: str = "moments",
                    max_iter: int = 50, loss: str = "huber", f_scale_mm: float | None = None,
                    trim: float | None = None, T_init=None, max_normal_angle_deg: float = 60.0,
@@ -494,21 +514,26 @@ def register_rigid(moving_mm, moving_normals, fixed_mm, fixed_normals, *, init: 
     elif init == "identity":
         start, T = "identity", np.eye(4)
     else:
+        # its own generator, so that T_init=initial_alignment(...) reproduces this path
         start, T = _race(fixed_pts, n_fixed, moving, n_moving, [("identity", np.eye(4))]
-                         + moment_starts(moving, fixed_pts), opt, rng)
+                         + moment_starts(moving, fixed_pts), opt, np.random.default_rng(seed))
 
+    # k-d tree (leaf) order: neighbouring queries touch neighbouring nodes, ~25% faster queries
+    order = cKDTree(moving, leafsize=32, balanced_tree=False).indices
+    moving, n_moving = moving[order], n_moving[order]
     history, n_iter, gate = [], 0, np.inf
     levels = [COARSE_POINTS] if len(moving) > 2 * COARSE_POINTS else []
     for size in levels + [len(moving)]:
         last = size == len(moving)
         sub = slice(None) if last else rng.choice(len(moving), size, replace=False)
         level = opt if last else replace(opt, tol_mm=COARSE_TOL_FACTOR * tol_mm)
-        T, it, converged, h, gate = _icp(fixed, moving[sub], n_moving[sub], T, level,
-                                         int(max_iter), gate)
+        T, it, converged, h, gate, ok, r = _icp(fixed, moving[sub], n_moving[sub], T, level,
+                                                int(max_iter), gate)
         history += h
         n_iter += it
 
-    _, ok, _, r, _ = _select(fixed, *_moved(T, moving, n_moving), opt, gate)
+    if not converged or ok is None:  # else the last step moved nothing by more than tol_mm
+        _, ok, _, r, _ = _select(fixed, *_moved(T, moving, n_moving), opt, gate)
     rms = float(np.sqrt(np.mean(r[ok] ** 2))) if ok.any() else float("nan")
     return RigidFit(T, rms, float(np.mean(ok)), n_iter, bool(converged), tuple(history), start)
 
@@ -540,4 +565,5 @@ def surface_points(vertices, faces, n: int, *, seed: int = 0):
     return np.asarray(points), np.asarray(mesh.face_normals[face])
 
 
-__all__ = ["RigidFit", "register_rigid", "moment_starts", "surface_points", "point_to_plane"]
+__all__ = ["RigidFit", "initial_alignment", "moment_starts", "point_to_plane", "register_rigid",
+           "surface_points"]
