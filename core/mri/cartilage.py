@@ -160,7 +160,9 @@ def shell_mask(grid: Volume, inner_mm, normals, thickness_mm, *, outside=None) -
     """Voxels of the cartilage shell: within the normal extent of the nearest inner point.
 
     A voxel centre x belongs when its nearest inner point i has ``0 < (x - x_i) . n_i <= t_i``
-    and lies within ``t_i`` plus one voxel of it; ``outside`` (e.g. not bone) restricts it.
+    and x lies within one voxel (the largest side) of the normal line through x_i, so that the
+    shell ends where the inner surface ends instead of spilling sideways from its border;
+    ``outside`` (e.g. not bone) restricts it.
     """
     inner, normals, thickness = _check(inner_mm, normals, thickness_mm)
     spacing = spacing_mm(grid.affine)
@@ -175,9 +177,12 @@ def shell_mask(grid: Volume, inner_mm, normals, thickness_mm, *, outside=None) -
     centres = voxels @ np.asarray(grid.affine)[:3, :3].T + np.asarray(grid.affine)[:3, 3]
     distance, nearest = cKDTree(inner).query(centres, distance_upper_bound=reach)
     near = np.isfinite(distance)
-    along = np.einsum("ij,ij->i", centres[near] - inner[nearest[near]], normals[nearest[near]])
+    offset = centres[near] - inner[nearest[near]]
+    along = np.einsum("ij,ij->i", offset, normals[nearest[near]])
+    lateral = np.linalg.norm(offset - along[:, None] * normals[nearest[near]], axis=1)
     keep = np.zeros(len(centres), bool)
-    keep[np.flatnonzero(near)] = (along > 0) & (along <= thickness[nearest[near]])
+    keep[np.flatnonzero(near)] = (along > 0) & (along <= thickness[nearest[near]]) \
+        & (lateral <= float(spacing.max()))
     mask = np.zeros(grid.shape, bool)
     mask[tuple(voxels[keep].T)] = True
     if outside is not None:

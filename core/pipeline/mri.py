@@ -48,7 +48,10 @@ CARTILAGE_OF = {1: 2, 3: 4, 5: 6}
 SEED_DEPTH_MM = 3.0
 #: How far outside the warped bone a bone may grow, mm (the registration's expected error).
 MARGIN_MM = 4.0
-#: Cortical thickness at the knee's epiphyses (1-2 mm): how far the bone grows into dark cortex.
+#: How far the bone grows from its marrow into dark cortex, mm: the subchondral plate and the
+#: epiphyseal cortex of the knee are 1-2 mm thick, and partial volume with the tissue outside
+#: widens the dark rim, so the upper end. (Fat is dark in fat-suppressed images too: more would
+#: grow the bone into the fat around it.)
 CORTEX_MM = 2.0
 #: Longest cartilage ray, as a multiple of the template's thickness.
 RAY_FACTOR = 2.0
@@ -122,14 +125,26 @@ def grow_bone(subject: Volume, warped: np.ndarray, others: np.ndarray) -> np.nda
     """One bone by region growing from the warped template bone (module notes, step 3)."""
     from ..mri.segment import ball, grow_region, spacing_mm
 
+    from ..mri.surface import crop_box
+
+    if not warped.any():
+        raise SkelError("the registered template leaves no voxel of this bone in the subject",
+                        field="--template-labels")
     spacing = spacing_mm(subject.affine)
+    # everything happens within the warped bone's box, grown by the margin and the filters' reach
+    reach = int(np.ceil((MARGIN_MM + CORTEX_MM) / spacing.min())) + 4
+    box = crop_box(warped, margin=reach)
+    start = np.array([b.start for b in box])
+    affine = np.array(subject.affine, float)
+    affine[:3, 3] = affine[:3, :3] @ start + affine[:3, 3]
+    local = Volume(np.asarray(subject.data)[box], affine)
+    warped, others = warped[box], others[box]
     depth = _voxel_ball_distance(warped, spacing)
     seeds = depth >= min(SEED_DEPTH_MM, 0.5 * float(depth.max()))
-    if not seeds.any():
-        raise SkelError("the registered template leaves no voxel inside this bone",
-                        field="--template-labels")
     within = ndimage.binary_dilation(warped, structure=ball(MARGIN_MM, spacing)) & ~others
-    return grow_region(subject, seeds, within=within, cortex_mm=CORTEX_MM)
+    region = np.zeros(subject.shape, bool)
+    region[box] = grow_region(local, seeds, within=within, cortex_mm=CORTEX_MM)
+    return region
 
 
 def interface(bone: Mesh, cartilage: np.ndarray, grid: Volume, max_mm: float = 8.0):

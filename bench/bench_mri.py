@@ -1,0 +1,208 @@
+"""The MRI pipeline end to end (`core.pipeline.mri.segment_knee`), scored against labels.
+
+Cases
+-----
+* semi-synthetic from the shared OAI label maps (real anatomy, DESS-like intensities made by
+  `core.synth.mri.dess_from_labels`): template = one knee, subject = the other, both ways;
+* the synthetic protocol phantom (`core.synth.mri.knee_phantom`): subject and a template of
+  another shape; also the gadolinium marker centres;
+* the real DESS knee (no manual labels): femoral cartilage volume and mean thickness beside what
+  pyKNEEr reported (8716 mm^3, 1.93 mm), and a PNG of sagittal slices with the contours.
+
+Scores: Dice per structure; mean symmetric surface distance per bone (mm, between vertices of
+the estimated and the true meshes); cartilage mean thickness error (mm: the estimate's mean
+thickness along the bone normals against the same measure on the true labels); time and the
+process' peak memory after the case.
+"""
+
+from __future__ import annotations
+
+import os
+import resource
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+from scipy import ndimage
+from scipy.spatial import cKDTree
+
+from common import RESULTS, report
+from core.io import read_volume
+from core.mri.surface import mesh_from_mask
+from core.pipeline.mri import CARTILAGE_OF, STRUCTURES, interface, segment_knee
+from core.types import Volume
+
+DATA = Path(os.environ.get("SKEL_DATA", Path(__file__).resolve().parents[2] / "shared" / "data"))
+OAI = DATA / "knee_labels_oai"
+TARGETS = {"bone Dice": 0.97, "cartilage Dice": 0.85, "thickness error mm": 0.2}
+PYKNEER = {"volume_mm3": 8716.0, "mean_mm": 1.93}
+
+
+def oai_labels(name: str) -> Volume:
+    """An OAI label map with the lesion codes (7-9, inside bones) given to the nearest of 1-6."""
+    volume = read_volume(OAI / f"{name}_labels.nii.gz")
+    data = np.asarray(volume.data).astype(np.uint8)
+    lesion = data > 6
+    if lesion.any():
+        _, index = ndimage.distance_transform_edt(lesion | (data == 0), return_indices=True)
+        data = np.where(lesion, data[tuple(index)], data)
+    return Volume(data, volume.affine)
+
+
+def dice(a: np.ndarray, b: np.ndarray) -> float:
+    total = np.count_nonzero(a) + np.count_nonzero(b)
+    return 2.0 * np.count_nonzero(a & b) / total if total else float("nan")
+
+
+def surface_distance(a, b) -> float:
+    """Mean symmetric vertex-to-nearest-vertex distance between two meshes, mm."""
+    ab, _ = cKDTree(b.vertices).query(a.vertices)
+    ba, _ = cKDTree(a.vertices).query(b.vertices)
+    return float((ab.sum() + ba.sum()) / (len(ab) + len(ba)))
+
+
+def true_thickness(labels: Volume, bone: int, cartilage: int) -> float:
+    data = np.asarray(labels.data)
+    mesh = mesh_from_mask(data == bone, labels.affine)
+    _, _, thickness = interface(mesh, data == cartilage, labels)
+    return float(thickness.mean())
+
+
+def peak_rss_gb() -> float:
+    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024 ** 2
+
+
+def score(case: str, result, truth: Volume, seconds: float) -> list[dict]:
+    estimate = np.asarray(result.labels.data)
+    expected = np.asarray(truth.data)
+    rows = []
+    for code, name in STRUCTURES.items():
+        row = {"case": case, "structure": name,
+               "dice": dice(estimate == code, expected == code)}
+        if code in CARTILAGE_OF and name in result.meshes:
+            row["surface_mm"] = surface_distance(result.meshes[name],
+                                                 mesh_from_mask(expected == code, truth.affine))
+        else:
+            row["surface_mm"] = float("nan")
+        if code in CARTILAGE_OF.values() and name in result.thickness:
+            bone = next(b for b, c in CARTILAGE_OF.items() if c == code)
+            row["thickness_mm"] = result.thickness[name]["mean_mm"]
+            row["thickness_error_mm"] = abs(row["thickness_mm"]
+                                            - true_thickness(truth, bone, code))
+        else:
+            row["thickness_mm"] = row["thickness_error_mm"] = float("nan")
+        row["seconds"] = seconds
+        row["peak_rss_gb"] = peak_rss_gb()
+        rows.append(row)
+    return rows
+
+
+def timed(fn):
+    start = time.perf_counter()
+    out = fn()
+    return out, time.perf_counter() - start
+
+
+def semi_synthetic() -> list[dict]:
+    from core.synth.mri import dess_from_labels
+
+    rows = []
+    for template_name, subject_name, seeds in (("9014797_00m", "9099363_00m", (1, 2)),
+                                               ("9099363_00m", "9014797_00m", (3, 4))):
+        template_labels, subject_labels = oai_labels(template_name), oai_labels(subject_name)
+        template = dess_from_labels(template_labels, seed=seeds[0])
+        subject = dess_from_labels(subject_labels, seed=seeds[1])
+        result, seconds = timed(lambda: segment_knee(subject, template, template_labels))
+        rows += score(f"OAI {template_name} -> {subject_name}", result, subject_labels,
+                      seconds)
+    return rows
+
+
+def phantom() -> tuple[list[dict], list[dict]]:
+    from core.synth.mri import knee_phantom
+
+    subject = knee_phantom(seed=0, variant="subject")
+    template = knee_phantom(seed=1, variant="template")
+    result, seconds = timed(lambda: segment_knee(subject.volume, template.volume,
+                                                 template.labels,
+                                                 markers=len(subject.markers_mm)))
+    rows = score("phantom", result, subject.labels, seconds)
+    found = result.markers_mm
+    distance, _ = cKDTree(found).query(subject.markers_mm)
+    markers = [{"case": "phantom", "markers": len(subject.markers_mm), "found": len(found),
+                "mean_error_mm": float(distance.mean()), "max_error_mm": float(distance.max()),
+                "target_mm": 0.3}]
+    return rows, markers
+
+
+def real_dess() -> list[dict]:
+    from core.synth.mri import dess_from_labels
+
+    folder = DATA / "knee_mri_dess" / "dicom_echo1"
+    subject = read_volume(folder)
+    template_labels = oai_labels("9014797_00m")
+    template = dess_from_labels(template_labels, seed=5)
+    result, seconds = timed(lambda: segment_knee(subject, template, template_labels))
+    femoral = result.thickness.get("femoral_cartilage", {})
+    contours(subject, result.labels, RESULTS / "mri_dess_contours.png")
+    return [{"case": "real DESS (pyKNEEr example 2)",
+             "femoral_cartilage_mm3": femoral.get("volume_mm3", float("nan")),
+             "pykneer_mm3": PYKNEER["volume_mm3"],
+             "mean_thickness_mm": femoral.get("mean_mm", float("nan")),
+             "pykneer_mm": PYKNEER["mean_mm"], "seconds": seconds,
+             "peak_rss_gb": peak_rss_gb()}]
+
+
+def contours(volume: Volume, labels: Volume, path: Path, n: int = 4) -> None:
+    """Sagittal slices through the femoral cartilage with every structure's contour."""
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    data, lab = np.asarray(volume.data, float), np.asarray(labels.data)
+    # the sagittal axis: the voxel axis most aligned with world x (left-right)
+    axis = int(np.argmax(np.abs(np.asarray(volume.affine)[0, :3])))
+    hits = np.flatnonzero(np.moveaxis(lab == 2, axis, 0).any(axis=(1, 2)))
+    picks = np.linspace(hits[0], hits[-1], n + 2)[1:-1].astype(int) if hits.size \
+        else np.linspace(0, data.shape[axis] - 1, n + 2)[1:-1].astype(int)
+    fig, axes = plt.subplots(1, n, figsize=(4 * n, 4.4))
+    colours = {1: "tab:blue", 2: "tab:red", 3: "tab:green", 4: "tab:orange", 5: "tab:purple",
+               6: "tab:pink"}
+    for ax, index in zip(axes, picks):
+        image = np.take(data, index, axis=axis)
+        ax.imshow(image.T, cmap="gray", origin="lower",
+                  vmax=np.percentile(data, 99.5))
+        for code, colour in colours.items():
+            mask = np.take(lab, index, axis=axis) == code
+            if mask.any():
+                ax.contour(mask.T.astype(float), levels=[0.5], colors=colour, linewidths=0.8)
+        ax.set_title(f"slice {index}")
+        ax.axis("off")
+    handles = [plt.Line2D([], [], color=c, label=STRUCTURES[k]) for k, c in colours.items()]
+    fig.legend(handles=handles, loc="lower center", ncol=6, frameon=False)
+    fig.tight_layout(rect=(0, 0.06, 1, 1))
+    RESULTS.mkdir(exist_ok=True)
+    tmp = path.with_name(f".{path.name}.tmp.png")
+    fig.savefig(tmp, dpi=110)
+    plt.close(fig)
+    tmp.replace(path)
+
+
+def main() -> None:
+    rows = semi_synthetic()
+    phantom_rows, marker_rows = phantom()
+    rows += phantom_rows
+    report("mri_segmentation", "MRI pipeline: Dice, surface distance (mm), cartilage thickness "
+           f"(mm); targets {TARGETS}", rows, targets=TARGETS)
+    report("mri_markers_pipeline", "Gadolinium markers found by the pipeline (phantom)",
+           marker_rows)
+    if (DATA / "knee_mri_dess" / "dicom_echo1").is_dir():
+        report("mri_dess", "Real DESS knee: femoral cartilage beside pyKNEEr's report "
+               "(contours in bench/results/mri_dess_contours.png)", real_dess())
+    else:
+        print(f"real DESS knee not found under {DATA}", file=sys.stderr)
+
+
+if __name__ == "__main__":
+    main()
