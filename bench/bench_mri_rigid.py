@@ -12,11 +12,12 @@ the S-I axis of the scan: the template's shaft is longer than the subject's fiel
 with isotropic Gaussian noise of
 0.15 mm (half the in-plane voxel of the DESS scans), moved by a known transform: a rotation of
 10-30 deg about a random axis through the template's centroid and a shift of 10-30 mm in a random
-direction. Errors: the rotation angle of T_est^-1 T_true (deg) and the distance between the true
+direction (the first two trials of each bone exactly 30 deg and 30 mm). Errors: the rotation
+angle of T_est^-1 T_true (deg) and the distance between the true
 and estimated images of the template's centroid (mm; independent of where the scanner origin is).
 
 Methods, all from the same data, one thread each (OMP_NUM_THREADS=1 set below, before Open3D is
-imported):
+imported); wall and CPU time, shortest of 5 interleaved rounds:
 - ``skel moments``: `register_rigid` with its own initialisation (the race of 25 starts), total
   time.
 - ``skel from start``: `register_rigid(T_init=start)`, ``start`` = `initial_alignment` (the race's
@@ -37,6 +38,7 @@ resolution, gates from the point spacing, loss from the noise.
 from __future__ import annotations
 
 import os
+import time
 
 os.environ.setdefault("OMP_NUM_THREADS", "1")
 
@@ -46,7 +48,7 @@ from scipy.spatial import cKDTree  # noqa: E402
 from scipy.spatial.transform import Rotation  # noqa: E402
 from skimage.measure import marching_cubes  # noqa: E402
 
-from common import best_of, report  # noqa: E402
+from common import report  # noqa: E402
 from core.io import read_volume  # noqa: E402
 from core.mri.rigid import initial_alignment, register_rigid, surface_points  # noqa: E402
 
@@ -59,6 +61,7 @@ N_POINTS = 50_000
 NOISE_MM = 0.15
 KEEP_FRACTION = 0.75
 TRIALS = 6
+REPEAT = 5  # timing rounds per trial; the shortest counts (the least disturbed)
 TARGET_DEG, TARGET_MM = 0.5, 0.5
 
 
@@ -105,9 +108,10 @@ def trial_data(verts, faces, template, shaft, trial):
     keep = along_shaft < np.quantile(along_shaft, KEEP_FRACTION)
     points, normals = points[keep], normals[keep]
     axis, direction = rng.normal(size=(2, 3))
-    angle = np.radians(rng.uniform(10.0, 30.0))
-    R = Rotation.from_rotvec(angle * axis / np.linalg.norm(axis)).as_matrix()
-    t = centre - R @ centre + rng.uniform(10.0, 30.0) * direction / np.linalg.norm(direction)
+    # the first two trials at the limit, the others anywhere from 10 to 30 deg / mm
+    angle_deg, shift_mm = (30.0, 30.0) if trial < 2 else rng.uniform(10.0, 30.0, size=2)
+    R = Rotation.from_rotvec(np.radians(angle_deg) * axis / np.linalg.norm(axis)).as_matrix()
+    t = centre - R @ centre + shift_mm * direction / np.linalg.norm(direction)
     fixed = (points + rng.normal(scale=NOISE_MM, size=points.shape)) @ R.T + t
     return fixed, normals @ R.T, R, t, centre
 
@@ -117,7 +121,8 @@ def pose_errors(T, R, t, centre):
     return float(angle), float(np.linalg.norm(T[:3, :3] @ centre + T[:3, 3] - (R @ centre + t)))
 
 
-def open3d_icp(o3d, moving, moving_normals, fixed, fixed_normals, T0, distance_mm):
+def open3d_icp(o3d, moving, moving_normals, fixed, fixed_normals, T0, distance_mm, out, key):
+    """A callable running Open3D's point-to-plane ICP; it stores the transform in out[key]."""
     reg = o3d.pipelines.registration
     source = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(moving))
     source.normals = o3d.utility.Vector3dVector(moving_normals)
@@ -126,26 +131,41 @@ def open3d_icp(o3d, moving, moving_normals, fixed, fixed_normals, T0, distance_m
     estimation = reg.TransformationEstimationPointToPlane(reg.HuberLoss(k=1.345 * NOISE_MM))
     criteria = reg.ICPConvergenceCriteria(relative_fitness=1e-6, relative_rmse=1e-6,
                                           max_iteration=50)
-    out = {}
 
     def run():
-        out["T"] = np.asarray(reg.registration_icp(source, target, distance_mm, T0, estimation,
+        out[key] = np.asarray(reg.registration_icp(source, target, distance_mm, T0, estimation,
                                                    criteria).transformation)
-    return run, out
+    return run
+
+
+def timed(runs: dict, repeat: int) -> dict:
+    """Shortest wall and CPU (process) seconds of each callable over ``repeat`` rounds, the
+    callables interleaved so that a busy neighbour on the shared machine slows all of them alike.
+    CPU time counts every thread of the process, so a multi-threaded Open3D would not gain."""
+    best = {name: [np.inf, np.inf] for name in runs}
+    for _ in range(repeat):
+        for name, fn in runs.items():
+            wall, cpu = time.perf_counter(), time.process_time()
+            fn()
+            best[name][0] = min(best[name][0], time.perf_counter() - wall)
+            best[name][1] = min(best[name][1], time.process_time() - cpu)
+    return best
 
 
 def summarise(bone, method, errs, times):
     if not errs:
-        return {"bone": bone, "method": method, "trials": 0, "rot_err_deg_median": "absent",
-                "rot_err_deg_max": "absent", "trans_err_mm_median": "absent",
-                "trans_err_mm_max": "absent", "success": "absent", "time_s_median": "absent"}
+        absent = "absent (pip install open3d into the bench venv)"
+        return {"bone": bone, "method": method, "trials": 0, "rot_err_deg_median": absent,
+                "rot_err_deg_max": "", "trans_err_mm_median": "", "trans_err_mm_max": "",
+                "success": "", "wall_s_median": "", "cpu_s_median": ""}
     rot, trans = np.array(errs).T
+    wall, cpu = np.array(times).T
     return {"bone": bone, "method": method, "trials": len(errs),
             "rot_err_deg_median": float(np.median(rot)), "rot_err_deg_max": float(rot.max()),
             "trans_err_mm_median": float(np.median(trans)),
             "trans_err_mm_max": float(trans.max()),
             "success": f"{np.sum((rot <= TARGET_DEG) & (trans <= TARGET_MM))}/{len(errs)}",
-            "time_s_median": float(np.median(times))}
+            "wall_s_median": float(np.median(wall)), "cpu_s_median": float(np.median(cpu))}
 
 
 def main() -> None:
@@ -159,38 +179,40 @@ def main() -> None:
                                          "open3d from identity")}
         for trial in range(TRIALS):
             fixed, fixed_normals, R, t, centre = trial_data(verts, faces, template, shaft,
-                                                          trial)
-            box = {}
-            seconds = best_of(lambda: box.__setitem__("fit", register_rigid(
-                *template, fixed, fixed_normals)))
-            results["skel moments"][0].append(pose_errors(box["fit"].T_fixed_moving, R, t,
-                                                          centre))
-            results["skel moments"][1].append(seconds)
+                                                            trial)
             _, start = initial_alignment(*template, fixed, fixed_normals)
-            seconds = best_of(lambda: box.__setitem__("fit", register_rigid(
-                *template, fixed, fixed_normals, T_init=start)))
-            results["skel from start"][0].append(pose_errors(box["fit"].T_fixed_moving, R, t,
-                                                             centre))
-            results["skel from start"][1].append(seconds)
-            if o3d is None:
-                continue
-            spacing = float(np.median(cKDTree(fixed).query(fixed[::10], k=2)[0][:, 1]))
-            for method, T0, distance in (("open3d from start", start, 3.0 * spacing),
-                                         ("open3d from identity", np.eye(4), 10.0)):
-                run, out = open3d_icp(o3d, *template, fixed, fixed_normals, T0, distance)
-                seconds = best_of(run, repeat=3 if T0 is start else 1)
-                results[method][0].append(pose_errors(out["T"], R, t, centre))
-                results[method][1].append(seconds)
-            ratios.append(results["skel from start"][1][-1] / results["open3d from start"][1][-1])
+            out = {}
+            runs = {"skel moments": lambda: out.__setitem__("skel moments", register_rigid(
+                        *template, fixed, fixed_normals).T_fixed_moving),
+                    "skel from start": lambda: out.__setitem__("skel from start", register_rigid(
+                        *template, fixed, fixed_normals, T_init=start).T_fixed_moving)}
+            if o3d is not None:
+                spacing = float(np.median(cKDTree(fixed).query(fixed[::10], k=2)[0][:, 1]))
+                runs["open3d from start"] = open3d_icp(o3d, *template, fixed, fixed_normals,
+                                                       start, 3.0 * spacing, out,
+                                                       "open3d from start")
+            times = timed(runs, REPEAT)
+            if o3d is not None:  # slow and far from the point: once
+                times.update(timed({"open3d from identity": open3d_icp(
+                    o3d, *template, fixed, fixed_normals, np.eye(4), 10.0, out,
+                    "open3d from identity")}, 1))
+            for method, (wall, cpu) in times.items():
+                results[method][0].append(pose_errors(out[method], R, t, centre))
+                results[method][1].append((wall, cpu))
+            if o3d is not None:
+                ratios.append((times["skel from start"][0] / times["open3d from start"][0],
+                               times["skel from start"][1] / times["open3d from start"][1]))
         rows += [summarise(bone, method, *results[method]) for method in results]
     extra = {"points": N_POINTS, "noise_mm": NOISE_MM, "subject_kept_fraction": KEEP_FRACTION,
              "threads": os.environ.get("OMP_NUM_THREADS"),
              "open3d": None if o3d is None else o3d.__version__}
     if ratios:
-        extra["time_ratio_skel_over_open3d_from_start_median"] = float(np.median(ratios))
-        extra["time_ratio_skel_over_open3d_from_start_max"] = float(np.max(ratios))
-        print(f"time skel / open3d from the same start: median {np.median(ratios):.2f}, "
-              f"max {np.max(ratios):.2f} (target <= 1.0)")
+        wall, cpu = np.array(ratios).T
+        extra.update(ratio_wall_median=float(np.median(wall)), ratio_wall_max=float(wall.max()),
+                     ratio_cpu_median=float(np.median(cpu)), ratio_cpu_max=float(cpu.max()))
+        print(f"time skel / open3d from the same start (target <= 1.0): wall median "
+              f"{np.median(wall):.2f} max {wall.max():.2f}; CPU median {np.median(cpu):.2f} "
+              f"max {cpu.max():.2f}")
     else:
         print("open3d: absent (bench-only dependency; see README)")
     report("mri_rigid", f"Rigid surface registration, {N_POINTS} points, real femur/tibia, "

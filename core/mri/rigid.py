@@ -72,6 +72,10 @@ COARSE_POINTS = 5000
 COARSE_TOL_FACTOR = 10.0
 # A sigma of residuals below this (mm) counts as zero: noise-free data.
 SIGMA_FLOOR_MM = 1e-9
+# LM stops when an iteration lowers the cost by less than this fraction. Near the solution the
+# cost is N sigma^2 (noise) and a pose error delta adds ~N delta^2, so 1e-8 stops at
+# delta ~ 1e-4 sigma: far inside any accuracy that matters, and after 2 evaluations, not 3.
+FTOL = 1e-8
 
 
 @dataclass(frozen=True)
@@ -89,7 +93,7 @@ class RigidFit:
     n_iterations : int
         Outer ICP iterations of the refinement, all levels (the race not counted).
     converged : bool
-        Whether the last step moved every moving point by less than ``tol_mm``.
+        Whether the estimated distance to the ICP fixed point fell below ``tol_mm``.
     history : tuple of float
         Cost per outer iteration of the refinement: mean over the moving points in use of the
         squared point-to-plane residual truncated at ``TRUNCATE_RADII`` x the fixed RMS radius
@@ -210,9 +214,9 @@ def _lm_step(p, normals, q, sqrt_u):
     """The rigid increment (R, t) minimising the weighted point-to-plane cost, by LM.
 
     The weights enter as sqrt(u_i) n_i (the residual is linear in n_i). The problem is nearly
-    linear in the 6 parameters, so LM stops after 2-3 Jacobians on the relative cost test
-    (``ftol``); the step test (``xtol``) is relative to |x|, which tends to 0 as ICP converges,
-    so it is set loose and the cost test decides.
+    linear in the 6 parameters, so LM stops after 1-2 Jacobians on the relative cost test
+    (``FTOL``); the step test (``xtol``) is relative to |x|, which tends to 0 as ICP converges,
+    so it is left tight and the cost test decides.
     """
     c = p.mean(axis=0)
     y, base, weighted = p - c, c - q, normals * sqrt_u[:, None]
@@ -226,7 +230,7 @@ def _lm_step(p, normals, q, sqrt_u):
         return cache[key]
 
     sol = least_squares(lambda x: evaluate(x)[0], np.zeros(6), jac=lambda x: evaluate(x)[1],
-                        method="lm", ftol=1e-10, xtol=1e-10, gtol=1e-12, max_nfev=20)
+                        method="lm", ftol=FTOL, xtol=1e-10, gtol=1e-12, max_nfev=20)
     R = Rotation.from_rotvec(sol.x[:3]).as_matrix()
     step = np.eye(4)
     step[:3, :3] = R
@@ -322,14 +326,30 @@ def _moved(T, points, normals):
     return points @ T[:3, :3].T + T[:3, 3], normals @ T[:3, :3].T
 
 
+def _remaining_mm(moved_mm, last_moved_mm):
+    """Distance to the fixed point of a linearly converging iteration, from its last two steps.
+
+    Steps shrinking by rho per iteration leave sum_k moved rho^k = moved rho / (1 - rho) to go;
+    rho = moved / last_moved. With one step only, rho = 1/2 is assumed (remaining = moved);
+    steps that do not shrink leave an unbounded remainder.
+    """
+    if last_moved_mm is None:
+        return moved_mm
+    if not last_moved_mm > 0:
+        return 0.0 if moved_mm == 0 else np.inf
+    rho = moved_mm / last_moved_mm
+    return moved_mm * rho / (1.0 - rho) if rho < 1.0 else np.inf
+
+
 def _icp(fixed: _Fixed, p0, n0, T, opt: _Options, max_iter, gate_mm):
     """Outer ICP loop from T on the moving points p0 (normals n0).
 
-    Returns T, the iterations run, whether the last step was below ``opt.tol_mm``, the cost per
+    Returns T, the iterations run, whether the estimated distance to the ICP fixed point fell
+    below ``opt.tol_mm`` (see `_remaining_mm`), the cost per
     iteration, the last gate, and the pair mask and residuals the last step was computed from.
     """
     extent = float(np.max(np.linalg.norm(p0 - p0.mean(axis=0), axis=1)))
-    history, converged, it, ok, r = [], False, 0, None, None
+    history, converged, it, ok, r, last_moved = [], False, 0, None, None, None
     for it in range(1, max_iter + 1):
         p, n = _moved(T, p0, n0)
         idx, ok, d, r, gate_mm = _select(fixed, p, n, opt, gate_mm)
@@ -343,9 +363,10 @@ def _icp(fixed: _Fixed, p0, n0, T, opt: _Options, max_iter, gate_mm):
         c = p.mean(axis=0)
         moved = np.linalg.norm(step[:3, :3] @ c + step[:3, 3] - c) \
             + np.linalg.norm(step[:3, :3] - np.eye(3), 2) * extent
-        if moved < opt.tol_mm:
+        if _remaining_mm(moved, last_moved) < opt.tol_mm:
             converged = True
             break
+        last_moved = moved
     return T, it, converged, history, gate_mm, ok, r
 
 
@@ -475,8 +496,9 @@ def register_rigid(moving_mm, moving_normals, fixed_mm, fixed_normals, *, init: 
     max_normal_angle_deg : float
         Pairs whose normals differ by more are rejected.
     tol_mm : float
-        Converged when a step moves every moving point by less than this, mm (default 1 um, far
-        below any MRI voxel; the coarse level stops at 10 x this, the last level decides).
+        Converged when the distance still to go to the ICP fixed point, estimated from how the
+        last two steps shrank (largest displacement of a moving point), is below this, mm
+        (default 1 um, far below any MRI voxel; the coarse level stops at 10 x this).
     seed : int
         Seed of the random subsets (the result is deterministic for a seed).
 
