@@ -29,7 +29,8 @@ imported); wall and CPU time, shortest of 5 interleaved rounds:
   relative fitness and RMSE change 1e-6 or 50 iterations (Skel's max_iter).
 - ``open3d from identity``: the same, from the raw 10-30 deg / 10-30 mm offset (no
   initialisation), with a 10 mm correspondence distance: what the initialisation is for.
-Open3D is optional (a bench-only dependency): without it its rows say so.
+Open3D is optional (a bench-only dependency): without it its rows say so. A second table counts
+the successes of the default `register_rigid` from exactly 30 deg / 30 mm over 20 random axes.
 
 Nothing here is tuned to the data file: smoothing from the voxel size, noise from the scanner
 resolution, gates from the point spacing, loss from the noise.
@@ -61,6 +62,7 @@ N_POINTS = 50_000
 NOISE_MM = 0.15
 KEEP_FRACTION = 0.75
 TRIALS = 6
+BASIN_TRIALS = 20
 REPEAT = 5  # timing rounds per trial; the shortest counts (the least disturbed)
 TARGET_DEG, TARGET_MM = 0.5, 0.5
 
@@ -99,8 +101,8 @@ def bone_surface(volume, code):
     return verts, faces
 
 
-def trial_data(verts, faces, template, shaft, trial):
-    """The subject cloud of one trial and its true transform (R, t)."""
+def trial_data(verts, faces, template, shaft, trial, limit=False):
+    """The subject cloud of one trial and its true transform (R, t); ``limit``: 30 deg / 30 mm."""
     rng = np.random.default_rng(1000 + trial)
     points, normals = surface_points(verts, faces, N_POINTS, seed=2000 + trial)
     centre = template[0].mean(axis=0)
@@ -109,7 +111,7 @@ def trial_data(verts, faces, template, shaft, trial):
     points, normals = points[keep], normals[keep]
     axis, direction = rng.normal(size=(2, 3))
     # the first two trials at the limit, the others anywhere from 10 to 30 deg / mm
-    angle_deg, shift_mm = (30.0, 30.0) if trial < 2 else rng.uniform(10.0, 30.0, size=2)
+    angle_deg, shift_mm = (30.0, 30.0) if trial < 2 or limit else rng.uniform(10.0, 30.0, 2)
     R = Rotation.from_rotvec(np.radians(angle_deg) * axis / np.linalg.norm(axis)).as_matrix()
     t = centre - R @ centre + shift_mm * direction / np.linalg.norm(direction)
     fixed = (points + rng.normal(scale=NOISE_MM, size=points.shape)) @ R.T + t
@@ -168,13 +170,28 @@ def summarise(bone, method, errs, times):
             "wall_s_median": float(np.median(wall)), "cpu_s_median": float(np.median(cpu))}
 
 
+def basin(bone, verts, faces, template, shaft):
+    """Success of the default registration from exactly 30 deg / 30 mm, random axes."""
+    errs = []
+    for trial in range(BASIN_TRIALS):
+        fixed, fixed_normals, R, t, centre = trial_data(verts, faces, template, shaft,
+                                                        100 + trial, limit=True)
+        fit = register_rigid(*template, fixed, fixed_normals)
+        errs.append(pose_errors(fit.T_fixed_moving, R, t, centre))
+    rot, trans = np.array(errs).T
+    return {"bone": bone, "trials": BASIN_TRIALS, "rot_err_deg_max": float(rot.max()),
+            "trans_err_mm_max": float(trans.max()),
+            "success": f"{np.sum((rot <= TARGET_DEG) & (trans <= TARGET_MM))}/{BASIN_TRIALS}"}
+
+
 def main() -> None:
     o3d = load_open3d()
     volume = read_volume(LABELS)
-    rows, ratios = [], []
+    rows, ratios, basins = [], [], []
     for bone, (code, shaft) in BONES.items():
         verts, faces = bone_surface(volume, code)
         template = surface_points(verts, faces, N_POINTS, seed=1)
+        basins.append(basin(bone, verts, faces, template, shaft))
         results = {m: ([], []) for m in ("skel moments", "skel from start", "open3d from start",
                                          "open3d from identity")}
         for trial in range(TRIALS):
@@ -214,10 +231,12 @@ def main() -> None:
               f"{np.median(wall):.2f} max {wall.max():.2f}; CPU median {np.median(cpu):.2f} "
               f"max {cpu.max():.2f}")
     else:
-        print("open3d: absent (bench-only dependency; see README)")
+        print("open3d: absent (a bench-only dependency: pip install open3d into a separate venv)")
     report("mri_rigid", f"Rigid surface registration, {N_POINTS} points, real femur/tibia, "
            f"{TRIALS} known transforms each (10-30 deg, 10-30 mm), noise {NOISE_MM} mm, subject "
            f"cropped to {KEEP_FRACTION:.0%}", rows, **extra)
+    report("mri_rigid_basin", f"Rigid registration from exactly 30 deg / 30 mm (random axes and "
+           f"directions), init='moments', target {TARGET_DEG} deg / {TARGET_MM} mm", basins)
 
 
 if __name__ == "__main__":
