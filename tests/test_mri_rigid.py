@@ -176,8 +176,10 @@ def test_recovers_30_deg_30_mm_with_noise(bone, seed):
     assert len(fit.history) == fit.n_iterations
 
 
-def test_partial_overlap_template_shaft_longer_than_the_subject(bone):
-    """The subject's field of view cuts the shaft 30 mm lower than the template's."""
+@pytest.mark.parametrize("trim", [None, 0.7])
+def test_partial_overlap_template_shaft_longer_than_the_subject(bone, trim):
+    """The subject's field of view cuts the shaft 30 mm lower than the template's; with or
+    without trimming (keeping 70% of the gated pairs, below the true overlap of ~73%)."""
     sigma = 0.15
     points, normals = surface_points(*bone, 3000, seed=7)
     target, target_normals = surface_points(*bone, 3000, seed=8)
@@ -187,7 +189,7 @@ def test_partial_overlap_template_shaft_longer_than_the_subject(bone):
     rng = np.random.default_rng(7)
     fixed, fixed_normals = moved(target[keep] + rng.normal(scale=sigma, size=(keep.sum(), 3)),
                                  target_normals[keep], R, t)
-    fit = register_rigid(points, normals, fixed, fixed_normals)
+    fit = register_rigid(points, normals, fixed, fixed_normals, trim=trim)
     # only the overlap constrains the pose: bound from the moving points inside it
     inside = points[:, 2] < 35.0
     max_deg, max_mm = bounds(points[inside], normals[inside], sigma, target[keep])
