@@ -58,12 +58,15 @@ def to_world(index, affine) -> np.ndarray:
     return index @ affine[:3, :3].T + affine[:3, 3]
 
 
-def ball(radius_mm: float, spacing) -> np.ndarray:
-    """A boolean ball of ``radius_mm`` on a grid of the given spacing (at least 3 voxels wide)."""
-    half = np.maximum(1, np.floor(radius_mm / np.asarray(spacing, float)).astype(int))
-    axes = [np.arange(-h, h + 1) * s for h, s in zip(half, spacing)]
-    grid = np.meshgrid(*axes, indexing="ij")
-    return sum(g ** 2 for g in grid) <= max(radius_mm, float(np.min(spacing))) ** 2
+def dilate_mm(mask: np.ndarray, radius_mm: float, spacing) -> np.ndarray:
+    """Dilation by a ball of ``radius_mm`` (exact Euclidean distance, linear in voxels)."""
+    return ndimage.distance_transform_edt(~np.asarray(mask, bool), sampling=spacing) \
+        <= radius_mm
+
+
+def erode_mm(mask: np.ndarray, radius_mm: float, spacing) -> np.ndarray:
+    """Erosion by a ball of ``radius_mm``: voxels farther than that from the outside."""
+    return ndimage.distance_transform_edt(np.asarray(mask, bool), sampling=spacing) > radius_mm
 
 
 def gradient_magnitude(data: np.ndarray, spacing, sigma_vox: float = 1.0) -> np.ndarray:
@@ -186,10 +189,13 @@ def grow_region(volume: Volume, seeds, *, tolerance: float = TOLERANCE,
             window &= within
         region |= ndimage.binary_dilation(region, iterations=2) & window
     if close_mm > 0:
-        region = ndimage.binary_closing(region, structure=ball(close_mm, spacing))
+        # padded so that a region touching the border is not eroded from outside the grid
+        pad = int(np.ceil(close_mm / spacing.min())) + 1
+        closed = erode_mm(dilate_mm(np.pad(region, pad), close_mm, spacing), close_mm, spacing)
+        region = closed[(slice(pad, -pad),) * 3]
     region = ndimage.binary_fill_holes(region)
     if cortex_mm > 0:
-        shell = ndimage.binary_dilation(region, structure=ball(cortex_mm, spacing))
+        shell = dilate_mm(region, cortex_mm, spacing)
         darker = data < low
         if within is not None:
             darker &= within
@@ -198,5 +204,5 @@ def grow_region(volume: Volume, seeds, *, tolerance: float = TOLERANCE,
     return region
 
 
-__all__ = ["grow_region", "spacing_mm", "to_voxels", "to_world", "ball", "gradient_magnitude",
+__all__ = ["grow_region", "dilate_mm", "erode_mm", "spacing_mm", "to_voxels", "to_world", "gradient_magnitude",
            "TOLERANCE", "CLOSE_MM"]

@@ -123,7 +123,7 @@ def _voxel_ball_distance(mask: np.ndarray, spacing) -> np.ndarray:
 
 def grow_bone(subject: Volume, warped: np.ndarray, others: np.ndarray) -> np.ndarray:
     """One bone by region growing from the warped template bone (module notes, step 3)."""
-    from ..mri.segment import ball, grow_region, spacing_mm
+    from ..mri.segment import dilate_mm, grow_region, spacing_mm
 
     from ..mri.surface import crop_box
 
@@ -141,7 +141,7 @@ def grow_bone(subject: Volume, warped: np.ndarray, others: np.ndarray) -> np.nda
     warped, others = warped[box], others[box]
     depth = _voxel_ball_distance(warped, spacing)
     seeds = depth >= min(SEED_DEPTH_MM, 0.5 * float(depth.max()))
-    within = ndimage.binary_dilation(warped, structure=ball(MARGIN_MM, spacing)) & ~others
+    within = dilate_mm(warped, MARGIN_MM, spacing) & ~others
     region = np.zeros(subject.shape, bool)
     region[box] = grow_region(local, seeds, within=within, cortex_mm=CORTEX_MM)
     return region
