@@ -189,6 +189,27 @@ def contours(volume: Volume, labels: Volume, path: Path, n: int = 4) -> None:
     tmp.replace(path)
 
 
+def meshing_speed() -> list[dict]:
+    """Per-bone meshing on its crop against one whole-volume marching-cubes call (same mask)."""
+    from skimage.measure import marching_cubes
+
+    from common import best_of
+
+    labels = oai_labels("9014797_00m")
+    data = np.asarray(labels.data)
+    rows = []
+    for code in CARTILAGE_OF:
+        mask = data == code
+        whole = best_of(lambda: marching_cubes(mask.astype(np.float32), 0.5), repeat=2)
+        crop = best_of(lambda: mesh_from_mask(mask, labels.affine, smooth_iterations=0),
+                       repeat=2)
+        smooth = best_of(lambda: mesh_from_mask(mask, labels.affine), repeat=2)
+        rows.append({"bone": STRUCTURES[code], "whole_volume_mc_s": whole,
+                     "crop_mc_s": crop, "ratio": crop / whole, "target_ratio": 0.3,
+                     "with_taubin_s": smooth})
+    return rows
+
+
 def main() -> None:
     rows = semi_synthetic()
     phantom_rows, marker_rows = phantom()
@@ -197,6 +218,8 @@ def main() -> None:
            f"(mm); targets {TARGETS}", rows, targets=TARGETS)
     report("mri_markers_pipeline", "Gadolinium markers found by the pipeline (phantom)",
            marker_rows)
+    report("mri_meshing", "Meshing one bone on its crop against one whole-volume marching "
+           "cubes (OAI 160x384x384)", meshing_speed())
     if (DATA / "knee_mri_dess" / "dicom_echo1").is_dir():
         report("mri_dess", "Real DESS knee: femoral cartilage beside pyKNEEr's report "
                "(contours in bench/results/mri_dess_contours.png)", real_dess())

@@ -7,7 +7,9 @@ cortex in fat-suppressed and DESS images). From seed voxels inside it:
 
 1. the intensity window is the seeds' robust statistics, ``median +- tolerance * sd`` with
    ``sd = 1.4826 MAD`` over the seeds and their 26 neighbours (a Gaussian's sd when the seeds are
-   marrow and the noise Gaussian);
+   marrow and the noise Gaussian), sigma-clipped: seeds outside the window are dropped and the
+   statistics recomputed until they settle, so that seeds a registration put in the wrong tissue
+   (cartilage, another bone) do not widen the window;
 2. a voxel may join when its intensity is in the window and, with a gradient stop, the image
    gradient there (Gaussian derivatives at one voxel, in intensity per mm) is below
    ``gradient_stop``; the default stop is a change of the whole window width within 1 mm, an edge
@@ -35,6 +37,8 @@ from ..types import Volume
 
 #: Window half-width in seed standard deviations (2.5 sd admits 98.8% of Gaussian marrow).
 TOLERANCE = 2.5
+#: Rounds of sigma clipping of the seed intensities (seeds that fell into another tissue).
+CLIP_ROUNDS = 10
 #: Closing radius that fills vessels and noise holes, mm.
 CLOSE_MM = 1.0
 
@@ -117,13 +121,19 @@ def _window(data: np.ndarray, index: np.ndarray, tolerance: float) -> tuple[floa
     near = (index[:, None, :] + offsets[None]).reshape(-1, 3)
     near = np.clip(near, 0, np.array(data.shape) - 1)
     values = data[tuple(near.T)].astype(float)
-    centre = float(np.median(values))
-    sd = 1.4826 * float(np.median(np.abs(values - centre)))
-    if sd == 0.0:
-        sd = float(np.std(values))
-    if sd == 0.0:
-        raise SkelError(f"the image is constant ({centre:g}) around the seeds; expected marrow "
-                        "with noise and an edge", field="Volume.data")
+    keep = np.ones(values.shape, bool)
+    for _ in range(CLIP_ROUNDS):
+        centre = float(np.median(values[keep]))
+        sd = 1.4826 * float(np.median(np.abs(values[keep] - centre)))
+        if sd == 0.0:
+            sd = float(np.std(values[keep]))
+        if sd == 0.0:
+            raise SkelError(f"the image is constant ({centre:g}) around the seeds; expected "
+                            "marrow with noise and an edge", field="Volume.data")
+        inside = np.abs(values - centre) <= tolerance * sd
+        if np.array_equal(inside, keep) or inside.sum() < 10:
+            break
+        keep = inside
     return centre - tolerance * sd, centre + tolerance * sd
 
 

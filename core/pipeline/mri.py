@@ -4,8 +4,9 @@ The template is another knee: a scan with manual labels in the OAI codes (1 femu
 cartilage, 3 tibia, 4 tibial cartilage, 5 patella, 6 patellar cartilage). The steps, each in
 `core.mri`:
 
-1. pre-alignment: the template's foreground (Otsu) centroid onto the subject's, no rotation (both
-   scans in patient coordinates, RAS);
+1. pre-alignment: an affine registration of the template scan to the subject's by intensity
+   least squares, coarse to fine (`core.mri.affine`), which takes out position, size and a few
+   degrees of rotation;
 2. elastic registration of the template scan to the subject's (`core.mri.elastic`), and the
    template's labels warped with it;
 3. each bone by region growing in the subject (`core.mri.segment`): seeds are the warped bone
@@ -116,6 +117,15 @@ def prealign(subject: Volume, template: Volume) -> np.ndarray:
     return T
 
 
+def rigid_part(T: np.ndarray) -> np.ndarray:
+    """The rotation of an affine's polar decomposition, with its translation."""
+    U, _, Vt = np.linalg.svd(T[:3, :3])
+    R = U @ np.diag([1.0, 1.0, np.linalg.det(U @ Vt)]) @ Vt
+    out = np.eye(4)
+    out[:3, :3], out[:3, 3] = R, T[:3, 3]
+    return out
+
+
 def _voxel_ball_distance(mask: np.ndarray, spacing) -> np.ndarray:
     """Distance (mm) from each voxel inside ``mask`` to its outside."""
     return ndimage.distance_transform_edt(mask, sampling=spacing)
@@ -216,6 +226,7 @@ def segment_knee(subject: Volume, template: Volume, template_labels: Volume, *,
         ``progress(step, done, total)``.
     """
     from ..mri.cartilage import find_outer_surface, shell_mask, thickness_summary
+    from ..mri.affine import register_affine
     from ..mri.elastic import jacobian_determinant, register_elastic, resample, warp_volume
     from ..mri.rigid import register_rigid
     from ..mri.surface import mesh_from_mask
@@ -223,7 +234,7 @@ def segment_knee(subject: Volume, template: Volume, template_labels: Volume, *,
     check_inputs(subject, template, template_labels)
     total = 6
     _progress(progress, "pre-alignment", 0, total)
-    T_subject_template = prealign(subject, template)
+    T_subject_template = register_affine(template, subject)
     moving = resample(template, subject, T_fixed_moving=T_subject_template, order=1)
     labels_moving = resample(template_labels, subject, T_fixed_moving=T_subject_template,
                              order=0)
@@ -253,8 +264,8 @@ def segment_knee(subject: Volume, template: Volume, template_labels: Volume, *,
                                                template.affine, name=STRUCTURES[code])
         source = template_meshes[code]
         fit = register_rigid(source.vertices, source.normals, meshes[STRUCTURES[code]].vertices,
-                             meshes[STRUCTURES[code]].normals, init="identity",
-                             T_init=T_subject_template)
+                             meshes[STRUCTURES[code]].normals,
+                             T_init=rigid_part(T_subject_template))
         rigid[STRUCTURES[code]] = {"rms_mm": float(fit.rms_mm),
                                    "inlier_fraction": float(fit.inlier_fraction),
                                    "T_subject_template": np.asarray(fit.T_fixed_moving).tolist()}

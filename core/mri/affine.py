@@ -1,0 +1,119 @@
+"""Affine pre-alignment of two scans by intensity least squares, coarse to fine.
+
+The elastic registration (`core.mri.elastic`) captures displacements up to about its coarsest
+voxel (8 mm); two knees in two scanners differ by more: position in the field of view, size
+(5-10% between adults) and a few degrees of flexion and rotation. This step removes that part.
+
+The model
+---------
+For fixed-image points x (world mm) the moving image is sampled at ``y = A (x - c_f) + c_m + u``:
+``A`` is a rotation (rotation vector w) for the rigid stage and a general 3 x 3 matrix for the
+affine stage, ``c_f`` and ``c_m`` the images' foreground centroids (Otsu), ``u`` a translation.
+Both images are averaged over blocks of the level's voxel size and standardised (median and MAD
+of the fixed foreground; the moving histogram matched to the fixed one), and
+
+    min  sum_x rho( M_s(y(x)) - F_s(x) )
+
+over a grid of the level's spacing on the fixed foreground grown by 10 mm, rho a soft-L1 loss
+of scale 1 (robust to tissue that one scan has and the other lacks), by
+`scipy.optimize.least_squares` ("trf", finite-difference Jacobian: 6 or 12 parameters). Levels:
+rigid at 6 mm then 3 mm, affine at 3 mm. The result is ``T_fixed_moving``, the inverse map
+(moving world -> fixed world), as `core.mri.elastic.resample` expects.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+from scipy import ndimage
+from scipy.optimize import least_squares
+from scipy.spatial.transform import Rotation
+from skimage.exposure import match_histograms
+from skimage.filters import threshold_otsu
+from skimage.transform import downscale_local_mean
+
+from ..types import Volume
+from .segment import spacing_mm, to_voxels, to_world
+
+#: (stage, level spacing in mm) coarse to fine.
+LEVELS = (("rigid", 6.0), ("rigid", 3.0), ("affine", 3.0))
+
+
+def _foreground(volume: Volume) -> np.ndarray:
+    data = np.asarray(volume.data, np.float32)
+    return data > threshold_otsu(data[::2, ::2, ::2])
+
+
+def _centroid_mm(volume: Volume, mask: np.ndarray) -> np.ndarray:
+    return to_world(np.argwhere(mask).mean(axis=0)[None], volume.affine)[0]
+
+
+def _standardise(data: np.ndarray, mask: np.ndarray) -> np.ndarray:
+    centre = float(np.median(data[mask]))
+    scale = 1.4826 * float(np.median(np.abs(data[mask] - centre))) or 1.0
+    return (data - centre) / scale
+
+
+def _coarse(volume: Volume, mask: np.ndarray, level_mm: float):
+    """The image and its foreground averaged over blocks of about ``level_mm`` (the block mean
+    is the anti-aliasing filter), with the affine of the block grid."""
+    step = np.maximum(1, np.round(level_mm / spacing_mm(volume.affine)).astype(int))
+    data = downscale_local_mean(np.asarray(volume.data, np.float32), tuple(step))
+    inside = downscale_local_mean(mask.astype(np.float32), tuple(step)) >= 0.5
+    affine = np.array(volume.affine, float)
+    affine[:3, 3] = affine[:3, :3] @ ((step - 1) / 2.0) + affine[:3, 3]   # block centres
+    affine[:3, :3] = affine[:3, :3] * step
+    return Volume(data, affine), inside
+
+
+def _matrix(params: np.ndarray, stage: str) -> np.ndarray:
+    if stage == "rigid":
+        return Rotation.from_rotvec(params[:3]).as_matrix()
+    return np.eye(3) + params[:9].reshape(3, 3)
+
+
+def register_affine(moving: Volume, fixed: Volume, *, levels=LEVELS) -> np.ndarray:
+    """``T_fixed_moving`` (4 x 4) aligning ``moving`` to ``fixed`` (module notes)."""
+    mask_m, mask_f = _foreground(moving), _foreground(fixed)
+    c_m, c_f = _centroid_mm(moving, mask_m), _centroid_mm(fixed, mask_f)
+    A, u = np.eye(3), np.zeros(3)
+    for stage, level in levels:
+        fixed_c, inside_f = _coarse(fixed, mask_f, level)
+        moving_c, inside_m = _coarse(moving, mask_m, level)
+        F = _standardise(np.asarray(fixed_c.data), inside_f)
+        M = match_histograms(np.asarray(moving_c.data), F)
+        grown = ndimage.distance_transform_edt(~inside_f, sampling=spacing_mm(fixed_c.affine))
+        index = np.argwhere(grown <= 10.0)
+        f = F[tuple(index.T)]
+        d = to_world(index, fixed_c.affine) - c_f
+
+        def residual(p, stage=stage, d=d, f=f, M=M, affine=moving_c.affine):
+            y = d @ _matrix(p, stage).T + c_m + p[-3:]
+            return ndimage.map_coordinates(M, to_voxels(y, affine).T, order=1,
+                                           mode="nearest") - f
+
+        if stage == "rigid":
+            p0 = np.r_[Rotation.from_matrix(_nearest_rotation(A)).as_rotvec(), u]
+            scale = np.r_[np.full(3, 0.05), np.full(3, level)]
+        else:
+            p0 = np.r_[(A - np.eye(3)).ravel(), u]
+            scale = np.r_[np.full(9, 0.05), np.full(3, level)]
+        fit = least_squares(residual, p0, loss="soft_l1", f_scale=1.0, x_scale=scale,
+                            diff_step=1e-3, max_nfev=60)
+        A, u = _matrix(fit.x, stage), fit.x[-3:]
+    # y = A (x - c_f) + c_m + u maps fixed -> moving; its inverse is T_fixed_moving
+    T_moving_fixed = np.eye(4)
+    T_moving_fixed[:3, :3] = A
+    T_moving_fixed[:3, 3] = c_m + u - A @ c_f
+    return np.linalg.inv(T_moving_fixed)
+
+
+def _nearest_rotation(A: np.ndarray) -> np.ndarray:
+    U, _, Vt = np.linalg.svd(A)
+    R = U @ Vt
+    if np.linalg.det(R) < 0:
+        U[:, -1] *= -1
+        R = U @ Vt
+    return R
+
+
+__all__ = ["register_affine", "LEVELS"]
