@@ -98,6 +98,22 @@ def score(case: str, result, truth: Volume, seconds: float) -> list[dict]:
     return rows
 
 
+#: Seconds per pipeline step of every case run, filled by `stages`.
+STAGES: list[dict] = []
+
+
+def stages(case: str):
+    """A progress callback that records the time of each step of `segment_knee`."""
+    last = {"step": None, "t": time.perf_counter()}
+
+    def progress(step, done, total):
+        now = time.perf_counter()
+        if last["step"] is not None:
+            STAGES.append({"case": case, "step": last["step"], "seconds": now - last["t"]})
+        last.update(step=step, t=now)
+    return progress
+
+
 def timed(fn):
     start = time.perf_counter()
     out = fn()
@@ -113,9 +129,10 @@ def semi_synthetic() -> list[dict]:
         template_labels, subject_labels = oai_labels(template_name), oai_labels(subject_name)
         template = dess_from_labels(template_labels, seed=seeds[0])
         subject = dess_from_labels(subject_labels, seed=seeds[1])
-        result, seconds = timed(lambda: segment_knee(subject, template, template_labels))
-        rows += score(f"OAI {template_name} -> {subject_name}", result, subject_labels,
-                      seconds)
+        case = f"OAI {template_name} -> {subject_name}"
+        result, seconds = timed(lambda: segment_knee(subject, template, template_labels,
+                                                     progress=stages(case)))
+        rows += score(case, result, subject_labels, seconds)
     return rows
 
 
@@ -126,7 +143,8 @@ def phantom() -> tuple[list[dict], list[dict]]:
     template = knee_phantom(seed=1, variant="template")
     result, seconds = timed(lambda: segment_knee(subject.volume, template.volume,
                                                  template.labels,
-                                                 markers=len(subject.markers_mm)))
+                                                 markers=len(subject.markers_mm),
+                                                 progress=stages("phantom")))
     rows = score("phantom", result, subject.labels, seconds)
     found = result.markers_mm
     distance, _ = cKDTree(found).query(subject.markers_mm)
@@ -143,7 +161,8 @@ def real_dess() -> list[dict]:
     subject = read_volume(folder)
     template_labels = oai_labels("9014797_00m")
     template = dess_from_labels(template_labels, seed=5)
-    result, seconds = timed(lambda: segment_knee(subject, template, template_labels))
+    result, seconds = timed(lambda: segment_knee(subject, template, template_labels,
+                                                 progress=stages("real DESS")))
     femoral = result.thickness.get("femoral_cartilage", {})
     contours(subject, result.labels, RESULTS / "mri_dess_contours.png")
     return [{"case": "real DESS (pyKNEEr example 2)",
@@ -225,6 +244,7 @@ def main() -> None:
                "(contours in bench/results/mri_dess_contours.png)", real_dess())
     else:
         print(f"real DESS knee not found under {DATA}", file=sys.stderr)
+    report("mri_stages", "Seconds per step of the pipeline", STAGES)
 
 
 if __name__ == "__main__":

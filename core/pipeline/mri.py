@@ -56,6 +56,9 @@ MARGIN_MM = 4.0
 CORTEX_MM = 2.0
 #: Longest cartilage ray, as a multiple of the template's thickness.
 RAY_FACTOR = 2.0
+#: Surface points per bone for the rigid fit (a bone's surface is ~10^4-10^5 mm^2: one point per
+#: 1-5 mm^2, denser than the voxels of the coarsest scans).
+RIGID_POINTS = 20000
 #: An interface point of the template maps onto the subject's bone surface within this, mm.
 MATCH_MM = 3.0
 
@@ -228,7 +231,7 @@ def segment_knee(subject: Volume, template: Volume, template_labels: Volume, *,
     from ..mri.cartilage import find_outer_surface, shell_mask, thickness_summary
     from ..mri.affine import register_affine
     from ..mri.elastic import jacobian_determinant, register_elastic, resample, warp_volume
-    from ..mri.rigid import register_rigid
+    from ..mri.rigid import register_rigid, surface_points
     from ..mri.surface import mesh_from_mask
 
     check_inputs(subject, template, template_labels)
@@ -262,9 +265,9 @@ def segment_knee(subject: Volume, template: Volume, template_labels: Volume, *,
                                                   name=STRUCTURES[code])
         template_meshes[code] = mesh_from_mask(np.asarray(template_labels.data) == code,
                                                template.affine, name=STRUCTURES[code])
-        source = template_meshes[code]
-        fit = register_rigid(source.vertices, source.normals, meshes[STRUCTURES[code]].vertices,
-                             meshes[STRUCTURES[code]].normals,
+        source, target = template_meshes[code], meshes[STRUCTURES[code]]
+        fit = register_rigid(*surface_points(source.vertices, source.faces, RIGID_POINTS),
+                             *surface_points(target.vertices, target.faces, RIGID_POINTS),
                              T_init=rigid_part(T_subject_template))
         rigid[STRUCTURES[code]] = {"rms_mm": float(fit.rms_mm),
                                    "inlier_fraction": float(fit.inlier_fraction),
