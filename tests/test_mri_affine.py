@@ -43,3 +43,14 @@ def test_recovers_a_known_affine_within_a_fraction_of_a_voxel():
     est_moving = points @ inverse_est[:3, :3].T + inverse_est[:3, 3]
     error = np.linalg.norm(true_moving - est_moving, axis=1)
     assert np.sqrt(np.mean(error ** 2)) < 1.5
+
+
+def test_the_mirror_image_of_the_other_side_fits_better():
+    """A left knee given as template for a right one: its mirror has the lower cost."""
+    from core.mri.affine import mirrored
+
+    fixed, _ = phantom(np.random.default_rng(1))
+    other_side = mirrored(fixed)
+    _, cost_as_given = register_affine(other_side, fixed, return_cost=True)
+    _, cost_mirrored = register_affine(mirrored(other_side), fixed, return_cost=True)
+    assert cost_mirrored < 0.5 * cost_as_given

@@ -71,8 +71,10 @@ def _matrix(params: np.ndarray, stage: str) -> np.ndarray:
     return np.eye(3) + params[:9].reshape(3, 3)
 
 
-def register_affine(moving: Volume, fixed: Volume, *, levels=LEVELS) -> np.ndarray:
-    """``T_fixed_moving`` (4 x 4) aligning ``moving`` to ``fixed`` (module notes)."""
+def register_affine(moving: Volume, fixed: Volume, *, levels=LEVELS,
+                    return_cost: bool = False):
+    """``T_fixed_moving`` (4 x 4) aligning ``moving`` to ``fixed`` (module notes); with
+    ``return_cost`` also the final robust cost per sample point (to compare candidates)."""
     mask_m, mask_f = _foreground(moving), _foreground(fixed)
     c_m, c_f = _centroid_mm(moving, mask_m), _centroid_mm(fixed, mask_f)
     A, u = np.eye(3), np.zeros(3)
@@ -100,11 +102,18 @@ def register_affine(moving: Volume, fixed: Volume, *, levels=LEVELS) -> np.ndarr
         fit = least_squares(residual, p0, loss="soft_l1", f_scale=1.0, x_scale=scale,
                             diff_step=1e-3, max_nfev=60)
         A, u = _matrix(fit.x, stage), fit.x[-3:]
+        cost = float(fit.cost) / len(f)
     # y = A (x - c_f) + c_m + u maps fixed -> moving; its inverse is T_fixed_moving
     T_moving_fixed = np.eye(4)
     T_moving_fixed[:3, :3] = A
     T_moving_fixed[:3, 3] = c_m + u - A @ c_f
-    return np.linalg.inv(T_moving_fixed)
+    T_fixed_moving = np.linalg.inv(T_moving_fixed)
+    return (T_fixed_moving, cost) if return_cost else T_fixed_moving
+
+
+def mirrored(volume: Volume) -> Volume:
+    """The same image reflected left-right in world space (x -> -x): a left knee as a right."""
+    return Volume(volume.data, np.diag([-1.0, 1.0, 1.0, 1.0]) @ np.asarray(volume.affine))
 
 
 def _nearest_rotation(A: np.ndarray) -> np.ndarray:
@@ -116,4 +125,4 @@ def _nearest_rotation(A: np.ndarray) -> np.ndarray:
     return R
 
 
-__all__ = ["register_affine", "LEVELS"]
+__all__ = ["register_affine", "mirrored", "LEVELS"]

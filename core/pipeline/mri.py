@@ -6,7 +6,8 @@ cartilage, 3 tibia, 4 tibial cartilage, 5 patella, 6 patellar cartilage). The st
 
 1. pre-alignment: an affine registration of the template scan to the subject's by intensity
    least squares, coarse to fine (`core.mri.affine`), which takes out position, size and a few
-   degrees of rotation;
+   degrees of rotation; it is done for the template and for its mirror image (a left knee for
+   a right one) and the side with the lower cost is kept;
 2. elastic registration of the template scan to the subject's (`core.mri.elastic`), and the
    template's labels warped with it;
 3. each bone by region growing in the subject (`core.mri.segment`): seeds are the warped bone
@@ -229,7 +230,8 @@ def segment_knee(subject: Volume, template: Volume, template_labels: Volume, *,
         ``progress(step, done, total)``.
     """
     from ..mri.cartilage import find_outer_surface, shell_mask, thickness_summary
-    from ..mri.affine import register_affine
+    from ..mri.affine import LEVELS as AFFINE_LEVELS
+    from ..mri.affine import mirrored, register_affine
     from ..mri.elastic import jacobian_determinant, register_elastic, resample, warp_volume
     from ..mri.rigid import register_rigid, surface_points
     from ..mri.surface import mesh_from_mask
@@ -237,6 +239,13 @@ def segment_knee(subject: Volume, template: Volume, template_labels: Volume, *,
     check_inputs(subject, template, template_labels)
     total = 6
     _progress(progress, "pre-alignment", 0, total)
+    # the template may be the other knee: keep the side that fits the subject's image better
+    # (compared after the coarsest level, which already separates them)
+    costs = {side: register_affine(scan, subject, levels=AFFINE_LEVELS[:1], return_cost=True)[1]
+             for side, scan in (("as given", template), ("mirrored", mirrored(template)))}
+    side = min(costs, key=costs.get)
+    if side == "mirrored":
+        template, template_labels = mirrored(template), mirrored(template_labels)
     T_subject_template = register_affine(template, subject)
     moving = resample(template, subject, T_fixed_moving=T_subject_template, order=1)
     labels_moving = resample(template_labels, subject, T_fixed_moving=T_subject_template,
@@ -246,6 +255,8 @@ def segment_knee(subject: Volume, template: Volume, template_labels: Volume, *,
     warped = np.asarray(warp_volume(labels_moving, deformation, order=0).data).astype(np.uint8)
     det = jacobian_determinant(deformation)
     registration = {"T_subject_template": T_subject_template.tolist(),
+                    "template_side": side,
+                    "side_cost": costs,
                     "folded_fraction": float(np.mean(det <= 0)),
                     "min_jacobian": float(det.min())}
 
