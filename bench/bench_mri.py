@@ -24,13 +24,12 @@ import time
 from pathlib import Path
 
 import numpy as np
-from scipy import ndimage
 from scipy.spatial import cKDTree
 
 from common import RESULTS, report
 from core.io import read_volume
 from core.mri.surface import mesh_from_mask
-from core.pipeline.mri import CARTILAGE_OF, STRUCTURES, interface, segment_knee
+from core.pipeline.mri import CARTILAGE_OF, STRUCTURES, interface, segment_knee, structure_codes
 from core.types import Volume
 
 DATA = Path(os.environ.get("SKEL_DATA", Path(__file__).resolve().parents[2] / "shared" / "data"))
@@ -40,14 +39,8 @@ PYKNEER = {"volume_mm3": 8716.0, "mean_mm": 1.93}
 
 
 def oai_labels(name: str) -> Volume:
-    """An OAI label map with the lesion codes (7-9, inside bones) given to the nearest of 1-6."""
-    volume = read_volume(OAI / f"{name}_labels.nii.gz")
-    data = np.asarray(volume.data).astype(np.uint8)
-    lesion = data > 6
-    if lesion.any():
-        _, index = ndimage.distance_transform_edt(lesion | (data == 0), return_indices=True)
-        data = np.where(lesion, data[tuple(index)], data)
-    return Volume(data, volume.affine)
+    """An OAI label map, lesion codes (7-9, inside bones) given to the nearest structure."""
+    return structure_codes(read_volume(OAI / f"{name}_labels.nii.gz"))
 
 
 def dice(a: np.ndarray, b: np.ndarray) -> float:

@@ -76,6 +76,8 @@ def _mri(args) -> int:
 
     if args.out.exists() and not args.overwrite:   # before the work, not after it
         raise SkelError("exists already; pass --overwrite to replace it", source=args.out)
+    if args.markers is not None and args.markers < 1:
+        raise SkelError(f"expected at least 1 marker, got {args.markers}", field="--markers")
     subject = read_volume(args.subject)
     template = read_volume(args.template_scan)
     labels = read_volume(args.template_labels)
@@ -181,9 +183,9 @@ def build_parser() -> argparse.ArgumentParser:
                     " a PLY and an STL per structure, thickness.csv, markers.csv (gadolinium "
                     "skin markers) and registration.json.")
     mri.add_argument("subject", type=Path, metavar="SUBJECT",
-                     help="the subject's scan: DICOM folder, NIfTI or NPZ volume")
+                     help="the subject's scan: DICOM folder, NIfTI or a Skel Volume NPZ")
     mri.add_argument("--template-scan", type=Path, required=True, metavar="T",
-                     help="the template's scan (DICOM folder, NIfTI or NPZ)")
+                     help="the template's scan (DICOM folder, NIfTI or a Skel Volume NPZ)")
     mri.add_argument("--template-labels", type=Path, required=True, metavar="TL",
                      help="the template's labels on its grid, OAI codes 1-6")
     mri.add_argument("--markers", type=int, default=None, metavar="N",

@@ -13,7 +13,8 @@ SPACING = np.array([0.4, 0.4, 0.6])
 def slab(rng, sigma=2.0):
     """Bone (marrow 60) below z = 0, cartilage (100) of thickness 1.5 + x / 20 mm above it, then
     fluid (30), with a second, fainter edge (fluid 30 -> 45) 1.5 mm further out as a distractor;
-    partial volume along z; Gaussian noise ``sigma``. Returns the volume and the true thickness function."""
+    partial volume along z; Gaussian noise ``sigma``. Returns the volume and the true thickness
+    function."""
     shape = (60, 20, 40)
     affine = np.diag(np.r_[SPACING, 1.0])
     affine[:3, 3] = [0.0, 0.0, -6.0]

@@ -67,8 +67,8 @@ def test_seeds_outside_and_constant_volumes_are_refused():
 
 
 def test_mesh_of_a_ball_is_closed_outward_and_does_not_shrink():
-    """Radius within a quarter voxel after Taubin smoothing, so the volume within 3 times that
-    relative to the radius."""
+    """Taubin smoothing does not shrink: the mean radius within 0.05 voxel, so the volume within
+    3 times that relative to the radius (Laplacian smoothing would lose a quarter voxel)."""
     shape, affine = (60, 80, 34), grid_affine()
     world = world_grid(shape, affine)
     centre = to_world([[30, 40, 17]], affine)[0]
@@ -78,13 +78,13 @@ def test_mesh_of_a_ball_is_closed_outward_and_does_not_shrink():
     offsets = mesh.vertices - centre
     distance = np.linalg.norm(offsets, axis=1)
     voxel = float(np.mean(SPACING))
-    assert abs(distance.mean() - radius) < 0.25 * voxel
+    assert abs(distance.mean() - radius) < 0.05 * voxel
     assert np.all(np.einsum("ij,ij->i", mesh.normals, offsets / distance[:, None]) > 0.5)
     import trimesh
     surface = trimesh.Trimesh(mesh.vertices, mesh.faces, process=False)
     assert surface.is_watertight and surface.volume > 0
     assert surface.volume == pytest.approx(4 / 3 * np.pi * radius ** 3,
-                                           rel=3 * 0.25 * voxel / radius)
+                                           rel=3 * 0.05 * voxel / radius)
     assert mask_volume_mm3(mask, affine) == pytest.approx(4 / 3 * np.pi * radius ** 3, rel=0.02)
     # the crop does not move the surface: a mask touching the border still closes
     assert np.allclose(to_voxels(mesh.vertices, affine).min(axis=0) >= -1, True)

@@ -93,7 +93,8 @@ def write_markers(path, markers: Markers, *, overwrite: bool = False) -> None:
 
 
 def read_volume(path, *, series_uid: str | None = None) -> Volume:
-    """Read a ``.nii`` / ``.nii.gz`` image, or a DICOM series (a folder, or one ``.dcm`` in it).
+    """Read a ``.nii`` / ``.nii.gz`` image, a DICOM series (a folder, or one ``.dcm`` in it), or
+    a Volume written by :func:`write_npz`.
 
     ``series_uid`` picks the DICOM series when the folder holds several. World coordinates are
     RAS mm; see :func:`core.io.nifti.read_nifti` and :func:`core.io.dicom.read_dicom`.
@@ -106,7 +107,13 @@ def read_volume(path, *, series_uid: str | None = None) -> Volume:
     if suffix in (".nii", ".nii.gz"):
         from .nifti import read_nifti
         return _sourced(path, read_nifti, _file(path, "a NIfTI image"))
-    raise _unsupported(path, VOLUME_SUFFIXES + ("a DICOM folder",))
+    if suffix == ".npz":
+        volume = read_npz(path)
+        if not isinstance(volume, Volume):
+            raise SkelError(f"expected a Volume, the file holds {type(volume).__name__}",
+                            source=path)
+        return volume
+    raise _unsupported(path, VOLUME_SUFFIXES + (".npz (a Skel Volume)", "a DICOM folder"))
 
 
 def write_volume(path, volume: Volume, *, overwrite: bool = False) -> None:

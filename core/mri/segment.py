@@ -37,6 +37,8 @@ from ..types import Volume
 
 #: Window half-width in seed standard deviations (2.5 sd admits 98.8% of Gaussian marrow).
 TOLERANCE = 2.5
+#: Seeds used for the window's statistics (a fixed stride through more).
+SEED_SAMPLE = 20000
 #: Rounds of sigma clipping of the seed intensities (seeds that fell into another tissue).
 CLIP_ROUNDS = 10
 #: Closing radius that fills vessels and noise holes, mm.
@@ -117,6 +119,8 @@ def _extent(volume: Volume) -> str:
 
 def _window(data: np.ndarray, index: np.ndarray, tolerance: float) -> tuple[float, float]:
     """The intensity window from the seeds and their 26 neighbours (robust mean and sd)."""
+    if len(index) > SEED_SAMPLE:               # the statistics need no more; a fixed stride
+        index = index[::int(np.ceil(len(index) / SEED_SAMPLE))]
     offsets = np.array(np.meshgrid(*[[-1, 0, 1]] * 3, indexing="ij")).reshape(3, -1).T
     near = (index[:, None, :] + offsets[None]).reshape(-1, 3)
     near = np.clip(near, 0, np.array(data.shape) - 1)
@@ -214,5 +218,6 @@ def grow_region(volume: Volume, seeds, *, tolerance: float = TOLERANCE,
     return region
 
 
-__all__ = ["grow_region", "dilate_mm", "erode_mm", "spacing_mm", "to_voxels", "to_world", "gradient_magnitude",
+__all__ = ["grow_region", "dilate_mm", "erode_mm", "spacing_mm", "to_voxels", "to_world",
+           "gradient_magnitude",
            "TOLERANCE", "CLOSE_MM"]

@@ -73,7 +73,8 @@ def mesh_from_mask(mask, affine, *, name: str = "", smooth_iterations: int = SMO
         faces = faces[:, ::-1]
     surface = trimesh.Trimesh(verts_mm, faces, process=True)
     if smooth_iterations > 0:
-        trimesh.smoothing.filter_taubin(surface, lamb=TAUBIN_LAMBDA, nu=TAUBIN_MU,
+        # trimesh's nu is Taubin's -mu (it subtracts nu times the Laplacian)
+        trimesh.smoothing.filter_taubin(surface, lamb=TAUBIN_LAMBDA, nu=-TAUBIN_MU,
                                         iterations=smooth_iterations)
     if surface.volume < 0:            # marching cubes' orientation convention, made explicit
         surface.invert()

@@ -36,7 +36,6 @@ from typing import Callable
 import numpy as np
 from scipy import ndimage
 from scipy.spatial import cKDTree
-from skimage.filters import threshold_otsu
 
 from ..errors import SkelError
 from ..types import Mesh, Volume
@@ -99,6 +98,9 @@ def check_inputs(subject: Volume, template: Volume, template_labels: Volume) -> 
     labels = np.asarray(template_labels.data)
     if not np.issubdtype(labels.dtype, np.integer) and not np.all(labels == np.round(labels)):
         raise SkelError("expected integer label codes", field="--template-labels")
+    if labels.min() < 0 or labels.max() > 255:
+        raise SkelError(f"expected label codes 0-255 (OAI: 1-6 structures, 7-9 lesions), got "
+                        f"{labels.min():g}..{labels.max():g}", field="--template-labels")
     present = set(np.unique(labels).astype(int).tolist())
     missing = [f"{code} ({STRUCTURES[code]})" for code in STRUCTURES if code not in present]
     if missing:
@@ -106,27 +108,25 @@ def check_inputs(subject: Volume, template: Volume, template_labels: Volume) -> 
                         field="--template-labels")
 
 
-def foreground_centroid_mm(volume: Volume) -> np.ndarray:
-    """Centroid (world mm) of the voxels above Otsu's threshold."""
-    data = np.asarray(volume.data, np.float32)
-    index = np.argwhere(data > threshold_otsu(data[::2, ::2, ::2]))
-    centre = index.mean(axis=0)
-    return np.asarray(volume.affine)[:3, :3] @ centre + np.asarray(volume.affine)[:3, 3]
+def structure_codes(labels: Volume) -> Volume:
+    """The labels with codes above 6 (the OAI maps' bone lesions, inside bones) given to the
+    nearest structure (1-6), so that lesions do not punch holes into the bones."""
+    data = np.asarray(labels.data).astype(np.uint8)
+    other = data > max(STRUCTURES)
+    if other.any():
+        _, index = ndimage.distance_transform_edt(other | (data == 0), return_indices=True)
+        data = np.where(other, data[tuple(index)], data)
+    return Volume(data, labels.affine)
 
 
-def prealign(subject: Volume, template: Volume) -> np.ndarray:
-    """``T_subject_template``: the foreground centroids made to coincide."""
-    T = np.eye(4)
-    T[:3, 3] = foreground_centroid_mm(subject) - foreground_centroid_mm(template)
-    return T
-
-
-def rigid_part(T: np.ndarray) -> np.ndarray:
-    """The rotation of an affine's polar decomposition, with its translation."""
+def rigid_part(T: np.ndarray, centre) -> np.ndarray:
+    """The rigid transform nearest an affine one about ``centre`` (mm): the rotation of the
+    polar decomposition, and the translation that carries ``centre`` where the affine does."""
     U, _, Vt = np.linalg.svd(T[:3, :3])
     R = U @ np.diag([1.0, 1.0, np.linalg.det(U @ Vt)]) @ Vt
+    centre = np.asarray(centre, float)
     out = np.eye(4)
-    out[:3, :3], out[:3, 3] = R, T[:3, 3]
+    out[:3, :3], out[:3, 3] = R, T[:3, :3] @ centre + T[:3, 3] - R @ centre
     return out
 
 
@@ -187,7 +187,8 @@ def interface(bone: Mesh, cartilage: np.ndarray, grid: Volume, max_mm: float = 8
     after = np.where(np.arange(len(s))[None, :] >= first[:, None], ~inside, False)
     end = np.where(after.any(axis=1), np.argmax(after, axis=1), len(s) - 1)
     thickness = s[end]
-    keep = starts & (thickness > step)
+    # a ray that never leaves the cartilage (tangent to it) measures nothing
+    keep = starts & (thickness > step) & after.any(axis=1)
     return vertices[keep], normals[keep], thickness[keep]
 
 
@@ -196,20 +197,23 @@ def _carry(points, normals, T, deformation):
     from ..mri.elastic import warp_normals, warp_points
 
     moved = points @ T[:3, :3].T + T[:3, 3]
-    turned = normals @ T[:3, :3].T
-    return warp_points(moved, deformation), warp_normals(moved, turned, deformation)
+    turned = normals @ np.linalg.inv(T[:3, :3])          # normals go by the inverse transpose
+    turned /= np.linalg.norm(turned, axis=1, keepdims=True)
+    warped = warp_points(moved, deformation)
+    return warped, warp_normals(moved, turned, deformation, warped_points_mm=warped)
 
 
-def _onto_subject(carried, bone: Mesh, prior):
-    """Each carried interface point moves to the nearest vertex of the subject's bone surface
-    (within MATCH_MM); vertices hit several times take the mean prior thickness."""
-    distance, nearest = cKDTree(bone.vertices).query(carried, distance_upper_bound=MATCH_MM)
+def _onto_subject(carried, carried_normals, bone: Mesh, prior):
+    """The subject's bone vertices under the carried interface: each vertex within MATCH_MM of
+    a carried point whose normal is within 60 deg of its own takes that point's prior
+    thickness (so the subject's interface is as dense as its own mesh, whatever the template's
+    resolution)."""
+    distance, nearest = cKDTree(carried).query(bone.vertices, distance_upper_bound=MATCH_MM)
     hit = np.isfinite(distance)
-    vertex = nearest[hit]
-    order = np.unique(vertex)
-    total = np.bincount(vertex, weights=prior[hit], minlength=len(bone.vertices))
-    count = np.bincount(vertex, minlength=len(bone.vertices))
-    return bone.vertices[order], bone.normals[order], total[order] / count[order]
+    vertex, source = np.flatnonzero(hit), nearest[hit]
+    agree = np.einsum("ij,ij->i", bone.normals[vertex], carried_normals[source]) > 0.5
+    vertex, source = vertex[agree], source[agree]
+    return bone.vertices[vertex], bone.normals[vertex], prior[source]
 
 
 def segment_knee(subject: Volume, template: Volume, template_labels: Volume, *,
@@ -237,8 +241,12 @@ def segment_knee(subject: Volume, template: Volume, template_labels: Volume, *,
     from ..mri.surface import mesh_from_mask
 
     check_inputs(subject, template, template_labels)
+    template_labels = structure_codes(template_labels)
     total = 6
-    _progress(progress, "pre-alignment", 0, total)
+    # markers first: a scan without the expected markers fails before the long work
+    _progress(progress, "markers", 0, total)
+    markers_mm = _markers(subject, markers)
+    _progress(progress, "pre-alignment", 1, total)
     # the template may be the other knee: keep the side that fits the subject's image better
     # (compared after the coarsest level, which already separates them)
     costs = {side: register_affine(scan, subject, levels=AFFINE_LEVELS[:1], return_cost=True)[1]
@@ -250,7 +258,7 @@ def segment_knee(subject: Volume, template: Volume, template_labels: Volume, *,
     moving = resample(template, subject, T_fixed_moving=T_subject_template, order=1)
     labels_moving = resample(template_labels, subject, T_fixed_moving=T_subject_template,
                              order=0)
-    _progress(progress, "elastic registration", 1, total)
+    _progress(progress, "elastic registration", 2, total)
     deformation = register_elastic(moving, subject)
     warped = np.asarray(warp_volume(labels_moving, deformation, order=0).data).astype(np.uint8)
     det = jacobian_determinant(deformation)
@@ -260,7 +268,7 @@ def segment_knee(subject: Volume, template: Volume, template_labels: Volume, *,
                     "folded_fraction": float(np.mean(det <= 0)),
                     "min_jacobian": float(det.min())}
 
-    _progress(progress, "bones", 2, total)
+    _progress(progress, "bones", 3, total)
     labels = np.zeros(subject.shape, np.uint8)
     bones = {}
     for code in CARTILAGE_OF:
@@ -268,7 +276,7 @@ def segment_knee(subject: Volume, template: Volume, template_labels: Volume, *,
         labels[mask & (labels == 0)] = code
         bones[code] = labels == code
 
-    _progress(progress, "surfaces", 3, total)
+    _progress(progress, "surfaces", 4, total)
     meshes, rigid = {}, {}
     template_meshes = {}
     for code in CARTILAGE_OF:
@@ -279,13 +287,14 @@ def segment_knee(subject: Volume, template: Volume, template_labels: Volume, *,
         source, target = template_meshes[code], meshes[STRUCTURES[code]]
         fit = register_rigid(*surface_points(source.vertices, source.faces, RIGID_POINTS),
                              *surface_points(target.vertices, target.faces, RIGID_POINTS),
-                             T_init=rigid_part(T_subject_template))
+                             T_init=rigid_part(T_subject_template,
+                                               source.vertices.mean(axis=0)))
         rigid[STRUCTURES[code]] = {"rms_mm": float(fit.rms_mm),
                                    "inlier_fraction": float(fit.inlier_fraction),
                                    "T_subject_template": np.asarray(fit.T_fixed_moving).tolist()}
     registration["rigid"] = rigid
 
-    _progress(progress, "cartilage", 4, total)
+    _progress(progress, "cartilage", 5, total)
     any_bone = labels > 0
     thickness, maps = {}, {}
     for code, cart in CARTILAGE_OF.items():
@@ -295,13 +304,14 @@ def segment_knee(subject: Volume, template: Volume, template_labels: Volume, *,
         if len(points) == 0:
             raise SkelError(f"the template's {name} touches no {STRUCTURES[code]} surface",
                             field="--template-labels")
-        carried, _ = _carry(points, normals, T_subject_template, deformation)
-        inner, inner_normals, prior = _onto_subject(carried, meshes[STRUCTURES[code]], prior)
+        carried, carried_normals = _carry(points, normals, T_subject_template, deformation)
+        inner, inner_normals, prior = _onto_subject(carried, carried_normals,
+                                                    meshes[STRUCTURES[code]], prior)
         if len(inner) == 0:
             raise SkelError(f"no {name} interface point reached the subject's "
                             f"{STRUCTURES[code]}", field="SUBJECT")
         outer = find_outer_surface(subject, inner, inner_normals, prior,
-                                   max_mm=RAY_FACTOR * float(prior.max()))
+                                   max_mm=RAY_FACTOR * float(np.percentile(prior, 99)))
         shell = shell_mask(subject, inner, inner_normals, outer.thickness_mm,
                            outside=~any_bone & (labels == 0))
         labels[shell] = cart
@@ -314,8 +324,6 @@ def segment_knee(subject: Volume, template: Volume, template_labels: Volume, *,
         if shell.any():
             meshes[name] = mesh_from_mask(shell, subject.affine, name=name)
 
-    _progress(progress, "markers", 5, total)
-    markers_mm = _markers(subject, markers)
     _progress(progress, "done", total, total)
     return MriResult(labels=Volume(labels, subject.affine), meshes=meshes, thickness=thickness,
                      thickness_maps=maps, markers_mm=markers_mm, registration=registration)
@@ -367,9 +375,14 @@ def write_outputs(out_dir, result: MriResult, *, overwrite: bool = False) -> lis
             json.dump(result.registration, handle, indent=1)
         os.chmod(tmp, 0o755)
         if out_dir.exists():
-            old = out_dir.with_name(f".{out_dir.name}.old")
+            old = Path(tempfile.mkdtemp(prefix=f".{out_dir.name}.", suffix=".old", dir=parent))
+            old.rmdir()
             out_dir.rename(old)
-            tmp.rename(out_dir)
+            try:
+                tmp.rename(out_dir)
+            except BaseException:
+                old.rename(out_dir)                          # put the previous one back
+                raise
             shutil.rmtree(old)
         else:
             tmp.rename(out_dir)
@@ -379,5 +392,5 @@ def write_outputs(out_dir, result: MriResult, *, overwrite: bool = False) -> lis
     return sorted(out_dir.iterdir())
 
 
-__all__ = ["segment_knee", "write_outputs", "check_inputs", "prealign", "interface",
+__all__ = ["segment_knee", "write_outputs", "check_inputs", "structure_codes", "interface",
            "MriResult", "STRUCTURES", "CARTILAGE_OF"]
