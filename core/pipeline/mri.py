@@ -203,15 +203,20 @@ def _carry(points, normals, T, deformation):
     return warped, warp_normals(moved, turned, deformation, warped_points_mm=warped)
 
 
-def _onto_subject(carried, carried_normals, bone: Mesh, prior):
-    """The subject's bone vertices under the carried interface: each vertex within MATCH_MM of
-    a carried point whose normal is within 60 deg of its own takes that point's prior
-    thickness (so the subject's interface is as dense as its own mesh, whatever the template's
-    resolution)."""
+def _onto_subject(carried, carried_normals, bone: Mesh, prior, lateral_mm: float):
+    """The subject's bone vertices under the carried interface: each vertex whose nearest
+    carried point is within MATCH_MM, off its normal line by at most ``lateral_mm`` (the
+    carried points' spacing, so the interface does not grow sideways) and with a normal within
+    60 deg of its own takes that point's prior thickness (the subject's interface is then as
+    dense as its own mesh, whatever the template's resolution)."""
     distance, nearest = cKDTree(carried).query(bone.vertices, distance_upper_bound=MATCH_MM)
     hit = np.isfinite(distance)
     vertex, source = np.flatnonzero(hit), nearest[hit]
-    agree = np.einsum("ij,ij->i", bone.normals[vertex], carried_normals[source]) > 0.5
+    offset = carried[source] - bone.vertices[vertex]
+    along = np.einsum("ij,ij->i", offset, bone.normals[vertex])
+    lateral = np.linalg.norm(offset - along[:, None] * bone.normals[vertex], axis=1)
+    agree = (np.einsum("ij,ij->i", bone.normals[vertex], carried_normals[source]) > 0.5) \
+        & (lateral <= lateral_mm)
     vertex, source = vertex[agree], source[agree]
     return bone.vertices[vertex], bone.normals[vertex], prior[source]
 
@@ -238,6 +243,7 @@ def segment_knee(subject: Volume, template: Volume, template_labels: Volume, *,
     from ..mri.affine import mirrored, register_affine
     from ..mri.elastic import jacobian_determinant, register_elastic, resample, warp_volume
     from ..mri.rigid import register_rigid, surface_points
+    from ..mri.segment import spacing_mm
     from ..mri.surface import mesh_from_mask
 
     check_inputs(subject, template, template_labels)
@@ -305,8 +311,9 @@ def segment_knee(subject: Volume, template: Volume, template_labels: Volume, *,
             raise SkelError(f"the template's {name} touches no {STRUCTURES[code]} surface",
                             field="--template-labels")
         carried, carried_normals = _carry(points, normals, T_subject_template, deformation)
-        inner, inner_normals, prior = _onto_subject(carried, carried_normals,
-                                                    meshes[STRUCTURES[code]], prior)
+        inner, inner_normals, prior = _onto_subject(
+            carried, carried_normals, meshes[STRUCTURES[code]], prior,
+            lateral_mm=float(spacing_mm(template.affine).max()))
         if len(inner) == 0:
             raise SkelError(f"no {name} interface point reached the subject's "
                             f"{STRUCTURES[code]}", field="SUBJECT")
