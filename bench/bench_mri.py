@@ -154,16 +154,24 @@ def real_dess() -> list[dict]:
     subject = read_volume(folder)
     template_labels = oai_labels("9014797_00m")
     template = dess_from_labels(template_labels, seed=5)
-    result, seconds = timed(lambda: segment_knee(subject, template, template_labels,
-                                                 progress=stages("real DESS")))
-    femoral = result.thickness.get("femoral_cartilage", {})
-    contours(subject, result.labels, RESULTS / "mri_dess_contours.png")
-    return [{"case": "real DESS (pyKNEEr example 2)",
-             "femoral_cartilage_mm3": femoral.get("volume_mm3", float("nan")),
-             "pykneer_mm3": PYKNEER["volume_mm3"],
-             "mean_thickness_mm": femoral.get("mean_mm", float("nan")),
-             "pykneer_mm": PYKNEER["mean_mm"], "seconds": seconds,
-             "peak_rss_gb": peak_rss_gb()}]
+    rows = []
+    # the OAI template's side is not recorded and the DESS knee is a right one: both ways
+    for mirror in (False, True):
+        case = f"real DESS, template {'mirrored' if mirror else 'as given'}"
+        result, seconds = timed(lambda: segment_knee(subject, template, template_labels,
+                                                     mirror_template=mirror,
+                                                     progress=stages(case)))
+        femoral = result.thickness.get("femoral_cartilage", {})
+        name = f"mri_dess_contours{'_mirrored' if mirror else ''}.png"
+        contours(subject, result.labels, RESULTS / name)
+        rows.append({"case": case,
+                     "femoral_cartilage_mm3": femoral.get("volume_mm3", float("nan")),
+                     "pykneer_mm3": PYKNEER["volume_mm3"],
+                     "mean_thickness_mm": femoral.get("mean_mm", float("nan")),
+                     "pykneer_mm": PYKNEER["mean_mm"],
+                     "affine_cost": result.registration["affine_cost"], "seconds": seconds,
+                     "peak_rss_gb": peak_rss_gb(), "contours": name})
+    return rows
 
 
 def contours(volume: Volume, labels: Volume, path: Path, n: int = 4) -> None:
@@ -234,7 +242,7 @@ def main() -> None:
            "cubes (OAI 160x384x384)", meshing_speed())
     if (DATA / "knee_mri_dess" / "dicom_echo1").is_dir():
         report("mri_dess", "Real DESS knee: femoral cartilage beside pyKNEEr's report "
-               "(contours in bench/results/mri_dess_contours.png)", real_dess())
+               "(contours in bench/results/)", real_dess())
     else:
         print(f"real DESS knee not found under {DATA}", file=sys.stderr)
     report("mri_stages", "Seconds per step of the pipeline", STAGES)

@@ -86,7 +86,8 @@ def _mri(args) -> int:
         print(f"\rmri: [{done}/{total}] {step:<22}", end="" if done < total else "\n",
               file=sys.stderr, flush=True)
 
-    result = segment_knee(subject, template, labels, markers=args.markers, progress=progress)
+    result = segment_knee(subject, template, labels, markers=args.markers,
+                          mirror_template=args.mirror_template, progress=progress)
     write_outputs(args.out, result, overwrite=args.overwrite)
     found = [name for name in STRUCTURES.values() if name in result.meshes]
     print(f"wrote {args.out}: labels.nii.gz, {len(found)} structures ({', '.join(found)}), "
@@ -190,6 +191,8 @@ def build_parser() -> argparse.ArgumentParser:
                      help="the template's labels on its grid, OAI codes 1-6")
     mri.add_argument("--markers", type=int, default=None, metavar="N",
                      help="number of gadolinium markers to expect (default: find any)")
+    mri.add_argument("--mirror-template", action="store_true",
+                     help="the template is the other knee (left for right): mirror it first")
     mri.add_argument("--out", type=Path, required=True, metavar="DIR", help="output folder")
     mri.add_argument("--overwrite", action="store_true", help="replace an existing folder")
     mri.set_defaults(func=_mri)

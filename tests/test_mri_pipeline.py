@@ -53,7 +53,8 @@ def test_outputs_are_complete_and_never_half_written(tmp_path, result):
     files = {p.name for p in write_outputs(out, result)}
     assert {"labels.nii.gz", "femur.ply", "femur.stl", "thickness.csv", "markers.csv",
             "registration.json"} <= files
-    assert "rigid" in json.loads((out / "registration.json").read_text())
+    registration = json.loads((out / "registration.json").read_text())
+    assert "rigid" in registration and registration["template_mirrored"] is False
     with pytest.raises(SkelError, match="exists already"):
         write_outputs(out, result)
     assert not [p for p in tmp_path.iterdir() if p.name.startswith(".")]

@@ -6,8 +6,7 @@ cartilage, 3 tibia, 4 tibial cartilage, 5 patella, 6 patellar cartilage). The st
 
 1. pre-alignment: an affine registration of the template scan to the subject's by intensity
    least squares, coarse to fine (`core.mri.affine`), which takes out position, size and a few
-   degrees of rotation; it is done for the template and for its mirror image (a left knee for
-   a right one) and the side with the lower cost is kept;
+   degrees of rotation (a template of the other side is mirrored first, on request);
 2. elastic registration of the template scan to the subject's (`core.mri.elastic`), and the
    template's labels warped with it;
 3. each bone by region growing in the subject (`core.mri.segment`): seeds are the warped bone
@@ -222,7 +221,7 @@ def _onto_subject(carried, carried_normals, bone: Mesh, prior, lateral_mm: float
 
 
 def segment_knee(subject: Volume, template: Volume, template_labels: Volume, *,
-                 markers: int | None = None,
+                 markers: int | None = None, mirror_template: bool = False,
                  progress: Callable[[str, int, int], None] | None = None) -> MriResult:
     """Bones, cartilage and markers of ``subject`` (module notes).
 
@@ -235,11 +234,14 @@ def segment_knee(subject: Volume, template: Volume, template_labels: Volume, *,
     markers : int, optional
         How many gadolinium markers to expect (an error if fewer are found); None finds what is
         there (possibly none).
+    mirror_template : bool
+        The template is the other knee (left for right): reflect it left-right first. (The
+        intensity cost of the pre-alignment cannot tell the sides apart: on two OAI knees it
+        differed by 0.2% between a knee and its mirror image.)
     progress : callable, optional
         ``progress(step, done, total)``.
     """
     from ..mri.cartilage import find_outer_surface, shell_mask, thickness_summary
-    from ..mri.affine import LEVELS as AFFINE_LEVELS
     from ..mri.affine import mirrored, register_affine
     from ..mri.elastic import jacobian_determinant, register_elastic, resample, warp_volume
     from ..mri.rigid import register_rigid, surface_points
@@ -253,14 +255,9 @@ def segment_knee(subject: Volume, template: Volume, template_labels: Volume, *,
     _progress(progress, "markers", 0, total)
     markers_mm = _markers(subject, markers)
     _progress(progress, "pre-alignment", 1, total)
-    # the template may be the other knee: keep the side that fits the subject's image better
-    # (compared after the coarsest level, which already separates them)
-    costs = {side: register_affine(scan, subject, levels=AFFINE_LEVELS[:1], return_cost=True)[1]
-             for side, scan in (("as given", template), ("mirrored", mirrored(template)))}
-    side = min(costs, key=costs.get)
-    if side == "mirrored":
+    if mirror_template:                    # the template is the other knee
         template, template_labels = mirrored(template), mirrored(template_labels)
-    T_subject_template = register_affine(template, subject)
+    T_subject_template, affine_cost = register_affine(template, subject, return_cost=True)
     moving = resample(template, subject, T_fixed_moving=T_subject_template, order=1)
     labels_moving = resample(template_labels, subject, T_fixed_moving=T_subject_template,
                              order=0)
@@ -269,8 +266,8 @@ def segment_knee(subject: Volume, template: Volume, template_labels: Volume, *,
     warped = np.asarray(warp_volume(labels_moving, deformation, order=0).data).astype(np.uint8)
     det = jacobian_determinant(deformation)
     registration = {"T_subject_template": T_subject_template.tolist(),
-                    "template_side": side,
-                    "side_cost": costs,
+                    "template_mirrored": bool(mirror_template),
+                    "affine_cost": affine_cost,
                     "folded_fraction": float(np.mean(det <= 0)),
                     "min_jacobian": float(det.min())}
 
