@@ -172,8 +172,14 @@ def shell_mask(grid: Volume, inner_mm, normals, thickness_mm, *, outside=None) -
     pad = np.ceil(reach / spacing).astype(int) + 1
     lo = np.maximum(np.floor(index.min(axis=0)).astype(int) - pad, 0)
     hi = np.minimum(np.ceil(index.max(axis=0)).astype(int) + pad + 1, grid.shape)
-    axes = [np.arange(a, b) for a, b in zip(lo, hi)]
-    voxels = np.stack(np.meshgrid(*axes, indexing="ij"), -1).reshape(-1, 3)
+    # only voxels within the reach of an inner point (a distance transform of the voxels that
+    # hold one) go to the k-d tree
+    seeded = np.zeros(tuple(hi - lo), bool)
+    cell = np.clip(np.rint(index).astype(int) - lo, 0, hi - lo - 1)
+    seeded[tuple(cell.T)] = True
+    close = ndimage.distance_transform_edt(~seeded, sampling=spacing) \
+        <= reach + float(spacing.max())
+    voxels = np.argwhere(close) + lo
     centres = voxels @ np.asarray(grid.affine)[:3, :3].T + np.asarray(grid.affine)[:3, 3]
     distance, nearest = cKDTree(inner).query(centres, distance_upper_bound=reach)
     near = np.isfinite(distance)

@@ -243,7 +243,7 @@ def segment_knee(subject: Volume, template: Volume, template_labels: Volume, *,
     """
     from ..mri.cartilage import find_outer_surface, shell_mask, thickness_summary
     from ..mri.affine import mirrored, register_affine
-    from ..mri.elastic import jacobian_determinant, register_elastic, resample, warp_volume
+    from ..mri.elastic import register_elastic, resample, warp_volume
     from ..mri.rigid import register_rigid, surface_points
     from ..mri.segment import spacing_mm
     from ..mri.surface import mesh_from_mask
@@ -264,12 +264,11 @@ def segment_knee(subject: Volume, template: Volume, template_labels: Volume, *,
     _progress(progress, "elastic registration", 2, total)
     deformation = register_elastic(moving, subject)
     warped = np.asarray(warp_volume(labels_moving, deformation, order=0).data).astype(np.uint8)
-    det = jacobian_determinant(deformation)
     registration = {"T_subject_template": T_subject_template.tolist(),
                     "template_mirrored": bool(mirror_template),
                     "affine_cost": affine_cost,
-                    "folded_fraction": float(np.mean(det <= 0)),
-                    "min_jacobian": float(det.min())}
+                    "folded_fraction": float(deformation.folded_fraction),
+                    "min_jacobian": float(deformation.min_jacobian)}
 
     _progress(progress, "bones", 3, total)
     labels = np.zeros(subject.shape, np.uint8)
