@@ -215,21 +215,23 @@ def _integer_labels(labels: Volume) -> np.ndarray:
     return data.astype(np.uint8, copy=False)
 
 
-def _erode_box(mask: np.ndarray, half_vox) -> np.ndarray:
-    """Binary erosion by a box of half-sizes ``half_vox`` (separable minimum filters)."""
+def _box(mask: np.ndarray, half_vox, filter1d, mode: str) -> np.ndarray:
+    """A separable minimum or maximum filter by a box of half-sizes ``half_vox``."""
     out = mask.view(np.uint8)
     for axis, h in enumerate(half_vox):
         if h > 0:
-            out = ndi.minimum_filter1d(out, 2 * h + 1, axis=axis, mode="nearest")
+            out = filter1d(out, 2 * h + 1, axis=axis, mode=mode)
     return out.astype(bool)
+
+
+def _erode_box(mask: np.ndarray, half_vox) -> np.ndarray:
+    """Binary erosion by a box of half-sizes ``half_vox``."""
+    return _box(mask, half_vox, ndi.minimum_filter1d, "nearest")
 
 
 def _dilate_box(mask: np.ndarray, half_vox) -> np.ndarray:
-    out = mask.view(np.uint8)
-    for axis, h in enumerate(half_vox):
-        if h > 0:
-            out = ndi.maximum_filter1d(out, 2 * h + 1, axis=axis, mode="constant")
-    return out.astype(bool)
+    """Binary dilation by a box of half-sizes ``half_vox``."""
+    return _box(mask, half_vox, ndi.maximum_filter1d, "constant")
 
 
 def _soft_background(lab: np.ndarray, spacing_mm, rng, contrast: dict) -> np.ndarray:
