@@ -189,14 +189,27 @@ def contours(volume: Volume, labels: Volume, path: Path, n: int = 4) -> None:
     fig, axes = plt.subplots(1, n, figsize=(4 * n, 4.4))
     colours = {1: "tab:blue", 2: "tab:red", 3: "tab:green", 4: "tab:orange", 5: "tab:purple",
                6: "tab:pink"}
+    # the other two voxel axes shown as anterior to the right and superior up
+    rest = [a for a in range(3) if a != axis]
+    world = np.asarray(volume.affine)[:3, :3]
+    up = max(rest, key=lambda a: abs(world[2, a]))
+    right = next(a for a in rest if a != up)
+
+    def oriented(plane):                    # plane axes: rest[0], rest[1] -> (up, right)
+        plane = plane if rest.index(up) == 0 else plane.T
+        if world[2, up] < 0:
+            plane = plane[::-1]
+        if world[1, right] < 0:
+            plane = plane[:, ::-1]
+        return plane
+
     for ax, index in zip(axes, picks):
-        image = np.take(data, index, axis=axis)
-        ax.imshow(image.T, cmap="gray", origin="lower",
+        ax.imshow(oriented(np.take(data, index, axis=axis)), cmap="gray", origin="lower",
                   vmax=np.percentile(data, 99.5))
         for code, colour in colours.items():
-            mask = np.take(lab, index, axis=axis) == code
+            mask = oriented(np.take(lab, index, axis=axis) == code)
             if mask.any():
-                ax.contour(mask.T.astype(float), levels=[0.5], colors=colour, linewidths=0.8)
+                ax.contour(mask.astype(float), levels=[0.5], colors=colour, linewidths=0.8)
         ax.set_title(f"slice {index}")
         ax.axis("off")
     handles = [plt.Line2D([], [], color=c, label=STRUCTURES[k]) for k, c in colours.items()]
