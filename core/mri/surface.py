@@ -71,7 +71,7 @@ def mesh_from_mask(mask, affine, *, name: str = "", smooth_iterations: int = SMO
     verts_mm = (verts + offset) @ affine[:3, :3].T + affine[:3, 3]
     if np.linalg.det(affine[:3, :3]) < 0:
         faces = faces[:, ::-1]
-    surface = trimesh.Trimesh(verts_mm, faces, process=True)
+    surface = trimesh.Trimesh(verts_mm, faces, process=False)   # marching cubes merged them
     if smooth_iterations > 0:
         # trimesh's nu is Taubin's -mu (it subtracts nu times the Laplacian)
         trimesh.smoothing.filter_taubin(surface, lamb=TAUBIN_LAMBDA, nu=-TAUBIN_MU,
