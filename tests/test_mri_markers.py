@@ -66,6 +66,20 @@ def test_centres_are_sub_voxel_in_anisotropic_oblique_voxels(small):
     assert np.all(np.diff(found.centres_mm[:, 2]) <= 0)        # superior first
 
 
+def test_sub_millimetre_voxels_find_candidates_on_blocks_and_centres_on_the_full_grid():
+    """On 0.3 x 0.35 x 0.7 mm voxels (an OAI-like grid) the candidates come from blocks of
+    about 1 mm; the centres, from the full grid, keep the sub-voxel accuracy of the test
+    above (a fifth of the smallest voxel)."""
+    shape = (110, 90, 44)
+    affine = oblique_affine((0.3, 0.35, 0.7), angles_deg=(5.0, 10.0, -15.0))
+    rng = np.random.default_rng(7)
+    ijk = np.array([[30.4, 30.2, 15.6], [75.7, 55.1, 27.3]]) + rng.uniform(-0.5, 0.5, (2, 3))
+    centres = ijk @ affine[:3, :3].T + affine[:3, 3]
+    image = spheres(shape, affine, centres, [3.5, 3.5], [1.0, 1.0], sigma=0.02, supersample=2)
+    found = find_markers(Volume(image.astype(np.float32), affine), n=2)
+    assert match(found, centres).max() < 0.2 * 0.3
+
+
 def test_n_keeps_the_markers_of_highest_contrast(small):
     volume, truth = small
     two = find_markers(volume, n=2)

@@ -31,6 +31,7 @@ from dataclasses import dataclass
 
 import numpy as np
 from scipy import ndimage as ndi
+from skimage.transform import downscale_local_mean
 
 from ..errors import SkelError
 from ..types import Volume
@@ -70,15 +71,23 @@ def _noise_sigma(data: np.ndarray) -> float:
 
 
 def _candidates(data, spacing, r_min, r_max):
-    """Local maxima of the DoG, strongest first: (voxel indices (C, 3), smoothed image)."""
-    fine = ndi.gaussian_filter(data, r_min / np.sqrt(3.0) / spacing, mode="nearest")
-    dog = fine - ndi.gaussian_filter(data, 1.6 * r_max / spacing, mode="nearest")
-    size = np.maximum(3, 2 * np.round(r_min / spacing).astype(int) + 1)
+    """Local maxima of the DoG, strongest first: (voxel indices (C, 3), smoothed image).
+
+    The DoG is computed on blocks of about half the smallest marker radius (a 4 mm marker is
+    still four blocks across), which on sub-millimetre scans saves most of the filtering; the
+    candidates go back to the full grid, where every check and the centroid are made."""
+    block = np.maximum(1, np.floor(0.5 * r_min / spacing).astype(int))
+    coarse = downscale_local_mean(data, tuple(block)) if np.any(block > 1) else data
+    step = spacing * block
+    fine = ndi.gaussian_filter(coarse, r_min / np.sqrt(3.0) / step, mode="nearest")
+    dog = fine - ndi.gaussian_filter(coarse, 1.6 * r_max / step, mode="nearest")
+    size = np.maximum(3, 2 * np.round(r_min / step).astype(int) + 1)
     peaks = (dog == ndi.maximum_filter(dog, size=size, mode="nearest")) & (dog > 0)
     idx = np.argwhere(peaks)
     order = np.argsort(-dog[peaks], kind="stable")[:MAX_CANDIDATES]
+    idx = np.minimum(idx[order] * block + (block - 1) // 2, np.array(data.shape) - 1)
     light = ndi.gaussian_filter(data, 0.5 * np.ones(3), mode="nearest")
-    return idx[order], light
+    return idx, light
 
 
 def _validate(data, light, affine, spacing, peak_ijk, d_range, noise):
