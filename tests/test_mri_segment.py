@@ -93,3 +93,13 @@ def test_mesh_of_a_ball_is_closed_outward_and_does_not_shrink():
 def test_empty_mask_is_refused():
     with pytest.raises(SkelError, match="empty"):
         mesh_from_mask(np.zeros((5, 5, 5), bool), np.eye(4))
+
+
+def test_fill_holes_is_scipys():
+    from scipy import ndimage
+
+    from core.mri.segment import fill_holes
+
+    rng = np.random.default_rng(3)
+    mask = ndimage.binary_opening(rng.random((30, 40, 20)) < 0.6)
+    assert np.array_equal(fill_holes(mask), ndimage.binary_fill_holes(mask))

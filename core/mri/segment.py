@@ -75,6 +75,19 @@ def erode_mm(mask: np.ndarray, radius_mm: float, spacing) -> np.ndarray:
     return ndimage.distance_transform_edt(np.asarray(mask, bool), sampling=spacing) > radius_mm
 
 
+def fill_holes(mask: np.ndarray) -> np.ndarray:
+    """The mask with every background component that does not touch the border filled (the
+    result of `scipy.ndimage.binary_fill_holes`, by one labelling pass instead of iterated
+    dilations)."""
+    mask = np.asarray(mask, bool)
+    background, _ = ndimage.label(~mask)
+    border = np.unique(np.concatenate([np.ravel(background[0]), np.ravel(background[-1]),
+                                       np.ravel(background[:, 0]), np.ravel(background[:, -1]),
+                                       np.ravel(background[:, :, 0]),
+                                       np.ravel(background[:, :, -1])]))
+    return mask | ~np.isin(background, border[border > 0]) & (background > 0)
+
+
 def gradient_magnitude(data: np.ndarray, spacing, sigma_vox: float = 1.0) -> np.ndarray:
     """|grad I| in intensity per mm, Gaussian derivatives of ``sigma_vox`` voxels per axis."""
     data = np.asarray(data, np.float32)
@@ -207,17 +220,17 @@ def grow_region(volume: Volume, seeds, *, tolerance: float = TOLERANCE,
         pad = int(np.ceil(close_mm / spacing.min())) + 1
         closed = erode_mm(dilate_mm(np.pad(region, pad), close_mm, spacing), close_mm, spacing)
         region = closed[(slice(pad, -pad),) * 3]
-    region = ndimage.binary_fill_holes(region)
+    region = fill_holes(region)
     if cortex_mm > 0:
         shell = dilate_mm(region, cortex_mm, spacing)
         darker = data < low
         if within is not None:
             darker &= within
         region |= shell & darker
-        region = ndimage.binary_fill_holes(region)
+        region = fill_holes(region)
     return region
 
 
-__all__ = ["grow_region", "dilate_mm", "erode_mm", "spacing_mm", "to_voxels", "to_world",
+__all__ = ["grow_region", "fill_holes", "dilate_mm", "erode_mm", "spacing_mm", "to_voxels", "to_world",
            "gradient_magnitude",
            "TOLERANCE", "CLOSE_MM"]
