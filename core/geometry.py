@@ -87,6 +87,12 @@ def rotation_angle_deg(R_a, R_b) -> np.ndarray:
     return angle.reshape(shape)
 
 
+def nearest_rotation(A) -> np.ndarray:
+    """The proper rotation nearest a 3 x 3 matrix (the rotation of its polar decomposition)."""
+    U, _, Vt = np.linalg.svd(np.asarray(A, dtype=float))
+    return U @ np.diag([1.0, 1.0, np.sign(np.linalg.det(U @ Vt)) or 1.0]) @ Vt
+
+
 def _horn_quaternions(H, e0):
     """Optimal rotations as unit quaternions (w, x, y, z), and the largest eigenvalue, per frame.
 
@@ -273,4 +279,5 @@ def _fit_rigid_frames(source, target, w, min_points):
 
 
 __all__ = ["make_transform", "invert_transform", "transform_points", "fit_rigid",
-           "rotation_from_quaternion", "quaternion_from_rotation", "rotation_angle_deg"]
+           "rotation_from_quaternion", "quaternion_from_rotation", "rotation_angle_deg",
+           "nearest_rotation"]

@@ -105,6 +105,11 @@ class Volume:
         ijk = np.asarray(ijk, dtype=float)
         return ijk @ self.affine[:3, :3].T + self.affine[:3, 3]
 
+    def index(self, xyz_mm) -> np.ndarray:
+        """Continuous voxel indices of world positions ``xyz_mm`` (..., 3): `world`'s inverse."""
+        inverse = np.linalg.inv(self.affine)
+        return np.asarray(xyz_mm, dtype=float) @ inverse[:3, :3].T + inverse[:3, 3]
+
 
 @dataclass(frozen=True)
 class Mesh:

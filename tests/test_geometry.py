@@ -198,3 +198,13 @@ def test_rms_equals_the_residuals_of_the_fit(sigma):
     residual = transform_points(T, local) - observed
     direct = np.sqrt(np.mean(np.sum(residual ** 2, axis=-1), axis=1))
     np.testing.assert_allclose(rms, direct, rtol=1e-6)
+
+
+def test_nearest_rotation_is_the_polar_factor():
+    from core.geometry import nearest_rotation
+
+    R = Rotation.from_rotvec([0.3, -0.2, 0.9]).as_matrix()
+    S = np.array([[1.1, 0.05, 0.0], [0.05, 0.95, 0.02], [0.0, 0.02, 1.04]])   # SPD stretch
+    np.testing.assert_allclose(nearest_rotation(R @ S), R, atol=1e-12)
+    flip = nearest_rotation(-np.eye(3))                  # a reflection maps to a proper rotation
+    assert np.linalg.det(flip) == pytest.approx(1.0)

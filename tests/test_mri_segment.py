@@ -4,7 +4,7 @@ import numpy as np
 import pytest
 
 from core.errors import SkelError
-from core.mri.segment import grow_region, spacing_mm, to_voxels, to_world
+from core.mri.segment import grow_region
 from core.mri.surface import mask_volume_mm3, mesh_from_mask
 from core.types import Volume
 
@@ -23,7 +23,7 @@ def grid_affine():
 
 def world_grid(shape, affine):
     index = np.stack(np.meshgrid(*[np.arange(n) for n in shape], indexing="ij"), -1)
-    return to_world(index.reshape(-1, 3), affine).reshape(shape + (3,))
+    return Volume(np.zeros(shape), affine).world(index)
 
 
 def two_balls(rng, sigma=3.0):
@@ -31,7 +31,7 @@ def two_balls(rng, sigma=3.0):
     intensity; background 50; Gaussian noise ``sigma``."""
     shape, affine = (70, 90, 36), grid_affine()
     world = world_grid(shape, affine)
-    centre = to_world([[30, 40, 18]], affine)[0]
+    centre = Volume(np.zeros(shape), affine).world([30, 40, 18])
     other = centre + np.array([0.0, 0.0, 25.0]) @ np.eye(3)
     r1 = np.linalg.norm(world - centre, axis=-1)
     r2 = np.linalg.norm(world - other, axis=-1)
@@ -46,7 +46,7 @@ def two_balls(rng, sigma=3.0):
 def test_grows_the_seeded_component_and_its_cortex_only():
     volume, centre, r1, r2 = two_balls(np.random.default_rng(0))
     marrow = grow_region(volume, centre[None])
-    voxel = float(np.max(spacing_mm(volume.affine)))
+    voxel = float(volume.spacing.max())
     assert not marrow[r2 <= 7.0].any()                # the other ball is not reached
     assert marrow[r1 <= 8.5 - voxel].all()            # the marrow is filled
     assert not marrow[r1 >= 8.5 + voxel].any()        # stopped at the rim
@@ -71,7 +71,7 @@ def test_mesh_of_a_ball_is_closed_outward_and_does_not_shrink():
     3 times that relative to the radius (Laplacian smoothing would lose a quarter voxel)."""
     shape, affine = (60, 80, 34), grid_affine()
     world = world_grid(shape, affine)
-    centre = to_world([[30, 40, 17]], affine)[0]
+    centre = Volume(np.zeros(shape), affine).world([30, 40, 17])
     radius = 14.0
     mask = np.linalg.norm(world - centre, axis=-1) <= radius
     mesh = mesh_from_mask(mask, affine, name="ball")
@@ -86,8 +86,18 @@ def test_mesh_of_a_ball_is_closed_outward_and_does_not_shrink():
     assert surface.volume == pytest.approx(4 / 3 * np.pi * radius ** 3,
                                            rel=3 * 0.05 * voxel / radius)
     assert mask_volume_mm3(mask, affine) == pytest.approx(4 / 3 * np.pi * radius ** 3, rel=0.02)
-    # the crop does not move the surface: a mask touching the border still closes
-    assert np.allclose(to_voxels(mesh.vertices, affine).min(axis=0) >= -1, True)
+
+
+def test_a_mask_touching_the_grid_border_still_closes():
+    """The crop is padded before marching cubes, so a structure cut by the field of view gives
+    a closed surface through the border voxels' outer half."""
+    mask = np.zeros((20, 20, 20), bool)
+    mask[:10, 5:15, 5:15] = True                        # cut by the i = 0 face
+    mesh = mesh_from_mask(mask, np.eye(4), smooth_iterations=0)
+    import trimesh
+    surface = trimesh.Trimesh(mesh.vertices, mesh.faces, process=False)
+    assert surface.is_watertight and surface.volume > 0
+    assert mesh.vertices[:, 0].min() == pytest.approx(-0.5)
 
 
 def test_empty_mask_is_refused():

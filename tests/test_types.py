@@ -110,3 +110,11 @@ def test_shapes_check_basis_and_coefficient_sizes():
         Shapes(shapes.points, basis, np.ones((4, 3)))
     with pytest.raises(SkelError, match="Shapes.poses: expected 4 frames"):
         Shapes(shapes.points, basis, coeffs, poses=Poses([0.0], np.eye(4)[None]))
+
+
+def test_volume_index_inverts_world():
+    affine = np.array([[0.0, 0.0, 1.5, -13.0], [-0.3125, 0.0, 0.0, 68.4],
+                       [0.0, -0.3125, 0.0, 79.8], [0.0, 0.0, 0.0, 1.0]])
+    volume = Volume(np.zeros((4, 5, 6)), affine)
+    ijk = np.array([[0.0, 0.0, 0.0], [1.25, 3.5, 5.0]])
+    np.testing.assert_allclose(volume.index(volume.world(ijk)), ijk, atol=1e-12)

@@ -31,8 +31,8 @@ from skimage.exposure import match_histograms
 from skimage.filters import threshold_otsu
 from skimage.transform import downscale_local_mean
 
+from ..geometry import nearest_rotation
 from ..types import Volume
-from .segment import spacing_mm, to_voxels, to_world
 
 #: (stage, level spacing in mm) coarse to fine.
 LEVELS = (("rigid", 6.0), ("rigid", 3.0), ("affine", 3.0))
@@ -44,7 +44,7 @@ def _foreground(volume: Volume) -> np.ndarray:
 
 
 def _centroid_mm(volume: Volume, mask: np.ndarray) -> np.ndarray:
-    return to_world(np.argwhere(mask).mean(axis=0)[None], volume.affine)[0]
+    return volume.world(ndimage.center_of_mass(mask))
 
 
 def _standardise(data: np.ndarray, mask: np.ndarray) -> np.ndarray:
@@ -56,7 +56,7 @@ def _standardise(data: np.ndarray, mask: np.ndarray) -> np.ndarray:
 def _coarse(volume: Volume, mask: np.ndarray, level_mm: float):
     """The image and its foreground averaged over blocks of about ``level_mm`` (the block mean
     is the anti-aliasing filter), with the affine of the block grid."""
-    step = np.maximum(1, np.round(level_mm / spacing_mm(volume.affine)).astype(int))
+    step = np.maximum(1, np.round(level_mm / volume.spacing).astype(int))
     data = downscale_local_mean(np.asarray(volume.data, np.float32), tuple(step))
     inside = downscale_local_mean(mask.astype(np.float32), tuple(step)) >= 0.5
     affine = np.array(volume.affine, float)
@@ -83,18 +83,18 @@ def register_affine(moving: Volume, fixed: Volume, *, levels=LEVELS,
         moving_c, inside_m = _coarse(moving, mask_m, level)
         F = _standardise(np.asarray(fixed_c.data), inside_f)
         M = match_histograms(np.asarray(moving_c.data), F)
-        grown = ndimage.distance_transform_edt(~inside_f, sampling=spacing_mm(fixed_c.affine))
+        grown = ndimage.distance_transform_edt(~inside_f, sampling=fixed_c.spacing)
         index = np.argwhere(grown <= 10.0)
         f = F[tuple(index.T)]
-        d = to_world(index, fixed_c.affine) - c_f
+        d = fixed_c.world(index) - c_f
 
-        def residual(p, stage=stage, d=d, f=f, M=M, affine=moving_c.affine):
+        def residual(p, stage=stage, d=d, f=f, M=M, grid=moving_c):
             y = d @ _matrix(p, stage).T + c_m + p[-3:]
-            return ndimage.map_coordinates(M, to_voxels(y, affine).T, order=1,
+            return ndimage.map_coordinates(M, grid.index(y).T, order=1,
                                            mode="nearest") - f
 
         if stage == "rigid":
-            p0 = np.r_[Rotation.from_matrix(_nearest_rotation(A)).as_rotvec(), u]
+            p0 = np.r_[Rotation.from_matrix(nearest_rotation(A)).as_rotvec(), u]
             scale = np.r_[np.full(3, 0.05), np.full(3, level)]
         else:
             p0 = np.r_[(A - np.eye(3)).ravel(), u]
@@ -114,15 +114,6 @@ def register_affine(moving: Volume, fixed: Volume, *, levels=LEVELS,
 def mirrored(volume: Volume) -> Volume:
     """The same image reflected left-right in world space (x -> -x): a left knee as a right."""
     return Volume(volume.data, np.diag([-1.0, 1.0, 1.0, 1.0]) @ np.asarray(volume.affine))
-
-
-def _nearest_rotation(A: np.ndarray) -> np.ndarray:
-    U, _, Vt = np.linalg.svd(A)
-    R = U @ Vt
-    if np.linalg.det(R) < 0:
-        U[:, -1] *= -1
-        R = U @ Vt
-    return R
 
 
 __all__ = ["register_affine", "mirrored", "LEVELS"]

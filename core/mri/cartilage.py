@@ -28,7 +28,7 @@ from scipy.spatial import cKDTree
 
 from ..errors import SkelError
 from ..types import Volume
-from .segment import spacing_mm, to_voxels
+from .segment import gaussian_derivatives
 
 #: Gaussian derivative scale, in voxels of the finest axis.
 EDGE_SIGMA_VOX = 1.0
@@ -57,43 +57,32 @@ class OuterSurface:
     found: np.ndarray
 
 
-def _gradient_mm(data: np.ndarray, spacing: np.ndarray, sigma_vox: float) -> list[np.ndarray]:
-    """Gaussian derivatives along i, j, k in intensity per mm."""
-    data = np.asarray(data, np.float32)
-    sigma = sigma_vox * spacing.min() / spacing          # isotropic in mm
-    out = []
-    for axis in range(3):
-        order = [0, 0, 0]
-        order[axis] = 1
-        out.append(ndimage.gaussian_filter(data, sigma, order=order) / spacing[axis])
-    return out
-
-
 def _gradient_along_rays(volume: Volume, rays_mm: np.ndarray, sigma_vox: float) -> np.ndarray:
     """The image gradient (intensity per mm, world axes) at points (M, 3), by cubic-spline
     interpolation of the Gaussian derivatives (linear interpolation would lock edge maxima to
     voxel centres), computed on the points' bounding box only."""
-    index = to_voxels(rays_mm, volume.affine)
+    index = volume.index(rays_mm)
     margin = int(np.ceil(4 * sigma_vox)) + 3                          # the filters' reach
     lo = np.maximum(np.floor(index.min(axis=0)).astype(int) - margin, 0)
     hi = np.minimum(np.ceil(index.max(axis=0)).astype(int) + margin + 1, volume.shape)
     box = tuple(slice(a, b) for a, b in zip(lo, hi))
-    fields = _gradient_mm(np.asarray(volume.data)[box], spacing_mm(volume.affine), sigma_vox)
+    spacing = volume.spacing
+    fields = gaussian_derivatives(np.asarray(volume.data)[box], spacing,
+                                  sigma_vox * spacing.min() / spacing)   # isotropic in mm
     local = np.stack([ndimage.map_coordinates(f, (index - lo).T, order=3, mode="nearest")
                       for f in fields], axis=-1)                     # d/di, d/dj, d/dk per mm
     # index-axis derivatives per mm -> world axes: the affine's unit column directions
-    axes = np.asarray(volume.affine, float)[:3, :3] / spacing_mm(volume.affine)
+    axes = np.asarray(volume.affine, float)[:3, :3] / spacing
     return local @ axes.T
 
 
 def _check(inner_mm, normals, prior_mm):
     inner = np.asarray(inner_mm, float)
     normals = np.asarray(normals, float)
-    prior = np.broadcast_to(np.asarray(prior_mm, float), inner.shape[:1]).copy() \
-        if inner.ndim == 2 else None
     if inner.ndim != 2 or inner.shape[1] != 3 or normals.shape != inner.shape:
         raise SkelError(f"expected inner points and normals of shape (N, 3), got "
                         f"{inner.shape} and {normals.shape}", field="inner_mm")
+    prior = np.broadcast_to(np.asarray(prior_mm, float), inner.shape[:1]).copy()
     if not (np.isfinite(inner).all() and np.isfinite(normals).all()):
         raise SkelError("expected finite inner points and normals", field="inner_mm")
     length = np.linalg.norm(normals, axis=1)
@@ -128,7 +117,7 @@ def find_outer_surface(volume: Volume, inner_mm, normals, prior_mm, *, max_mm=No
     if polarity not in POLARITIES:
         raise SkelError(f"expected one of {POLARITIES}, got {polarity!r}", field="polarity")
     inner, normals, prior = _check(inner_mm, normals, prior_mm)
-    step = 0.25 * float(spacing_mm(volume.affine).min())
+    step = 0.25 * float(volume.spacing.min())
     length = 2.0 * float(prior.max()) if max_mm is None else float(max_mm)
     s = np.arange(0.0, length + step / 2, step)                      # (S,)
     rays = inner[:, None, :] + s[None, :, None] * normals[:, None, :]  # (N, S, 3)
@@ -165,10 +154,10 @@ def shell_mask(grid: Volume, inner_mm, normals, thickness_mm, *, outside=None) -
     ``outside`` (e.g. not bone) restricts it.
     """
     inner, normals, thickness = _check(inner_mm, normals, thickness_mm)
-    spacing = spacing_mm(grid.affine)
+    spacing = grid.spacing
     reach = float(thickness.max()) + float(spacing.max())
     # candidate voxels: the inner points' bounding box grown by the reach
-    index = to_voxels(inner, grid.affine)
+    index = grid.index(inner)
     pad = np.ceil(reach / spacing).astype(int) + 1
     lo = np.maximum(np.floor(index.min(axis=0)).astype(int) - pad, 0)
     hi = np.minimum(np.ceil(index.max(axis=0)).astype(int) + pad + 1, grid.shape)
@@ -180,7 +169,7 @@ def shell_mask(grid: Volume, inner_mm, normals, thickness_mm, *, outside=None) -
     close = ndimage.distance_transform_edt(~seeded, sampling=spacing) \
         <= reach + float(spacing.max())
     voxels = np.argwhere(close) + lo
-    centres = voxels @ np.asarray(grid.affine)[:3, :3].T + np.asarray(grid.affine)[:3, 3]
+    centres = grid.world(voxels)
     distance, nearest = cKDTree(inner).query(centres, distance_upper_bound=reach)
     near = np.isfinite(distance)
     offset = centres[near] - inner[nearest[near]]

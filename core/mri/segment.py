@@ -45,25 +45,6 @@ CLIP_ROUNDS = 10
 CLOSE_MM = 1.0
 
 
-def spacing_mm(affine: np.ndarray) -> np.ndarray:
-    """Voxel size along i, j, k (mm): the lengths of the affine's columns."""
-    return np.linalg.norm(np.asarray(affine, float)[:3, :3], axis=0)
-
-
-def to_voxels(points_mm, affine) -> np.ndarray:
-    """World mm (N, 3) -> continuous voxel indices (N, 3)."""
-    points = np.atleast_2d(np.asarray(points_mm, float))
-    inverse = np.linalg.inv(np.asarray(affine, float))
-    return points @ inverse[:3, :3].T + inverse[:3, 3]
-
-
-def to_world(index, affine) -> np.ndarray:
-    """Voxel indices (N, 3) -> world mm (N, 3)."""
-    index = np.atleast_2d(np.asarray(index, float))
-    affine = np.asarray(affine, float)
-    return index @ affine[:3, :3].T + affine[:3, 3]
-
-
 def dilate_mm(mask: np.ndarray, radius_mm: float, spacing) -> np.ndarray:
     """Dilation by a ball of ``radius_mm`` (exact Euclidean distance, linear in voxels)."""
     return ndimage.distance_transform_edt(~np.asarray(mask, bool), sampling=spacing) \
@@ -88,15 +69,21 @@ def fill_holes(mask: np.ndarray) -> np.ndarray:
     return mask | ~np.isin(background, border[border > 0]) & (background > 0)
 
 
-def gradient_magnitude(data: np.ndarray, spacing, sigma_vox: float = 1.0) -> np.ndarray:
-    """|grad I| in intensity per mm, Gaussian derivatives of ``sigma_vox`` voxels per axis."""
+def gaussian_derivatives(data: np.ndarray, spacing, sigma_vox) -> list[np.ndarray]:
+    """dI/di, dI/dj, dI/dk in intensity per mm, by Gaussian derivatives of ``sigma_vox``
+    voxels (a scalar or one per axis)."""
     data = np.asarray(data, np.float32)
-    total = np.zeros(data.shape, np.float32)
+    out = []
     for axis, step in enumerate(spacing):
         order = [0, 0, 0]
         order[axis] = 1
-        total += (ndimage.gaussian_filter(data, sigma_vox, order=order) / step) ** 2
-    return np.sqrt(total)
+        out.append(ndimage.gaussian_filter(data, sigma_vox, order=order) / step)
+    return out
+
+
+def gradient_magnitude(data: np.ndarray, spacing, sigma_vox: float = 1.0) -> np.ndarray:
+    """|grad I| in intensity per mm, Gaussian derivatives of ``sigma_vox`` voxels per axis."""
+    return np.sqrt(sum(d ** 2 for d in gaussian_derivatives(data, spacing, sigma_vox)))
 
 
 def _seed_voxels(seeds, volume: Volume) -> np.ndarray:
@@ -111,7 +98,7 @@ def _seed_voxels(seeds, volume: Volume) -> np.ndarray:
         if seeds.ndim != 2 or seeds.shape[1] != 3 or not np.isfinite(seeds).all():
             raise SkelError(f"expected finite seed points (N, 3) in world mm, got shape "
                             f"{seeds.shape}", field="seeds")
-        index = np.rint(to_voxels(seeds, volume.affine)).astype(int)
+        index = np.rint(volume.index(seeds)).astype(int)
         outside = np.any((index < 0) | (index >= np.array(volume.shape)), axis=1)
         if outside.any():
             first = seeds[np.flatnonzero(outside)[0]]
@@ -125,7 +112,7 @@ def _seed_voxels(seeds, volume: Volume) -> np.ndarray:
 
 def _extent(volume: Volume) -> str:
     corners = np.array(np.meshgrid(*[[0, n - 1] for n in volume.shape], indexing="ij"))
-    world = to_world(corners.reshape(3, -1).T, volume.affine)
+    world = volume.world(corners.reshape(3, -1).T)
     return " x ".join(f"[{lo:.1f}, {hi:.1f}]" for lo, hi in zip(world.min(0), world.max(0))) \
         + " mm"
 
@@ -185,7 +172,7 @@ def grow_region(volume: Volume, seeds, *, tolerance: float = TOLERANCE,
         raise SkelError(f"expected tolerance > 0, close_mm >= 0 and cortex_mm >= 0, got "
                         f"{tolerance}, {close_mm}, {cortex_mm}", field="grow_region")
     data = np.asarray(volume.data, np.float32)
-    spacing = spacing_mm(volume.affine)
+    spacing = volume.spacing
     index = _seed_voxels(seeds, volume)
     low, high = _window(data, index, tolerance)
     admitted = (data >= low) & (data <= high)
@@ -231,6 +218,6 @@ def grow_region(volume: Volume, seeds, *, tolerance: float = TOLERANCE,
     return region
 
 
-__all__ = ["grow_region", "fill_holes", "dilate_mm", "erode_mm", "spacing_mm", "to_voxels", "to_world",
+__all__ = ["grow_region", "fill_holes", "dilate_mm", "erode_mm", "gaussian_derivatives",
            "gradient_magnitude",
            "TOLERANCE", "CLOSE_MM"]

@@ -676,12 +676,12 @@ def bmm(uv, visible=None, *, k: int, shape: str = "nuclear", refine="cameras",
                             refine_iter, refine_tol, n_starts)
     uv, visible = check_tracks(uv, visible, k=k)
     n_cameras = visible.shape[0]
-    if k > max_basis(visible.shape[0] * visible.shape[1], visible.shape[2]):
-        n_eq, n_unknown = 2 * visible.shape[0] * visible.shape[1], 3 * k * (3 * k + 1) // 2
-        warnings.warn(f"K = {k}: the rotation step has {n_eq} equations for {n_unknown} "
-                      f"unknowns and is not determined by the data; expect wrong depth (K <= "
-                      f"{max_basis(visible.shape[0] * visible.shape[1], visible.shape[2])} "
-                      "is determined)", stacklevel=2)
+    n_blocks = visible.shape[0] * visible.shape[1]
+    determined = max_basis(n_blocks, visible.shape[2])
+    if k > determined:
+        warnings.warn(f"K = {k}: the rotation step has {2 * n_blocks} equations for "
+                      f"{3 * k * (3 * k + 1) // 2} unknowns and is not determined by the data; "
+                      f"expect wrong depth (K <= {determined} is determined)", stacklevel=2)
     complete = bool(visible.all())
 
     # 1. translations and the centred, filled W

@@ -37,6 +37,7 @@ from scipy import ndimage
 from scipy.spatial import cKDTree
 
 from ..errors import SkelError
+from ..geometry import nearest_rotation
 from ..types import Mesh, Volume
 
 #: OAI label codes.
@@ -121,29 +122,22 @@ def structure_codes(labels: Volume) -> Volume:
 def rigid_part(T: np.ndarray, centre) -> np.ndarray:
     """The rigid transform nearest an affine one about ``centre`` (mm): the rotation of the
     polar decomposition, and the translation that carries ``centre`` where the affine does."""
-    U, _, Vt = np.linalg.svd(T[:3, :3])
-    R = U @ np.diag([1.0, 1.0, np.linalg.det(U @ Vt)]) @ Vt
+    R = nearest_rotation(T[:3, :3])
     centre = np.asarray(centre, float)
     out = np.eye(4)
     out[:3, :3], out[:3, 3] = R, T[:3, :3] @ centre + T[:3, 3] - R @ centre
     return out
 
 
-def _voxel_ball_distance(mask: np.ndarray, spacing) -> np.ndarray:
-    """Distance (mm) from each voxel inside ``mask`` to its outside."""
-    return ndimage.distance_transform_edt(mask, sampling=spacing)
-
-
 def grow_bone(subject: Volume, warped: np.ndarray, others: np.ndarray) -> np.ndarray:
     """One bone by region growing from the warped template bone (module notes, step 3)."""
-    from ..mri.segment import dilate_mm, grow_region, spacing_mm
-
+    from ..mri.segment import dilate_mm, grow_region
     from ..mri.surface import crop_box
 
     if not warped.any():
         raise SkelError("the registered template leaves no voxel of this bone in the subject",
                         field="--template-labels")
-    spacing = spacing_mm(subject.affine)
+    spacing = subject.spacing
     # everything happens within the warped bone's box, grown by the margin and the filters' reach
     reach = int(np.ceil((MARGIN_MM + CORTEX_MM) / spacing.min())) + 4
     box = crop_box(warped, margin=reach)
@@ -152,7 +146,7 @@ def grow_bone(subject: Volume, warped: np.ndarray, others: np.ndarray) -> np.nda
     affine[:3, 3] = affine[:3, :3] @ start + affine[:3, 3]
     local = Volume(np.asarray(subject.data)[box], affine)
     warped, others = warped[box], others[box]
-    depth = _voxel_ball_distance(warped, spacing)
+    depth = ndimage.distance_transform_edt(warped, sampling=spacing)   # mm to the outside
     seeds = depth >= min(SEED_DEPTH_MM, 0.5 * float(depth.max()))
     within = dilate_mm(warped, MARGIN_MM, spacing) & ~others
     region = np.zeros(subject.shape, bool)
@@ -166,20 +160,18 @@ def interface(bone: Mesh, cartilage: np.ndarray, grid: Volume, max_mm: float = 8
     Along each outward vertex normal the cartilage mask is sampled (nearest voxel, steps of a
     quarter of the finest voxel): a vertex is on the interface when cartilage starts within one
     voxel of it; the thickness is where it ends. Returns (points (N, 3), normals, thickness)."""
-    from ..mri.segment import spacing_mm, to_voxels
-
-    step = 0.25 * float(spacing_mm(grid.affine).min())
+    step = 0.25 * float(grid.spacing.min())
     s = np.arange(0.0, max_mm, step)
     # only vertices with cartilage within two voxels can start a run within one voxel
     near = ndimage.binary_dilation(cartilage, iterations=2)
-    candidate = ndimage.map_coordinates(near.astype(np.uint8), to_voxels(bone.vertices,
-                                        grid.affine).T, order=0, mode="constant").astype(bool)
+    candidate = ndimage.map_coordinates(near.astype(np.uint8), grid.index(bone.vertices).T,
+                                        order=0, mode="constant").astype(bool)
     vertices, normals = bone.vertices[candidate], bone.normals[candidate]
     rays = vertices[:, None, :] + s[None, :, None] * normals[:, None, :]
-    index = to_voxels(rays.reshape(-1, 3), grid.affine)
+    index = grid.index(rays.reshape(-1, 3))
     inside = ndimage.map_coordinates(cartilage.astype(np.uint8), index.T, order=0,
                                      mode="constant").reshape(rays.shape[:2]).astype(bool)
-    start_limit = int(np.ceil(float(spacing_mm(grid.affine).max()) / step))
+    start_limit = int(np.ceil(float(grid.spacing.max()) / step))
     starts = inside[:, :start_limit + 1].any(axis=1)
     first = np.argmax(inside, axis=1)
     # end of the first run of cartilage along the ray
@@ -245,8 +237,7 @@ def segment_knee(subject: Volume, template: Volume, template_labels: Volume, *,
     from ..mri.affine import mirrored, register_affine
     from ..mri.elastic import register_elastic, resample, warp_volume
     from ..mri.rigid import register_rigid, surface_points
-    from ..mri.segment import spacing_mm
-    from ..mri.surface import mesh_from_mask
+    from ..mri.surface import mask_volume_mm3, mesh_from_mask
 
     check_inputs(subject, template, template_labels)
     template_labels = structure_codes(template_labels)
@@ -309,7 +300,7 @@ def segment_knee(subject: Volume, template: Volume, template_labels: Volume, *,
         carried, carried_normals = _carry(points, normals, T_subject_template, deformation)
         inner, inner_normals, prior = _onto_subject(
             carried, carried_normals, meshes[STRUCTURES[code]], prior,
-            lateral_mm=float(spacing_mm(template.affine).max()))
+            lateral_mm=float(template.spacing.max()))
         if len(inner) == 0:
             raise SkelError(f"no {name} interface point reached the subject's "
                             f"{STRUCTURES[code]}", field="SUBJECT")
@@ -320,8 +311,7 @@ def segment_knee(subject: Volume, template: Volume, template_labels: Volume, *,
         labels[shell] = cart
         maps[name] = (inner, outer.thickness_mm)
         summary = thickness_summary(outer.thickness_mm)
-        summary["volume_mm3"] = float(np.count_nonzero(shell)
-                                      * abs(np.linalg.det(subject.affine[:3, :3])))
+        summary["volume_mm3"] = mask_volume_mm3(shell, subject.affine)
         summary["edges_found"] = float(np.mean(outer.found))
         thickness[name] = summary
         if shell.any():
