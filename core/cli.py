@@ -27,11 +27,12 @@ def _info(args) -> int:
 
 
 def _correct(args) -> int:
-    from .pipeline.correct import correct, parse_segments, write_correction
+    from .pipeline.correct import check_segments, correct, parse_segments, write_correction
     from .pipeline.markers import load_markers
 
     segments = parse_segments(args.segment)
     markers = load_markers(args.markers)
+    check_segments(markers, segments, args.markers)
     options = {"form": args.form, "order": args.order, "basis": args.basis,
                "period_s": args.period}
     if args.method == "global":
@@ -196,7 +197,19 @@ def build_parser() -> argparse.ArgumentParser:
     mri.add_argument("--out", type=Path, required=True, metavar="DIR", help="output folder")
     mri.add_argument("--overwrite", action="store_true", help="replace an existing folder")
     mri.set_defaults(func=_mri)
+    for sub in commands.choices.values():
+        # core names its inputs as Python parameters ("reference"); say them as options here
+        sub.set_defaults(options={action.dest: action.option_strings[0]
+                                  for action in sub._actions if action.option_strings})
     return parser
+
+
+def _for_the_command_line(exc: SkelError, options: dict) -> SkelError:
+    """The error with a core parameter name in ``field`` replaced by its option (--reference)."""
+    option = options.get(exc.field) if exc.field else None
+    if option is None or option == exc.field:
+        return exc
+    return SkelError(exc.reason, source=exc.source, field=option)
 
 
 def _one_line_warning(message, category, filename, lineno, line=None) -> str:
@@ -219,7 +232,8 @@ def main(argv=None) -> int:
     except SkelError as exc:
         if args.debug:
             raise
-        print(f"skel: error: {exc}", file=sys.stderr)
+        print(f"skel: error: {_for_the_command_line(exc, getattr(args, 'options', {}))}",
+              file=sys.stderr)
         return 2
     except KeyboardInterrupt:
         print("skel: interrupted", file=sys.stderr)

@@ -8,7 +8,10 @@ temporary names of atomic writes need no recognisable extension.
 from __future__ import annotations
 
 import gzip
+import io
 import logging
+import math
+import os
 import struct
 import warnings
 import zlib
@@ -35,6 +38,42 @@ class _Notes(logging.Handler):
 
     def emit(self, record):
         self.messages.append(record.getMessage())
+
+
+def _check_size(kind, raw: bytes, path: Path) -> None:
+    """Refuse, before anything is allocated, a header that declares more voxels than the file
+    holds (truncated) or than this machine's memory can take."""
+    try:
+        header = kind.header_class.from_fileobj(io.BytesIO(raw))
+        shape = tuple(int(n) for n in header.get_data_shape())
+        itemsize = header.get_data_dtype().itemsize
+        offset = int(header.get_data_offset())
+    except Exception as exc:
+        raise SkelError(f"not a readable NIfTI header ({_line(exc)})", source=path) from None
+    needed = math.prod(shape) * itemsize
+    if len(raw) < offset + needed:
+        raise SkelError(f"truncated NIfTI image: the header declares {'x'.join(map(str, shape))}"
+                        f" voxels of {itemsize} bytes ({_size(needed)}), the file holds "
+                        f"{_size(max(len(raw) - offset, 0))} of data", source=path)
+    memory = _physical_memory()
+    if memory is not None and needed > memory:
+        raise SkelError(f"the image needs {_size(needed)} ({'x'.join(map(str, shape))} voxels), "
+                        f"more than this machine's memory ({_size(memory)})", source=path)
+
+
+def _size(n: int) -> str:
+    for unit in ("bytes", "kB", "MB", "GB", "TB"):
+        if n < 1000 or unit == "TB":
+            return f"{n:.0f} {unit}" if unit == "bytes" else f"{n:.3g} {unit}"
+        n /= 1000.0
+    return f"{n} bytes"
+
+
+def _physical_memory() -> int | None:
+    try:
+        return os.sysconf("SC_PHYS_PAGES") * os.sysconf("SC_PAGE_SIZE")
+    except (ValueError, OSError, AttributeError):
+        return None
 
 
 def read_nifti(path: Path) -> Volume:
@@ -65,6 +104,7 @@ def read_nifti(path: Path) -> Volume:
     kind = next((kinds[size] for size in sizes if size in kinds), None)
     if kind is None:
         raise SkelError("not a NIfTI file (header size is neither 348 nor 540)", source=path)
+    _check_size(kind, raw, path)
     notes = _Notes()
     try:
         # nibabel logs the header fields it repairs; gather them into one warning instead.

@@ -74,8 +74,13 @@ def write_npz(path: Path, obj, *, overwrite: bool = False) -> None:
             np.savez(f, **arrays)
 
 
-def read_npz(path: Path):
-    """Read a container written by :func:`write_npz`; its type is given by ``skel_kind``."""
+def load_arrays(path: Path) -> dict[str, np.ndarray]:
+    """Every array of an ``.npz`` archive, never unpickling; a damaged or foreign file, or one
+    holding object arrays, is a SkelError naming the file."""
+    path = Path(path)
+    if not path.is_file():
+        raise SkelError("no such file" if not path.exists() else "expected a file, got a folder",
+                        source=path)
     with open(path, "rb") as f:
         magic = f.read(4)
     if not magic:
@@ -88,11 +93,18 @@ def read_npz(path: Path):
     except ValueError as exc:
         if "pickle" in str(exc):
             # numpy refuses object arrays without unpickling them; say so plainly.
-            raise SkelError("holds object arrays, refused (loading them would run pickle)",
+            raise SkelError("holds object arrays, refused (loading them would unpickle Python "
+                            "objects; save plain numeric arrays)",
                             source=path) from None
         raise SkelError(f"not a readable NPZ archive ({_line(exc)})", source=path) from None
     except Exception as exc:   # zipfile alone raises half a dozen types on damaged archives
         raise SkelError(f"not a readable NPZ archive ({_line(exc)})", source=path) from None
+    return arrays
+
+
+def read_npz(path: Path):
+    """Read a container written by :func:`write_npz`; its type is given by ``skel_kind``."""
+    arrays = load_arrays(path)
 
     def need(key: str) -> np.ndarray:
         if key not in arrays:

@@ -137,6 +137,15 @@ def read_trc(path: Path) -> Markers:
     n_cols = 2 + 3 * n_markers
     rows = _parse_rows(body, sep, n_cols, path) if body.strip() else np.empty((0, n_cols))
     declared = header.get("NumFrames")
+    try:
+        short = int(float(declared)) > len(rows)
+    except (TypeError, ValueError):
+        short = False
+    if short and not text.endswith("\n"):
+        # Fewer rows than declared and the last one ends mid-line: a partial copy, whose last
+        # row may hold cut numbers. Refused rather than read as a shorter trial.
+        raise SkelError(f"truncated TRC file: the header declares {declared.strip()} frames, "
+                        f"the file holds {len(rows)} rows and ends mid-row", source=path)
     if declared not in (None, "") and declared.strip() != str(len(rows)):
         warnings.warn(f"{path}: header NumFrames is {declared} but the file holds {len(rows)} "
                       f"rows; using the rows", stacklevel=4)

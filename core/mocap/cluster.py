@@ -276,8 +276,8 @@ def principal_frame(points, masses=None, *, reference_axes=None,
         seen = int(np.isfinite(points).all(axis=1).sum())
         raise SkelError(f"the cluster frame is undefined: {seen} markers seen (3 needed) and "
                         f"principal moments {np.round(frames.moments[0], 3).tolist()} mm^2 "
-                        f"must differ by at least {equal_tol:.0%} of the largest",
-                        field="reference")
+                        f"must differ by at least {equal_tol:.2g} of the largest (collinear "
+                        "markers, or a symmetric cluster?)", field="reference")
     return frames
 
 

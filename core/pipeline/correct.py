@@ -40,10 +40,41 @@ def parse_segments(specs) -> dict[str, list[str]]:
                             field="--segment")
         if name in segments:
             raise SkelError(f"segment {name!r} given twice", field="--segment")
+        repeated = sorted({n for n in names if names.count(n) > 1})
+        if repeated:
+            raise SkelError(f"segment {name!r} names {', '.join(map(repr, repeated))} more than "
+                            "once; expected each marker once", field="--segment")
         segments[name.strip()] = names
     if not segments:
         raise SkelError("expected at least one --segment NAME=M1,M2,M3", field="--segment")
     return segments
+
+
+#: A marker cluster whose markers lie closer together than this (RMS distance to their centre)
+#: cannot be a cluster on a limb in mm: real clusters span tens of mm.
+MIN_CLUSTER_RMS_MM = 1.0
+
+
+def check_segments(markers: Markers, segments: dict[str, list[str]], source) -> None:
+    """Every segment's markers are in the trial ``source`` and look like millimetres."""
+    known = set(markers.names)
+    for name, labels in segments.items():
+        missing = [label for label in labels if label not in known]
+        if missing:
+            raise SkelError(f"segment {name!r}: no marker named {', '.join(map(repr, missing))};"
+                            f" the file has {list(markers.names)}", source=source,
+                            field="--segment")
+        xyz = markers.select(labels).xyz
+        complete = np.isfinite(xyz).all(axis=(1, 2))
+        if not complete.any():
+            continue        # the fit reports frames without a cluster
+        spread = xyz[complete] - xyz[complete].mean(axis=1, keepdims=True)
+        rms = float(np.median(np.sqrt((spread ** 2).sum(axis=2).mean(axis=1))))
+        if rms < MIN_CLUSTER_RMS_MM:
+            raise SkelError(f"segment {name!r}: its markers lie within {rms:.3g} mm (RMS) of "
+                            f"their centre; expected a cluster in mm (tens of mm). Is the file "
+                            f"in metres with its unit not set (TRC Units, C3D POINT:UNITS)?",
+                            source=source)
 
 
 def reference_markers(markers: Markers, reference: str | int, names) -> int | np.ndarray:
@@ -132,7 +163,12 @@ def correct(markers: Markers, segments: dict[str, list[str]], *, reference="0",
     for name, labels in segments.items():
         cluster = markers.select(labels)
         ref = reference_markers(markers, reference, labels)
-        T = bone_poses(cluster.xyz, reference=ref, method=method, time=markers.time, **options)
+        try:
+            T = bone_poses(cluster.xyz, reference=ref, method=method, time=markers.time,
+                           **options)
+        except SkelError as exc:        # say which segment (the field says which input)
+            raise SkelError(f"segment {name!r}: {exc.reason}", source=exc.source,
+                            field=exc.field) from None
         lost = np.isnan(T[:, 0, 0])
         if lost.any():
             warnings.warn(f"segment {name}: {int(lost.sum())} of {len(T)} frames have too few "

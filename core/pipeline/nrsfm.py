@@ -9,7 +9,6 @@ SHAPES.npz holds ``points`` (F, P, 3) in the object frame, ``rotations`` (C, F, 
 
 from __future__ import annotations
 
-import zipfile
 from pathlib import Path
 from typing import Callable
 
@@ -17,7 +16,7 @@ import numpy as np
 
 from ..errors import SkelError
 from ..io.atomic import atomic_path
-from ..io.npz import read_npz
+from ..io.npz import load_arrays, read_npz
 from ..nrsfm.common import Reconstruction, check_tracks
 from ..nrsfm.select import KCurve, choose_k
 from ..types import Tracks
@@ -29,21 +28,14 @@ def read_tracks(path) -> Tracks:
     """Read TRACKS.npz (see the module notes), plain arrays or a `core.io.write_npz` Tracks
     container; never unpickles."""
     path = Path(path)
-    if not path.is_file():
-        raise SkelError("no such file", source=path)
-    try:
-        with np.load(path, allow_pickle=False) as data:
-            if "skel_kind" in data.files:
-                return _checked(read_npz(path), path)
-            if "uv" not in data.files:
-                raise SkelError(f"expected an array 'uv' (C, F, P, 2) pixels, found "
-                                f"{sorted(data.files)}", source=path, field="uv")
-            uv = np.asarray(data["uv"])
-            visible = np.asarray(data["visible"]) if "visible" in data.files else None
-    except SkelError:
-        raise
-    except (OSError, ValueError, zipfile.BadZipFile, EOFError) as exc:
-        raise SkelError(f"not a readable NPZ file ({exc})", source=path) from None
+    data = load_arrays(path)
+    if "skel_kind" in data:
+        return _checked(read_npz(path), path)
+    if "uv" not in data:
+        raise SkelError(f"expected an array 'uv' (C, F, P, 2) pixels, found {sorted(data)}",
+                        source=path, field="uv")
+    uv = np.asarray(data["uv"])
+    visible = np.asarray(data["visible"]) if "visible" in data else None
     if not np.issubdtype(uv.dtype, np.number):
         raise SkelError(f"expected numbers, got dtype {uv.dtype}", source=path, field="uv")
     try:
