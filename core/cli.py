@@ -1,7 +1,8 @@
 """The `skel` command: thin, every subcommand calls core.pipeline.
 
 Exit codes: 0 success, 2 bad input or usage (one line on stderr; the traceback only with
---debug), 130 interrupted.
+--debug), 130 interrupted (SIGINT), 143 terminated (SIGTERM); an interrupted write leaves the
+previous output as it was and no temporary file.
 """
 
 from __future__ import annotations
@@ -9,7 +10,9 @@ from __future__ import annotations
 import argparse
 import json
 import os
+import signal
 import sys
+import threading
 import warnings
 from pathlib import Path
 
@@ -218,13 +221,27 @@ def _one_line_warning(message, category, filename, lineno, line=None) -> str:
     return f"skel: warning: {message}\n"
 
 
+class _Terminated(BaseException):
+    """SIGTERM, raised like KeyboardInterrupt so that every ``finally`` (the removal of a
+    half-written temporary file) runs before the process ends."""
+
+
+def _on_sigterm(signum, frame):
+    raise _Terminated()
+
+
 def main(argv=None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
     if not args.debug:
         warnings.formatwarning = _one_line_warning
+    if threading.current_thread() is threading.main_thread():
+        signal.signal(signal.SIGTERM, _on_sigterm)
     try:
         return args.func(args)
+    except _Terminated:
+        print("skel: terminated", file=sys.stderr)
+        return 128 + signal.SIGTERM
     except BrokenPipeError:
         # The reader of our output went away (`skel info f | head`): not an error of ours.
         os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())

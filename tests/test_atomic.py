@@ -55,3 +55,47 @@ def test_output_gets_the_permissions_of_a_new_file(tmp_path):
     finally:
         os.umask(umask)
     assert (tmp_path / "x.trc").stat().st_mode & 0o777 == 0o644
+
+
+# -- a writer killed midway -----------------------------------------------------------------------
+
+def _big_trial(path, frames=60_000):
+    import numpy as np
+
+    from core.io import write_markers
+    from core.types import Markers
+
+    rng = np.random.default_rng(0)
+    local = rng.normal(0.0, 40.0, (3, 3))
+    t = np.arange(frames) / 100.0
+    xyz = local[None] + np.stack([np.sin(t), np.cos(t), 0 * t], axis=1)[:, None] * 100.0
+    write_markers(path, Markers(["A", "B", "C"], t, xyz))
+
+
+@pytest.mark.parametrize("signame", ["SIGINT", "SIGTERM", "SIGKILL"])
+def test_a_run_killed_while_writing_leaves_the_old_output(tmp_path, signame):
+    """`skel correct` is stopped while its CSV is being written: the old CSV is untouched, and
+    (unless SIGKILL, which no process can catch) the temporary file is gone."""
+    import signal
+    import subprocess
+    import sys
+    import time
+
+    trial, out = tmp_path / "trial.c3d", tmp_path / "poses.csv"
+    _big_trial(trial)
+    out.write_text("old results\n")
+    proc = subprocess.Popen([sys.executable, "-m", "core.cli", "correct", str(trial),
+                             "--segment", "s=A,B,C", "--out", str(out), "--overwrite"],
+                            stderr=subprocess.PIPE, text=True)
+    deadline = time.monotonic() + 120
+    while not list(tmp_path.glob(".poses.*.tmp.csv")):
+        assert proc.poll() is None, f"the run ended before writing: {proc.stderr.read()}"
+        assert time.monotonic() < deadline, "the write never started"
+        time.sleep(0.005)
+    proc.send_signal(getattr(signal, signame))
+    code = proc.wait(timeout=60)
+    assert code != 0
+    assert out.read_text() == "old results\n"
+    if signame != "SIGKILL":
+        assert code == {"SIGINT": 130, "SIGTERM": 143}[signame]
+        assert sorted(p.name for p in tmp_path.iterdir()) == ["poses.csv", "trial.c3d"]
