@@ -1,5 +1,6 @@
 """Load: `skel correct` on 100,000 frames x 40 markers and `skel nrsfm` on 50,000 frames x 110
-points, each at three lengths, as separate processes: wall time, peak resident memory (RSS of
+points (two cameras: with one, bmm's rotation search is about 15x slower, 18-32 s per 1,000
+frames), each at three lengths, as separate processes: wall time, peak resident memory (RSS of
 the process, from wait4), and the time per 1,000 frames (constant when the time is linear in the
 number of frames).
 
@@ -23,6 +24,7 @@ sys.path.insert(0, str(ROOT))
 
 from common import report  # noqa: E402
 from core.io import write_markers  # noqa: E402
+from core.synth.nrsfm import scene  # noqa: E402
 from core.types import Markers  # noqa: E402
 
 CORRECT_FRAMES = (25_000, 50_000, 100_000)
@@ -55,16 +57,11 @@ def trial(n: int, seed: int = 0) -> Markers:
     return Markers(names, np.arange(n) / 100.0, xyz)
 
 
-def tracks(n: int, path: Path, k: int = 3, seed: int = 0) -> None:
-    """One orthographic camera on a shape of K basis shapes, 110 points, 0.2 px noise."""
-    rng = np.random.default_rng(seed)
-    basis = rng.normal(0.0, [100.0, 60.0, 40.0], (k, POINTS, 3)) * np.r_[1.0, 0.2 * np.ones(k - 1)][
-        :, None, None]
-    coeffs = np.c_[np.ones(n), 0.5 * np.sin(np.outer(np.arange(n) / 50.0, np.arange(1, k)))]
-    R = _smooth_rotations(n, rng)[:, :2]
-    shape = np.einsum("nk,kpj->npj", coeffs, basis)
-    uv = np.einsum("nij,npj->npi", R, shape) + 320.0 + rng.normal(0.0, 0.2, (n, POINTS, 2))
-    np.savez(path, uv=uv[None], visible=np.ones((1, n, POINTS), bool))
+def tracks(n: int, path: Path, seed: int = 1) -> None:
+    """The synthetic torso (110 points, K = 4 deformation) seen by a rig of two cameras, 0.5 px
+    noise: the scene of bench_nrsfm's speed rows, made longer."""
+    sc = scene("torso", frames=n, points=POINTS, cameras=2, noise_px=0.5, seed=seed)
+    np.savez(path, uv=sc.uv, visible=sc.visible)
 
 
 def run(argv: list[str]) -> tuple[float, float]:
@@ -79,13 +76,13 @@ def run(argv: list[str]) -> tuple[float, float]:
     return seconds, usage.ru_maxrss / 1024 ** 2          # ru_maxrss is in kB on Linux
 
 
-def main() -> None:
+def main(parts=("correct", "nrsfm")) -> None:
     rows = []
     with tempfile.TemporaryDirectory() as tmp:
         tmp = Path(tmp)
         segments = [arg for s in range(SEGMENTS) for arg in
                     ("--segment", f"seg{s}=" + ",".join(f"S{s}M{m}" for m in range(8)))]
-        for n in CORRECT_FRAMES:
+        for n in CORRECT_FRAMES if "correct" in parts else ():
             path = tmp / f"trial_{n}.trc"          # C3D stops at 65,535 frames
             write_markers(path, trial(n))
             for method in ("rigid", "pct"):
@@ -94,12 +91,13 @@ def main() -> None:
                 rows.append({"command": f"correct --method {method}", "frames": n,
                              "size": "40 markers", "seconds": seconds,
                              "s_per_1000_frames": 1000 * seconds / n, "peak_rss_gb": rss})
-        for n in NRSFM_FRAMES:
+        for n in NRSFM_FRAMES if "nrsfm" in parts else ():
             path = tmp / f"tracks_{n}.npz"
             tracks(n, path)
-            seconds, rss = run(["nrsfm", str(path), "--basis", "3", "--out",
+            seconds, rss = run(["nrsfm", str(path), "--basis", "4", "--out",
                                 str(tmp / f"shapes_{n}.npz")])
-            rows.append({"command": "nrsfm --basis 3", "frames": n, "size": f"{POINTS} points",
+            rows.append({"command": "nrsfm --basis 4", "frames": n,
+                         "size": f"{POINTS} points, 2 cameras",
                          "seconds": seconds, "s_per_1000_frames": 1000 * seconds / n,
                          "peak_rss_gb": rss})
     memory_gb = os.sysconf("SC_PHYS_PAGES") * os.sysconf("SC_PAGE_SIZE") / 1024 ** 3
@@ -109,4 +107,6 @@ def main() -> None:
 
 
 if __name__ == "__main__":
-    main()
+    # `python bench/bench_load.py nrsfm` runs one part; run_all's own arguments select nothing
+    chosen = tuple(a for a in sys.argv[1:] if a in ("correct", "nrsfm"))
+    main(chosen or ("correct", "nrsfm"))

@@ -200,3 +200,17 @@ def test_auto_candidates_stop_at_the_determined_k(data_dir):
     assert candidate_ks("bmm", tracks, 13) == range(1, 12)
     assert candidate_ks("bregler", tracks, 13) == range(1, 14)
     assert shape_error(bmm(uv, k=11).points, truth) < 0.15
+
+
+def test_a_camera_that_sees_nothing_in_some_frames_is_no_error():
+    """Two cameras; the second sees no point in frames 5-9 (its normal equations there are
+    empty): the fit runs and fits the images as well as with every entry seen."""
+    from core.synth.nrsfm import scene as make_scene
+
+    sc = make_scene("torso", frames=40, points=30, cameras=2, noise_px=0.0, seed=3)
+    visible = np.array(sc.visible)
+    visible[1, 5:10] = False
+    fit = bmm(sc.uv, visible, k=2)
+    full = bmm(sc.uv, sc.visible, k=2)
+    assert np.isfinite(fit.points).all()
+    assert fit.residual_px <= 1.5 * full.residual_px

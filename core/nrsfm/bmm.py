@@ -476,7 +476,9 @@ def _update_cameras(R, S, Wc, visible, n_steps=2):
         H = 2 * DA @ np.swapaxes(Dm, -1, -2)
         g = 2 * (DA @ Rc.reshape(*Rc.shape[:2], 6, 1)
                  - Dm @ B.reshape(*B.shape[:2], 6, 1))[..., 0]
-        H += 1e-12 * np.trace(H, axis1=-2, axis2=-1)[..., None, None] * np.eye(4)
+        trace = np.trace(H, axis1=-2, axis2=-1)[..., None, None]
+        # a camera that sees no point in a frame (trace 0, and g = 0) keeps its camera there
+        H += np.where(trace > 0, 1e-12 * trace, 1.0) * np.eye(4)
         step = -np.linalg.solve(H, g[..., None])[..., 0]
         sigma = sigma + step[..., 0]
         Rot = Rot @ _rotvec_matrix(step[..., 1:])

@@ -105,7 +105,13 @@ def reconstruct(tracks: Tracks, *, basis: int | None, method: str = "bmm", ks=No
         curve = choose_k(fitter(method, screening=True), tracks.uv, tracks.visible, ks=ks,
                          progress=progress)
         k = curve.best
-    return fit(tracks.uv, tracks.visible, k), curve
+    try:
+        return fit(tracks.uv, tracks.visible, k), curve
+    except np.linalg.LinAlgError as exc:
+        # a degenerate linear system inside the fit: the tracks cannot decide the model
+        raise SkelError(f"the {method} factorisation with K = {k} failed on these tracks "
+                        f"({exc}); too few points seen per frame, or K too large for them",
+                        field="tracks") from None
 
 
 def write_shapes(path, result: Reconstruction, curve: KCurve | None = None, *,
