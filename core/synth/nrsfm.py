@@ -128,8 +128,9 @@ class NrsfmScene:
     params : dict
         What made it: the arguments, the mode names, the world-to-camera rotations
         ``R_camera_world`` (C, 3, 3), the object's rotations ``R_world_object`` (F, 3, 3) and
-        positions ``position_mm`` (F, 3), ``distance_mm``, ``focal_px``, the occlusion blocks
-        and the visible fraction.
+        positions ``position_mm`` (F, 3), ``distance_mm``, ``focal_px``, the occlusion blocks,
+        the visible fraction and ``surface_uv`` (P, 3): each point's patch index and surface
+        parameters (u, v), from which `core.synth.video` textures and renders the surface.
     """
 
     name: str
@@ -416,7 +417,8 @@ def _tangents(patch: _Patch, u, v):
 
 def _layout(model: _Model, n_points: int, rng):
     """Fields (M, P, 3) and tangents at ``n_points`` points spread evenly over the surface:
-    area-uniform candidates, then farthest-point sampling on the rest shape."""
+    area-uniform candidates, then farthest-point sampling on the rest shape. Also returns the
+    surface parameters of each point, (P, 3): patch index, u, v."""
     n_raw = max(4000, 40 * n_points)
     groups = []
     for patch in model.patches:
@@ -426,16 +428,18 @@ def _layout(model: _Model, n_points: int, rng):
         # the surface area each candidate stands for
         groups.append((patch, u, v, area * patch.domain_area / len(u)))
     top = max(float(g[3].max()) for g in groups)
-    fields, du_all, dv_all = [], [], []
-    for patch, u, v, weight in groups:
+    fields, du_all, dv_all, where = [], [], [], []
+    for index, (patch, u, v, weight) in enumerate(groups):
         keep = rng.random(len(u)) < weight / top
         fields.append(patch.fields(u[keep], v[keep]))
+        where.append(np.stack([np.full(int(keep.sum()), float(index)), u[keep], v[keep]], 1))
         du, dv = _tangents(patch, u[keep], v[keep])
         du_all.append(du)
         dv_all.append(dv)
     fields = np.concatenate(fields, axis=1)
     du_all = np.concatenate(du_all, axis=1)
     dv_all = np.concatenate(dv_all, axis=1)
+    where = np.concatenate(where)
     rest = fields[0]
     if len(rest) < n_points:
         raise SkelError(f"could not place {n_points} points on the surface (got "
@@ -448,11 +452,12 @@ def _layout(model: _Model, n_points: int, rng):
         dist = np.minimum(dist, np.linalg.norm(rest - rest[i], axis=1))
     chosen = np.array(chosen)
     fields, du_all, dv_all = fields[:, chosen], du_all[:, chosen], dv_all[:, chosen]
+    where = where[chosen]
     # outward orientation, fixed per point from the rest shape
     n0 = np.cross(du_all[0], dv_all[0])
     sign = np.sign(np.sum(n0 * (fields[0] - model.inside(fields[0])), axis=1))
     sign[sign == 0] = 1.0
-    return fields, du_all, dv_all, sign
+    return fields, du_all, dv_all, sign, where
 
 
 # -- cameras and motion ---------------------------------------------------------------------------
@@ -546,7 +551,7 @@ def _make(name: str, model: _Model, *, k_max: int, k, seed, frames, points, came
         np.random.default_rng(s) for s in np.random.SeedSequence(seed).spawn(5))
 
     # shapes: the model's fields at the chosen points, centred
-    fields, du, dv, sign = _layout(model, n_points, layout_rng)
+    fields, du, dv, sign, where = _layout(model, n_points, layout_rng)
     basis = fields[:k] - fields[:k].mean(axis=1, keepdims=True)
     t = np.linspace(0.0, 1.0, n_frames)
     coeffs = np.ones((n_frames, k))
@@ -613,7 +618,7 @@ def _make(name: str, model: _Model, *, k_max: int, k, seed, frames, points, came
                   R_camera_world=R_camera, R_world_object=R_object,
                   euler_ZXY_deg=angles, position_mm=np.array(position, dtype=float),
                   distance_mm=distance, focal_px=focal, radius_mm=radius, blocks=blocks,
-                  visible_fraction=float(visible.mean()), **extra)
+                  visible_fraction=float(visible.mean()), surface_uv=where, **extra)
     return NrsfmScene(name=name, uv=uv, visible=visible, points=shape_points, basis=basis,
                       coeffs=coeffs, rotations=rotations, translations=translations, k=k,
                       image_size=(width, height), normals=normals, params=params)
