@@ -381,7 +381,7 @@ def video(name: str, *, frames: int = 300, cameras: int = 1, reliable: int = 30,
             R = R_cam[c] @ R_obj[f]
             depth = verts @ R[2]
             n_cam = normals @ R.T
-            shade = 0.35 + 0.65 * np.clip(n_cam @ light[f], 0, None)
+            shade = 0.5 + 0.5 * np.clip(n_cam @ light[f], 0, None)
             # back faces are hidden anyway (closed surfaces) or seen from behind (openings)
             front = surface.tris[(n_cam[surface.tris, 2] < 0.2).any(axis=1)]
             tri, w = rasterize(xy, depth, front, width, height)

@@ -1,0 +1,271 @@
+"""Lucas-Kanade tracking of well-textured features with affine patches (paper section 3.2).
+
+Each frame, OpenCV's pyramidal Lucas-Kanade (`cv2.calcOpticalFlowPyrLK`) moves every feature by
+translation from the previous frame, and tracks it back: a feature whose backward track misses
+its start by more than ``fb_px`` is lost (the forward-backward check, Kalal et al. 2010). The
+translation is then refined, with the patch's affine warp, against the feature's reference
+patch by Gauss-Newton (`align`), with a gain and an offset for the lighting. The reference patch
+is taken anew every ``refresh`` frames, to follow the changing appearance; before it is, the
+feature is aligned once more against its first patch (drift correction, Matthews, Ishikawa &
+Baker 2004): the correction is kept when that patch still matches (normalised correlation at
+least ``min_ncc``) and the correction is less than ``drift_px``. A feature whose patch stops
+matching its reference (correlation below ``min_ncc``) is lost too; a lost feature stays lost.
+
+Positions are pixels, x = column and y = row, pixel centres at integers (OpenCV's convention).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import cv2
+import numpy as np
+
+from ..errors import SkelError
+
+
+@dataclass(frozen=True)
+class LkResult:
+    """Tracks of one video.
+
+    Attributes
+    ----------
+    uv : ndarray of shape (F, P, 2)
+        Pixel positions; NaN once lost.
+    visible : ndarray of bool, shape (F, P)
+        Tracked in that frame.
+    affine : ndarray of shape (F, P, 2, 2)
+        The patch's linear warp from the first frame (NaN once lost).
+    """
+
+    uv: np.ndarray
+    visible: np.ndarray
+    affine: np.ndarray
+
+
+def check_frames(frames) -> np.ndarray:
+    """Frames as an (F, H, W) uint8 array; raises naming the expected shape."""
+    frames = np.asarray(frames)
+    if frames.ndim != 3 or frames.shape[0] < 1 or frames.dtype != np.uint8:
+        raise SkelError(f"expected grey frames (F, H, W) of uint8, got shape {frames.shape} "
+                        f"{frames.dtype}", field="frames")
+    return frames
+
+
+def check_points(points, width: int, height: int, *, field: str = "points") -> np.ndarray:
+    """Points (P, 2) inside the image [0, width - 1] x [0, height - 1]."""
+    points = np.asarray(points, dtype=float)
+    if points.ndim != 2 or points.shape[1] != 2:
+        raise SkelError(f"expected (P, 2) pixel positions, got shape {points.shape}", field=field)
+    outside = ~(np.isfinite(points).all(axis=1) & (points[:, 0] >= 0)
+                & (points[:, 0] <= width - 1) & (points[:, 1] >= 0)
+                & (points[:, 1] <= height - 1))
+    if outside.any():
+        i = int(np.argmax(outside))
+        raise SkelError(f"{int(outside.sum())} feature(s) outside the {width} x {height} image, "
+                        f"the first is #{i} at ({points[i, 0]:g}, {points[i, 1]:g})", field=field)
+    return points
+
+
+def patch_grid(half: int) -> np.ndarray:
+    """Offsets (n, 2) of a (2 half + 1)^2 patch, x fastest."""
+    oy, ox = np.mgrid[-half:half + 1, -half:half + 1]
+    return np.stack([ox.ravel(), oy.ravel()], axis=1).astype(np.float32)
+
+
+def sample(image: np.ndarray, x: np.ndarray, A: np.ndarray, grid: np.ndarray) -> np.ndarray:
+    """Bilinear samples (P, n) of ``image`` at ``x[p] + A[p] @ grid`` (cv2.remap; outside the
+    image the border is replicated)."""
+    coords = x[:, None, :] + np.einsum("pij,nj->pni", A, grid)
+    coords = coords.astype(np.float32)
+    return cv2.remap(image, coords[..., 0], coords[..., 1], cv2.INTER_LINEAR,
+                     borderMode=cv2.BORDER_REPLICATE).astype(np.float32)
+
+
+def ncc(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """Normalised correlation of the rows of ``a`` and ``b`` (P, n)."""
+    a = a - a.mean(axis=1, keepdims=True)
+    b = b - b.mean(axis=1, keepdims=True)
+    den = np.sqrt((a * a).sum(axis=1) * (b * b).sum(axis=1))
+    return np.where(den > 0, (a * b).sum(axis=1) / np.maximum(den, 1e-12), 0.0)
+
+
+def align(image, gx, gy, template, grid, x, A, *, iterations: int = 8):
+    """Gauss-Newton fit of affine warps and a gain/offset per feature.
+
+    Minimises ``sum_n (alpha I(x + A d_n) + beta - T(d_n))^2`` over x (2), A (2 x 2), alpha and
+    beta for every feature at once (forwards additive, Lucas & Kanade 1981 / Baker & Matthews
+    2004).
+
+    Parameters
+    ----------
+    image, gx, gy : ndarray of float32, shape (H, W)
+        The image and its x and y derivatives.
+    template : ndarray of shape (P, n)
+        Each feature's reference patch on ``grid``.
+    grid : ndarray of shape (n, 2)
+        Patch offsets, pixels.
+    x : ndarray of shape (P, 2)
+        Starting positions.
+    A : ndarray of shape (P, 2, 2)
+        Starting warps.
+
+    Returns
+    -------
+    x, A, correlation
+        The fitted positions and warps, and the normalised correlation of each warped patch
+        with its template.
+    """
+    x = np.array(x, dtype=float)
+    A = np.array(A, dtype=float)
+    n = grid.shape[0]
+    ones = np.ones((len(x), n, 1))
+    for _ in range(iterations):
+        patch = sample(image, x, A, grid)
+        Gx, Gy = sample(gx, x, A, grid), sample(gy, x, A, grid)
+        # gain and offset by least squares, then one joint step of all eight parameters
+        Ic = patch - patch.mean(axis=1, keepdims=True)
+        alpha = (Ic * (template - template.mean(axis=1, keepdims=True))).sum(1) \
+            / np.maximum((Ic * Ic).sum(1), 1e-9)
+        beta = template.mean(1) - alpha * patch.mean(1)
+        r = alpha[:, None] * patch + beta[:, None] - template
+        a = alpha[:, None]
+        J = np.concatenate([np.stack([a * Gx, a * Gy, a * Gx * grid[:, 0], a * Gx * grid[:, 1],
+                                      a * Gy * grid[:, 0], a * Gy * grid[:, 1]], axis=-1),
+                            patch[..., None], ones], axis=-1)
+        H = np.einsum("pni,pnj->pij", J, J)
+        g = np.einsum("pni,pn->pi", J, r)
+        H += 1e-6 * np.trace(H, axis1=1, axis2=2)[:, None, None] * np.eye(8)
+        step = -np.linalg.solve(H, g[..., None])[..., 0]
+        x += step[:, :2]
+        A += step[:, 2:6].reshape(-1, 2, 2)
+        if np.abs(step[:, :2]).max() < 1e-3:
+            break
+    return x, A, ncc(sample(image, x, A, grid), template)
+
+
+def _prepare(frame: np.ndarray, sigma: float):
+    img = cv2.GaussianBlur(frame.astype(np.float32), (0, 0), sigma) if sigma > 0 \
+        else frame.astype(np.float32)
+    gx = cv2.Sobel(img, cv2.CV_32F, 1, 0, ksize=1, scale=0.5)
+    gy = cv2.Sobel(img, cv2.CV_32F, 0, 1, ksize=1, scale=0.5)
+    return img, gx, gy
+
+
+def pyramidal_lk(frames, points, *, window: int = 15, levels: int = 3):
+    """Plain pyramidal Lucas-Kanade from frame to frame (translation only, no checks): the
+    baseline.
+
+    Returns
+    -------
+    uv : ndarray of shape (F, P, 2)
+    status : ndarray of bool, shape (F, P)
+        OpenCV's own status (its minimum-eigenvalue test), kept for information.
+    """
+    frames = check_frames(frames)
+    points = check_points(points, frames.shape[2], frames.shape[1])
+    params = dict(winSize=(window, window), maxLevel=levels - 1, minEigThreshold=1e-7,
+                  criteria=(cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, 30, 0.01))
+    uv = np.empty((len(frames), len(points), 2))
+    status = np.ones((len(frames), len(points)), bool)
+    uv[0] = points
+    p = points.astype(np.float32).reshape(-1, 1, 2)
+    for f in range(1, len(frames)):
+        p, st, _ = cv2.calcOpticalFlowPyrLK(frames[f - 1], frames[f], p, None, **params)
+        uv[f] = p.reshape(-1, 2)
+        status[f] = status[f - 1] & (st.ravel() == 1)
+    return uv, status
+
+
+def track_affine(frames, points, *, window: int = 15, levels: int = 3, refresh: int = 10,
+                 fb_px: float = 1.0, min_ncc: float = 0.8, drift_px: float = 2.0,
+                 sigma: float = 0.0, progress=None) -> LkResult:
+    """Track features through a video with affine Lucas-Kanade (see the module notes).
+
+    Parameters
+    ----------
+    frames : ndarray of uint8, shape (F, H, W)
+        Grey frames.
+    points : ndarray of shape (P, 2)
+        Feature positions in the first frame, pixels.
+    window : int
+        Patch side, pixels (odd).
+    levels : int
+        Pyramid levels of the translation step.
+    refresh : int
+        Frames between updates of the reference patch (the paper: 10).
+    fb_px : float
+        Largest forward-backward error of a tracked feature, pixels.
+    min_ncc : float
+        Least normalised correlation of a tracked patch with its reference.
+    drift_px : float
+        Largest correction accepted from the first patch.
+    sigma : float
+        Gaussian smoothing of the images for the affine fit, pixels.
+    progress : callable, optional
+        ``progress(done, total)`` after each frame.
+
+    Returns
+    -------
+    LkResult
+    """
+    frames = check_frames(frames)
+    n_frames, height, width = frames.shape
+    points = check_points(points, width, height)
+    if window < 3 or window % 2 == 0:
+        raise SkelError(f"expected an odd window of at least 3 pixels, got {window}",
+                        field="window")
+    if refresh < 1:
+        raise SkelError(f"expected at least 1 frame, got {refresh}", field="refresh")
+    P = len(points)
+    grid = patch_grid(window // 2)
+    eye = np.broadcast_to(np.eye(2), (P, 2, 2)).copy()
+    uv = np.full((n_frames, P, 2), np.nan)
+    affine = np.full((n_frames, P, 2, 2), np.nan)
+    visible = np.zeros((n_frames, P), bool)
+    uv[0], affine[0], visible[0] = points, eye, True
+    img, gx, gy = _prepare(frames[0], sigma)
+    first = sample(img, points, eye, grid)
+    template = first.copy()
+    A_ref = eye.copy()          # warp of the reference patch from the first frame
+    A_rel = eye.copy()          # warp of the current patch from the reference patch
+    x = points.copy()
+    alive = np.ones(P, bool)
+    params = dict(winSize=(window, window), maxLevel=levels - 1,
+                  criteria=(cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, 30, 0.01))
+    for f in range(1, n_frames):
+        idx = np.flatnonzero(alive)
+        if len(idx):
+            p0 = x[idx].astype(np.float32).reshape(-1, 1, 2)
+            p1, st1, _ = cv2.calcOpticalFlowPyrLK(frames[f - 1], frames[f], p0, None, **params)
+            pb, st2, _ = cv2.calcOpticalFlowPyrLK(frames[f], frames[f - 1], p1, None, **params)
+            fb = np.linalg.norm(pb - p0, axis=-1).ravel()
+            img, gx, gy = _prepare(frames[f], sigma)
+            xn, An, corr = align(img, gx, gy, template[idx], grid, p1.reshape(-1, 2).astype(float),
+                                 A_rel[idx])
+            inside = (xn[:, 0] >= 0) & (xn[:, 0] <= width - 1) & (xn[:, 1] >= 0) \
+                & (xn[:, 1] <= height - 1)
+            ok = (st1.ravel() == 1) & (st2.ravel() == 1) & (fb <= fb_px) & (corr >= min_ncc) \
+                & inside & (np.linalg.norm(xn - p1.reshape(-1, 2), axis=1) < fb_px + 1.0)
+            alive[idx[~ok]] = False
+            idx = idx[ok]
+            x[idx], A_rel[idx] = xn[ok], An[ok]
+            if f % refresh == 0 and len(idx):
+                A_tot = A_rel[idx] @ A_ref[idx]
+                xc, Ac, c0 = align(img, gx, gy, first[idx], grid, x[idx], A_tot)
+                keep = (c0 >= min_ncc) & (np.linalg.norm(xc - x[idx], axis=1) < drift_px)
+                x[idx[keep]] = xc[keep]
+                A_tot[keep] = Ac[keep]
+                A_ref[idx] = A_tot
+                A_rel[idx] = eye[idx]
+                template[idx] = sample(img, x[idx], eye[idx], grid)
+            uv[f, idx] = x[idx]
+            affine[f, idx] = A_rel[idx] @ A_ref[idx]
+            visible[f, idx] = True
+        if progress is not None:
+            progress(f + 1, n_frames)
+    return LkResult(uv=uv, visible=visible, affine=affine)
+
+
+__all__ = ["LkResult", "track_affine", "pyramidal_lk", "align", "sample", "ncc", "patch_grid",
+           "check_frames", "check_points"]

@@ -1,0 +1,415 @@
+"""Rank-constrained multi-frame flow (Irani 1999; Torresani, Yang, Alexander & Bregler 2001;
+paper section 3.2).
+
+The image tracks of a non-rigid object seen by scaled orthographic cameras span a space of low
+rank r (3K + 1 for K basis shapes, the translation included): stacking the x and y rows of
+every frame of every camera, the trajectory of feature p is ``W[:, p] = Q b_p`` with Q (2CF x r)
+shared by all features. So a feature whose own patch cannot fix its motion (1D texture: the
+aperture problem) needs only its r coefficients b_p, which every frame's brightness constrains
+a little.
+
+1. Q from the reliable tracks (affine Lucas-Kanade): a rank-r factorisation of their matrix,
+   missing entries (lost features) filled by iterated SVD (`low_rank_fill`); entries far from
+   the fit (a track that drifted) are dropped and the fit repeated.
+2. b_p of every other feature by Gauss-Newton on the brightness constancy of its patch over all
+   frames, coarse to fine on an image pyramid::
+
+       min_b  sum_{c,f} w_cfp sum_n (alpha_cfp I_cf(Q_cf b + A_cfp d_n) + beta_cfp - T_cp(d_n))^2
+
+   with T_cp the feature's patch in the first frame of camera c, a gain and an offset per frame
+   for the lighting (eliminated in closed form), and A_cfp the patch's affine warp, which the
+   low-rank model itself gives: b varies smoothly over the surface, so a weighted linear fit of
+   the neighbours' coefficients about the feature, ``b(x) ~ b_p + G_p (x - x_p)``, gives the
+   local Jacobian ``J_cf = Q_cf G_p`` and ``A_cfp = J_cf J_c0^-1``. The same fit over the reliable
+   features starts b_p (the paper's linear extrapolation from the reliable points). w_cfp is 1
+   where the warped patch still correlates with T_cp (at least ``min_ncc`` at the finest level)
+   and 0 elsewhere (occluded, out of the image).
+3. Q re-estimated with all features: per frame, a Gauss-Newton step on the brightness terms of
+   every feature plus the positions of the reliable ones, at the finest level; steps 3 and 2
+   then alternate. The reliable features take part in
+   step 2 as well (their brightness plus their tracked positions, each position weighted like
+   one well-matched patch), so that a reliable feature that Lucas-Kanade lost is found again in
+   the frames where it shows, and Q stays determined in frames where few tracks survive.
+
+The output keeps the reliable features' own tracks where they have them; every other entry,
+seen or not, is the low-rank model ``Q_cf b_p`` (frames where a feature was not seen are filled
+from it). A weak prior keeps each trajectory near the one its neighbours' coefficients predict
+(``smooth``), for the directions of b that no frame decides.
+Positions are pixels, pixel centres at integers (OpenCV's convention); pyramid level l has
+coordinates x / 2^l.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import cv2
+import numpy as np
+
+from ..errors import SkelError
+from .lk import patch_grid
+
+
+@dataclass(frozen=True)
+class RankResult:
+    """Rank-constrained tracks.
+
+    Attributes
+    ----------
+    uv : ndarray of shape (C, F, P, 2)
+        Positions in every frame: tracked where seen, ``Q_cf b_p`` elsewhere.
+    observed : ndarray of bool, shape (C, F, P)
+        The feature was seen there (tracked, or its patch matched).
+    Q : ndarray of shape (C, F, 2, r)
+        The motion factor.
+    B : ndarray of shape (P, r)
+        The coefficients of every feature.
+    history : tuple of (str, float)
+        After each step, its name and the median correlation of the free features' patches.
+    """
+
+    uv: np.ndarray
+    observed: np.ndarray
+    Q: np.ndarray
+    B: np.ndarray
+    history: tuple = ()
+
+
+def low_rank_fill(W: np.ndarray, mask: np.ndarray, rank: int, *, iterations: int = 200,
+                  tol: float = 1e-7):
+    """Rank-``rank`` factors of a matrix with missing entries (iterated SVD, "hard impute").
+
+    Parameters
+    ----------
+    W : ndarray of shape (M, N)
+        The matrix; entries where ``mask`` is False are ignored.
+    mask : ndarray of bool, shape (M, N)
+    rank : int
+
+    Returns
+    -------
+    Q : ndarray of shape (M, rank)
+    B : ndarray of shape (rank, N)
+        ``Q @ B`` fits the known entries and fills the others.
+    """
+    if rank > min(W.shape):
+        raise SkelError(f"expected a rank of at most {min(W.shape)} (the reliable features and "
+                        f"frames available), got {rank}", field="rank")
+    filled = np.where(mask, W, 0.0)
+    # start the unknown entries of each column at its known mean (a track's rough position)
+    counts = mask.sum(axis=0)
+    if (counts == 0).any():
+        raise SkelError("a reliable feature is seen in no frame", field="tracks")
+    col_mean = filled.sum(axis=0) / counts
+    filled = np.where(mask, W, col_mean[None])
+    previous = np.inf
+    for _ in range(iterations):
+        U, s, Vt = np.linalg.svd(filled, full_matrices=False)
+        model = (U[:, :rank] * s[:rank]) @ Vt[:rank]
+        change = np.sqrt(np.mean((model[~mask] - filled[~mask]) ** 2)) if (~mask).any() else 0
+        filled = np.where(mask, W, model)
+        if change < tol or abs(previous - change) < tol:
+            break
+        previous = change
+    U, s, Vt = np.linalg.svd(filled, full_matrices=False)
+    return U[:, :rank] * s[:rank], Vt[:rank]
+
+
+def local_fit(x_ref: np.ndarray, b_ref: np.ndarray, x: np.ndarray, *, neighbours: int = 6,
+              exclude_self: bool = False):
+    """Weighted linear fits ``b(x') ~ b + G (x' - x)`` of the coefficients about each point.
+
+    Parameters
+    ----------
+    x_ref : ndarray of shape (N, 2)
+        Positions (first frame of camera 0) of the features whose coefficients are known.
+    b_ref : ndarray of shape (N, r)
+    x : ndarray of shape (P, 2)
+        Where to fit.
+    neighbours : int
+        The Gaussian weights have the distance to this nearest known feature as sigma.
+    exclude_self : bool
+        ``x`` is ``x_ref``: leave each point out of its own fit (a prediction from the others).
+
+    Returns
+    -------
+    b : ndarray of shape (P, r)
+    G : ndarray of shape (P, r, 2)
+    """
+    d = x_ref[None] - x[:, None]                                            # (P, N, 2)
+    dist = np.linalg.norm(d, axis=-1)
+    k = min(neighbours, len(x_ref) - 1)
+    sigma = np.maximum(np.partition(dist, k, axis=1)[:, k], 1.0)
+    w = np.exp(-0.5 * (dist / sigma[:, None]) ** 2)
+    if exclude_self:
+        np.fill_diagonal(w, 0.0)
+    D = np.concatenate([np.ones(d.shape[:2] + (1,)), d], axis=-1)            # (P, N, 3)
+    N = np.einsum("pn,pni,pnj->pij", w, D, D)
+    N += np.diag([0.0, 1e-3, 1e-3]) * (N[:, :1, :1] * sigma[:, None, None] ** 2)
+    rhs = np.einsum("pn,pni,nr->pir", w, D, b_ref)
+    c = np.linalg.solve(N, rhs)                                              # (P, 3, r)
+    return c[:, 0], np.swapaxes(c[:, 1:], 1, 2)
+
+
+def _pyramid(frames: np.ndarray, levels: int) -> list:
+    pyr = [frames]
+    for _ in range(1, levels):
+        prev = pyr[-1]
+        pyr.append(np.stack([np.stack([cv2.pyrDown(im) for im in cam]) for cam in prev]))
+    return pyr
+
+
+def _samples(images, x, A, grid):
+    """Samples (C, F, P, n) of images (C, F, h, w) at x (C, F, P, 2) + A (C, F, P, 2, 2) @ grid."""
+    C, F, P = x.shape[:3]
+    coords = (x[..., None, :] + np.swapaxes(A @ grid.T, -1, -2)).astype(np.float32)
+    out = np.empty((C, F, P, len(grid)), np.float32)
+    for c in range(C):
+        for f in range(F):
+            out[c, f] = cv2.remap(images[c, f], coords[c, f, ..., 0], coords[c, f, ..., 1],
+                                  cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
+    return out
+
+
+def _terms(images, x, A, template, half):
+    """Per (c, f, p): the 2 x 2 Gauss-Newton matrix H and gradient e of the brightness cost in
+    the displacement (level pixels), with gain and offset eliminated, and the correlation of
+    the warped patch with the template."""
+    side = 2 * half + 3
+    S = _samples(images, x, A, patch_grid(half + 1)).reshape(x.shape[:3] + (side, side))
+    patch = S[..., 1:-1, 1:-1].reshape(x.shape[:3] + (-1,))
+    gd = np.stack([0.5 * (S[..., 1:-1, 2:] - S[..., 1:-1, :-2]).reshape(patch.shape),
+                   0.5 * (S[..., 2:, 1:-1] - S[..., :-2, 1:-1]).reshape(patch.shape)], axis=-2)
+    # image gradient from the patch's: grad_d I(x + A d) = A^T grad_x I
+    g = np.swapaxes(np.linalg.inv(A).astype(np.float32), -1, -2) @ gd          # (..., 2, n)
+    T = template[:, None]                                                      # (C, 1, P, n)
+    Tc = T - T.mean(-1, keepdims=True)
+    Ic = patch - patch.mean(-1, keepdims=True)
+    icic = np.maximum((Ic * Ic).sum(-1), 1e-6)
+    alpha = (Ic * Tc).sum(-1) / icic
+    r = alpha[..., None] * Ic - Tc
+    Jd = alpha[..., None, None] * g
+    # project the gain and offset directions [I - mean, 1] out of the displacement Jacobian
+    Jd = Jd - Jd.mean(axis=-1, keepdims=True)
+    Jd = Jd - ((Jd @ Ic[..., None]) / icic[..., None, None]) * Ic[..., None, :]
+    H = Jd @ np.swapaxes(Jd, -1, -2)
+    e = (Jd @ r[..., None])[..., 0]
+    corr = (Ic * Tc).sum(-1) / np.sqrt(icic * np.maximum((Tc * Tc).sum(-1), 1e-6))
+    return H.astype(float), e.astype(float), corr
+
+
+def _warps(Q, G):
+    """A_cfp = J_cf J_c0^-1 with J_cf = Q_cf G_p; identity where J_c0 is nearly singular."""
+    J = Q[:, :, None] @ G[None, None]                                          # (C, F, P, 2, 2)
+    J0 = J[:, :1]
+    good = np.abs(np.linalg.det(J0)) > 1e-3
+    J0 = np.where(good[..., None, None], J0, np.eye(2))
+    A = J @ np.linalg.inv(J0)
+    return np.where(good[..., None, None], A, np.eye(2))
+
+
+def _b_step(Q, B, H, e, wgt, s, rho, tracks, known, prior, smooth):
+    """Gauss-Newton step on every feature's coefficients: brightness at level l (pixels / s),
+    the reliable positions where ``known`` (weight ``rho``), and in every frame the distance of
+    the trajectory from ``prior`` (the neighbours' fit; weight ``smooth * rho``)."""
+    C, F, P = wgt.shape
+    r = Q.shape[-1]
+    Qs = (Q / s).reshape(C * F, 2, r)
+    QQ = (Qs[:, :, None, :, None] * Qs[:, None, :, None, :]).reshape(C * F * 4, r * r)
+    wH = (wgt[..., None, None] * H).reshape(C * F, P, 4)
+    Hb = np.swapaxes(wH, 0, 1).reshape(P, -1) @ QQ
+    we = (wgt[..., None] * e).reshape(C * F, P, 2)
+    gb = np.swapaxes(we, 0, 1).reshape(P, -1) @ Qs.reshape(-1, r)
+    kn = known.reshape(C * F, P).astype(float)
+    QtQ = (np.swapaxes(Qs, 1, 2) @ Qs).reshape(C * F, r * r)
+    Hb += rho * kn.T @ QtQ
+    resid = np.swapaxes(Qs @ B.T, 1, 2) - tracks.reshape(C * F, P, 2) / s       # (CF, P, 2)
+    resid *= kn[..., None]
+    gb += rho * np.swapaxes(resid, 0, 1).reshape(P, -1) @ Qs.reshape(-1, r)
+    QtQ_all = QtQ.sum(axis=0).reshape(r, r)
+    Hb += smooth * rho * QtQ_all.ravel()[None]
+    gb += smooth * rho * (B - prior) @ QtQ_all
+    Hb = Hb.reshape(P, r, r)
+    Hb += (1e-4 * np.trace(Hb, axis1=1, axis2=2) / r + 1e-9)[:, None, None] * np.eye(r)
+    return B - np.linalg.solve(Hb, gb[..., None])[..., 0]
+
+
+def _q_step(Q, B, H, e, wgt, s, rho, tracks, known):
+    """Gauss-Newton step on every frame's Q_cf (2 x r): brightness and reliable positions."""
+    C, F, P = wgt.shape
+    r = Q.shape[-1]
+    Bs = B / s
+    bb = (Bs[:, :, None] * Bs[:, None, :]).reshape(P, r * r)
+    wH = (wgt[..., None, None] * H).reshape(C, F, P, 4)
+    N = (np.swapaxes(wH, -1, -2) @ bb).reshape(C, F, 2, 2, r, r)
+    N += rho * np.eye(2)[:, :, None, None] * (known.astype(float) @ bb).reshape(C, F, 1, 1, r, r)
+    N = np.swapaxes(N, 3, 4).reshape(C, F, 2 * r, 2 * r)
+    g = np.swapaxes(wgt[..., None] * e, -1, -2) @ Bs                            # (C, F, 2, r)
+    resid = (np.swapaxes(Q @ B.T, -1, -2) - tracks) * known[..., None] / s     # (C, F, P, 2)
+    g += rho * np.swapaxes(resid, -1, -2) @ Bs
+    N += (1e-4 * np.trace(N, axis1=-2, axis2=-1) / (2 * r) + 1e-12)[..., None, None] \
+        * np.eye(2 * r)
+    step = np.linalg.solve(N, g.reshape(C, F, 2 * r, 1))[..., 0].reshape(C, F, 2, r)
+    return Q - step
+
+
+def rank_flow(frames, x0, tracks, known, free, *, rank: int, window: int = 11,
+              levels: int = 3, iterations: int = 6, alternations: int = 2,
+              min_ncc: float = 0.7, smooth: float = 0.05, outlier_px: float = 1.0,
+              progress=None) -> RankResult:
+    """Rank-constrained tracks of all features (see the module notes).
+
+    Parameters
+    ----------
+    frames : ndarray of uint8, shape (C, F, H, W)
+        Grey frames of C cameras, the same F instants.
+    x0 : ndarray of shape (C, P, 2)
+        Every feature's position in the first frame of each camera, pixels.
+    tracks : ndarray of shape (C, F, P, 2)
+        Positions of the reliable features where ``known`` (others ignored).
+    known : ndarray of bool, shape (C, F, P)
+        Which entries of ``tracks`` hold (only the reliable features' count).
+    free : ndarray of bool, shape (P,)
+        The features with no track of their own (edge features); the others are reliable.
+    rank : int
+        The rank r of the trajectory space (3K + 1 for K basis shapes; the paper: 9).
+    window : int
+        Patch side, pixels (odd), at every pyramid level.
+    levels : int
+        Pyramid levels, coarse to fine.
+    iterations : int
+        Gauss-Newton steps on b per pyramid level (Q fixed, from the reliable tracks).
+    alternations : int
+        Then, at the finest level, rounds of a step on Q and a step on b.
+    min_ncc : float
+        Least patch correlation for a frame to count at the finest level (coarser levels
+        accept 0.25 less per level).
+    smooth : float
+        Weight, per frame and relative to one well-matched patch, of the trajectory's distance
+        from the one its neighbours predict (`local_fit`): it decides the directions of b that
+        the frames where a feature shows leave open (a mode of deformation that is idle
+        while the feature is seen).
+    outlier_px : float
+        A reliable track's entry farther than this (or than 4 robust standard deviations of
+        all entries, if more) from the rank-r fit of the reliable tracks is taken for drift and
+        dropped (refitting until none is).
+    progress : callable, optional
+        ``progress(done, total)`` after each round.
+
+    Returns
+    -------
+    RankResult
+    """
+    frames = np.asarray(frames)
+    C, F = frames.shape[:2]
+    x0 = np.asarray(x0, float)
+    P = x0.shape[1]
+    free = np.asarray(free, bool)
+    rel = ~free
+    if isinstance(rank, bool) or not isinstance(rank, (int, np.integer)) or rank < 1:
+        raise SkelError(f"expected a positive integer, got {rank!r}", field="rank")
+    if rel.sum() < rank:
+        raise SkelError(f"expected at least r = {rank} reliable features to estimate Q, got "
+                        f"{int(rel.sum())}", field="rank")
+    if 2 * C * F < rank:
+        raise SkelError(f"expected at least r / 2 = {rank / 2:g} frames, got {C * F}",
+                        field="rank")
+    half = window // 2
+    known = np.asarray(known, bool) & rel[None, None]
+    tracks = np.where(known[..., None], tracks, 0.0)
+
+    # Q from the reliable tracks; entries far from the rank-r model are drift: dropped
+    Wr = np.swapaxes(tracks[:, :, rel], 2, 3).reshape(2 * C * F, -1)
+    for _ in range(4):
+        mask = np.repeat(known[:, :, None, rel], 2, axis=2).reshape(2 * C * F, -1)
+        Qm, Br = low_rank_fill(Wr, mask, rank)
+        resid = np.linalg.norm(np.swapaxes((Qm @ Br).reshape(C, F, 2, -1), 2, 3)
+                               - tracks[:, :, rel], axis=-1)
+        limit = max(outlier_px, 4.0 * 1.4826 * float(np.median(resid[known[:, :, rel]])))
+        drift = known[:, :, rel] & (resid > limit)
+        if not drift.any():
+            break
+        sub = known[:, :, rel]
+        sub[drift] = False
+        known[:, :, rel] = sub
+    Q = Qm.reshape(C, F, 2, rank)
+    # every feature's first position is given: it pins the feature along its edge (the
+    # trajectory of a neighbour on the same 1D texture is as bright, and of rank r too)
+    pinned = known.copy()
+    pinned[:, 0] = True
+    pinned_tracks = tracks.copy()
+    pinned_tracks[:, 0] = x0
+    B = np.zeros((P, rank))
+    B[rel] = Br.T
+    # b of the free features from their reliable neighbours, the first frame exact
+    ref = x0[0]
+    B[free], _ = local_fit(ref[rel], B[rel], ref[free])
+    Q00 = Q[0, 0]
+    B[free] += (np.linalg.pinv(Q00) @ (ref[free] - B[free] @ Q00.T).T).T
+
+    # the directions of b that a feature's own frames leave open follow its neighbours: a few
+    # rounds of the position and prior terms alone (no brightness yet)
+    zeros_w = np.zeros((C, F, P))
+    zeros_H, zeros_e = np.zeros((C, F, P, 2, 2)), np.zeros((C, F, P, 2))
+    for _ in range(5):
+        prior, _ = local_fit(ref, B, ref, exclude_self=True)
+        B = _b_step(Q, B, zeros_H, zeros_e, zeros_w, 1.0, 1.0, pinned_tracks, pinned, prior,
+                    smooth)
+
+    pyr = _pyramid(frames, levels)
+    eye = np.broadcast_to(np.eye(2), (C, 1, P, 2, 2))
+    templates = [_samples(pyr[level][:, :1], x0[:, None] / 2.0 ** level, eye,
+                          patch_grid(half))[:, 0] for level in range(levels)]
+
+    def terms(level, threshold):
+        s = 2.0 ** level
+        images = pyr[level]
+        _, G = local_fit(ref, B, ref)
+        x = np.swapaxes(Q @ B.T, -1, -2) / s
+        H, e, corr = _terms(images, x, _warps(Q, G), templates[level], half)
+        h, w = images.shape[2:]
+        inside = (x[..., 0] >= half) & (x[..., 0] <= w - 1 - half) \
+            & (x[..., 1] >= half) & (x[..., 1] <= h - 1 - half)
+        return H, e, corr, inside & (corr >= threshold)
+
+    history = []
+    total, done = levels * iterations + 2 * alternations, 0
+
+    def b_round(level):
+        threshold = min_ncc - 0.25 * level
+        H, e, corr, ok = terms(level, threshold)
+        # a reliable position counts like one well-matched patch
+        rho = float(np.median(np.trace(H, axis1=-2, axis2=-1)[ok]) / 2) if ok.any() else 1.0
+        prior, _ = local_fit(ref, B, ref, exclude_self=True)
+        history.append((f"b, level {level}", float(np.median(corr[:, :, free]))))
+        return _b_step(Q, B, H, e, ok.astype(float), 2.0 ** level, rho, pinned_tracks, pinned,
+                       prior, smooth), rho
+
+    # b coarse to fine with Q from the reliable tracks, then Q and b in turn at the finest level
+    for level in range(levels - 1, -1, -1):
+        for _ in range(iterations):
+            B, rho = b_round(level)
+            done += 1
+            if progress is not None:
+                progress(done, total)
+    for _ in range(alternations):
+        H, e, corr, ok = terms(0, min_ncc)
+        Q = _q_step(Q, B, H, e, ok.astype(float), 1.0, rho, pinned_tracks, pinned)
+        history.append(("Q", float(np.median(corr[:, :, free]))))
+        B, rho = b_round(0)
+        done += 2
+        if progress is not None:
+            progress(done, total)
+
+    _, _, corr, _ = terms(0, min_ncc)
+    history.append(("final", float(np.median(corr[:, :, free]))))
+    uv = np.swapaxes(Q @ B.T, -1, -2)
+    h, w = frames.shape[2:]
+    inside = (uv[..., 0] >= 0) & (uv[..., 0] <= w - 1) & (uv[..., 1] >= 0) \
+        & (uv[..., 1] <= h - 1)
+    observed = (known | (corr >= min_ncc)) & inside
+    uv[known] = tracks[known]  # the reliable features' own tracks where they have them
+    return RankResult(uv=uv, observed=observed, Q=Q, B=B, history=tuple(history))
+
+
+__all__ = ["RankResult", "rank_flow", "low_rank_fill", "local_fit"]
