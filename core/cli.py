@@ -95,6 +95,60 @@ def _mri(args) -> int:
     return 0
 
 
+def _track(args) -> int:
+    from .pipeline.track import (auto_features, read_features, read_video, track, write_overlay,
+                                 write_tracks)
+
+    if args.rank < 1:
+        raise SkelError(f"expected at least 1, got {args.rank}", field="--rank")
+    outputs = [args.out] + ([args.overlay] if args.overlay is not None else [])
+    for out in outputs:   # before the work, not after it
+        if out.exists() and not args.overwrite:
+            raise SkelError("exists already; pass --overwrite to replace it", source=out)
+    if args.overlay is not None and args.overlay.suffix.lower() != ".mp4":
+        raise SkelError(f"expected an .mp4 file, got {args.overlay.suffix or '(none)'!r}",
+                        source=args.overlay)
+    videos, fps = zip(*(read_video(path) for path in args.videos))
+    shapes = {v.shape for v in videos}
+    if len(shapes) > 1:
+        raise SkelError(f"expected videos of the same frames and size, got {sorted(shapes)}",
+                        field="VIDEO")
+    sources = args.features or ["auto"]
+    if len(sources) == 1 and len(videos) > 1 and sources[0] != "auto":
+        raise SkelError(f"expected one --features file per video ({len(videos)}), row i the "
+                        "same feature in every video", field="--features")
+    if len(sources) != len(videos):
+        raise SkelError(f"expected {len(videos)} --features (one per video), got "
+                        f"{len(sources)}", field="--features")
+    if "auto" in sources:
+        if len(videos) > 1:
+            raise SkelError("'auto' finds features in one video only; give a FILE.csv per "
+                            "video (the same features, row by row)", field="--features")
+        xy, kind = auto_features(videos[0][0], reliable=args.reliable, edge=args.edge)
+        features = [xy]
+    else:
+        read = [read_features(path) for path in sources]
+        features = [xy for xy, _ in read]
+        kind = read[0][1]
+
+    def progress(step, done, total):
+        print(f"\rtrack: {step} [{done}/{total}]   ", end="" if done < total else "\n",
+              file=sys.stderr, flush=True)
+
+    result = track(videos, features, rank=args.rank, kind=kind, window=args.window,
+                   refresh=args.refresh, fps=fps[0], progress=progress)
+    write_tracks(args.out, result, overwrite=args.overwrite)
+    if args.overlay is not None:
+        write_overlay(args.overlay, videos, result, overwrite=args.overwrite)
+    n_cam, n_frames, n_points = result.visible.shape
+    reliable = int((result.kind == "reliable").sum())
+    print(f"wrote {args.out}: {n_frames} frames x {n_points} features ({reliable} reliable, "
+          f"{n_points - reliable} edge), {n_cam} camera(s), rank {args.rank}, "
+          f"{100 * result.visible.mean():.0f}% seen"
+          + (f"; overlay {args.overlay}" if args.overlay is not None else ""))
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
         prog="skel", description="Skel: bone motion from MRI, skin markers and video.")
@@ -174,6 +228,36 @@ def build_parser() -> argparse.ArgumentParser:
                        help="output: points, rotations, translations, basis, coeffs")
     nrsfm.add_argument("--overwrite", action="store_true", help="replace an existing output")
     nrsfm.set_defaults(func=_nrsfm)
+
+    trk = commands.add_parser(
+        "track", help="image tracks of features in video (Lucas-Kanade, rank constraint)",
+        description="Track features through one video, or several videos of a fixed camera "
+                    "rig: well-textured ('reliable') features with affine Lucas-Kanade, then "
+                    "every feature, including those on 1D edges, with the rank-constrained "
+                    "multi-frame flow (Torresani et al. 2001). Writes TRACKS.npz for skel nrsfm "
+                    "('uv' (C, F, P, 2) in the order of the features, 'visible', 'kind').")
+    trk.add_argument("videos", nargs="+", type=Path, metavar="VIDEO",
+                     help="video file(s) OpenCV can read, the same frames in each")
+    trk.add_argument("--features", action="append", metavar="auto|FILE.csv",
+                     help="'auto' (one video), or per video a CSV with header x,y (pixels in "
+                          "its first frame; optional column kind: reliable|edge)")
+    trk.add_argument("--rank", type=int, required=True, metavar="R",
+                     help="rank of the trajectory space (3K + 1 for K basis shapes; the paper "
+                          "found 9 on its shoe)")
+    trk.add_argument("--reliable", type=int, default=30, metavar="N",
+                     help="with --features auto: corners to find (default 30)")
+    trk.add_argument("--edge", type=int, default=80, metavar="N",
+                     help="with --features auto: edge features to find (default 80)")
+    trk.add_argument("--window", type=int, default=15, metavar="PX",
+                     help="Lucas-Kanade patch side, odd (default 15)")
+    trk.add_argument("--refresh", type=int, default=10, metavar="FRAMES",
+                     help="frames between reference-patch updates (default 10)")
+    trk.add_argument("--out", type=Path, required=True, metavar="TRACKS.npz")
+    trk.add_argument("--overlay", type=Path, default=None, metavar="OVERLAY.mp4",
+                     help="also write the first video with the tracks drawn (reliable: hollow "
+                          "blue circles, edge: filled red)")
+    trk.add_argument("--overwrite", action="store_true", help="replace existing outputs")
+    trk.set_defaults(func=_track)
 
     mri = commands.add_parser(
         "mri", help="bone and cartilage meshes of a knee MRI",

@@ -402,6 +402,96 @@ def video(name: str, *, frames: int = 300, cameras: int = 1, reliable: int = 30,
                       points=sc.points[:, index], scene=sc, index=index, fps=fps)
 
 
+@dataclass(frozen=True, eq=False)
+class PlaneVideo:
+    """A textured plane under a known affine motion: trajectories of exact rank 3.
+
+    Attributes
+    ----------
+    frames : ndarray of uint8, shape (F, H, W)
+    uv : ndarray of shape (F, P, 2)
+        True positions of the features.
+    kind : ndarray of str, shape (P,)
+        "reliable" (2D texture) or "edge" (inside the disc of 1D texture).
+    affine : ndarray of shape (F, 2, 3)
+        ``x_f = affine[f] @ [x_0, y_0, 1]``.
+    """
+
+    frames: np.ndarray
+    uv: np.ndarray
+    kind: np.ndarray
+    affine: np.ndarray
+
+
+def _cosines(rng, n, low, high, dims=2):
+    k = rng.uniform(2 * np.pi / high, 2 * np.pi / low, n)
+    angle = rng.uniform(0, 2 * np.pi, n)
+    direction = np.stack([np.cos(angle), np.sin(angle)], 1) if dims == 2 else None
+    return k, direction, rng.uniform(0, 2 * np.pi, n), rng.uniform(0.5, 1.0, n)
+
+
+def plane(*, frames: int = 30, size: int = 200, reliable: int = 12, edge: int = 6,
+          turn_deg: float = 30.0, shift_px: float = 12.0, seed: int = 0,
+          noise: float = 0.0, occluder: tuple | None = None) -> PlaneVideo:
+    """A small video of a plane textured with smooth random cosines (2D texture), with a disc
+    of 1D texture (parallel stripes) in the middle, turning by up to ``turn_deg`` about the image
+    centre, zooming by up to 10 % and shifting by up to ``shift_px``.
+
+    The image is the texture evaluated exactly at the inverse-mapped pixel centres (no
+    resampling), so ``uv`` is exact. Reliable features are the best corners of the first frame
+    outside the disc; edge features lie on a circle inside it, well within the 1D texture.
+    ``occluder = (first_frame, x, y, half)`` paints a flat square, fixed in the image, from that
+    frame on (an occlusion).
+    """
+    rng = np.random.default_rng(seed)
+    t = np.linspace(0.0, 1.0, frames)
+    theta = np.radians(turn_deg) * np.sin(np.pi * t)
+    zoom = 1 + 0.1 * np.sin(2 * np.pi * t)
+    centre = np.array([size / 2, size / 2])
+    shift = shift_px * np.stack([np.sin(2 * np.pi * t), 0.5 - 0.5 * np.cos(np.pi * t)], 1)
+    R = np.stack([np.stack([np.cos(theta), -np.sin(theta)], -1),
+                  np.stack([np.sin(theta), np.cos(theta)], -1)], -2) * zoom[:, None, None]
+    offset = centre + shift - R @ centre
+    affine = np.concatenate([R, offset[..., None]], axis=-1)
+    k2, d2, p2, a2 = _cosines(rng, 24, 5.0, 24.0)
+    k1, _, p1, a1 = _cosines(rng, 6, 8.0, 20.0, dims=1)
+    stripe = np.array([np.cos(0.4), np.sin(0.4)])
+    radius = 0.3 * size
+
+    def texture(u):                       # (..., 2) texture coordinates -> grey level
+        two = np.tensordot(u, d2.T * k2, axes=1) + p2
+        two = (a2 * np.cos(two)).sum(-1) / np.sqrt(len(k2))
+        one = (a1 * np.cos(np.multiply.outer((u - centre) @ stripe, k1) + p1)).sum(-1) \
+            / np.sqrt(len(k1))
+        r = np.linalg.norm(u - centre, axis=-1)
+        w = 0.5 * (1 - np.tanh((r - radius) / 3.0))
+        return 128 + 45 * (w * one + (1 - w) * two)
+
+    yy, xx = np.mgrid[0:size, 0:size].astype(float)
+    pix = np.stack([xx, yy], -1)
+    out = np.empty((frames, size, size), np.uint8)
+    for f in range(frames):
+        inv = np.linalg.inv(affine[f, :, :2])
+        u = (pix - affine[f, :, 2]) @ inv.T
+        img = texture(u) + (rng.normal(scale=noise, size=(size, size)) if noise else 0.0)
+        if occluder is not None and f >= occluder[0]:
+            _, ox, oy, h = occluder
+            img[int(oy - h):int(oy + h + 1), int(ox - h):int(ox + h + 1)] = 60.0
+        out[f] = np.clip(np.rint(img), 0, 255)
+    corners = cv2.goodFeaturesToTrack(out[0], 200, 0.01, 12, blockSize=7).reshape(-1, 2)
+    keep = (np.linalg.norm(corners - centre, axis=1) > radius + 12) \
+        & (corners.min(axis=1) > 25) & (corners.max(axis=1) < size - 25)
+    corners = corners[keep][:reliable].astype(float)
+    if len(corners) < reliable:
+        raise SkelError(f"found only {len(corners)} corners; ask for fewer", field="reliable")
+    angles = np.linspace(0, 2 * np.pi, edge, endpoint=False) + 0.3
+    edges = centre + 0.45 * radius * np.stack([np.cos(angles), np.sin(angles)], 1)
+    x0 = np.concatenate([corners, edges])
+    uv = np.einsum("fij,pj->fpi", affine[:, :, :2], x0) + affine[:, None, :, 2]
+    kind = np.array(["reliable"] * len(corners) + ["edge"] * edge)
+    return PlaneVideo(frames=out, uv=uv, kind=kind, affine=affine)
+
+
 def write_video(path, frames: np.ndarray, fps: float = 30.0) -> None:
     """Write grey frames (F, H, W) uint8 losslessly (FFV1 in AVI) for `skel track`."""
     frames = np.asarray(frames)
@@ -414,4 +504,5 @@ def write_video(path, frames: np.ndarray, fps: float = 30.0) -> None:
     writer.release()
 
 
-__all__ = ["VideoScene", "video", "rasterize", "write_video", "CELL_PX", "FACING_DEG"]
+__all__ = ["VideoScene", "video", "PlaneVideo", "plane", "rasterize", "write_video", "CELL_PX",
+           "FACING_DEG"]

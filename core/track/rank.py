@@ -75,8 +75,8 @@ class RankResult:
     history: tuple = ()
 
 
-def low_rank_fill(W: np.ndarray, mask: np.ndarray, rank: int, *, iterations: int = 200,
-                  tol: float = 1e-7):
+def low_rank_fill(W: np.ndarray, mask: np.ndarray, rank: int, *, iterations: int = 500,
+                  tol: float = 1e-8):
     """Rank-``rank`` factors of a matrix with missing entries (iterated SVD, "hard impute").
 
     Parameters
@@ -102,15 +102,14 @@ def low_rank_fill(W: np.ndarray, mask: np.ndarray, rank: int, *, iterations: int
         raise SkelError("a reliable feature is seen in no frame", field="tracks")
     col_mean = filled.sum(axis=0) / counts
     filled = np.where(mask, W, col_mean[None])
-    previous = np.inf
+    scale = float(np.sqrt(np.mean(W[mask] ** 2))) or 1.0
     for _ in range(iterations):
         U, s, Vt = np.linalg.svd(filled, full_matrices=False)
         model = (U[:, :rank] * s[:rank]) @ Vt[:rank]
         change = np.sqrt(np.mean((model[~mask] - filled[~mask]) ** 2)) if (~mask).any() else 0
         filled = np.where(mask, W, model)
-        if change < tol or abs(previous - change) < tol:
+        if change < tol * scale:
             break
-        previous = change
     U, s, Vt = np.linalg.svd(filled, full_matrices=False)
     return U[:, :rank] * s[:rank], Vt[:rank]
 

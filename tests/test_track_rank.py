@@ -1,0 +1,78 @@
+"""Rank-constrained multi-frame flow (core.track.rank) on a plane whose motion has rank 3."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from core.errors import SkelError
+from core.synth.video import plane
+from core.track.lk import pyramidal_lk, track_affine
+from core.track.rank import low_rank_fill, rank_flow
+
+
+def _rank_tracks(video, rank=3):
+    reliable = video.kind == "reliable"
+    lk = track_affine(video.frames, video.uv[0, reliable])
+    tracks = np.zeros((1,) + video.uv.shape)
+    known = np.zeros((1,) + video.uv.shape[:2], bool)
+    tracks[0][:, reliable] = np.nan_to_num(lk.uv)
+    known[0][:, reliable] = lk.visible
+    return rank_flow(video.frames[None], video.uv[None, 0], tracks, known, ~reliable,
+                     rank=rank, levels=2)
+
+
+@pytest.fixture(scope="module")
+def turning_plane():
+    # an affine motion of a plane: every trajectory is M_f [x0, y0, 1], rank 3 exactly
+    return plane(frames=30, seed=0, noise=1.0)
+
+
+def test_low_rank_fill_recovers_missing_entries_of_an_exact_low_rank_matrix():
+    rng = np.random.default_rng(0)
+    W = rng.normal(size=(60, 4)) @ rng.normal(size=(4, 25))
+    mask = rng.random(W.shape) > 0.3
+    Q, B = low_rank_fill(W, mask, 4)
+    assert np.abs(Q @ B - W).max() < 1e-4
+
+
+def test_rank_constraint_tracks_edge_features_that_plain_lk_loses(turning_plane):
+    video = turning_plane
+    edge = video.kind == "edge"
+    plain, _ = pyramidal_lk(video.frames, video.uv[0])
+    plain_error = np.linalg.norm(plain - video.uv, axis=-1)[:, edge]
+    result = _rank_tracks(video)
+    error = np.linalg.norm(result.uv[0] - video.uv, axis=-1)
+    assert np.sqrt(np.mean(plain_error ** 2)) > 3.0        # the aperture problem
+    # 1 grey level of noise on stripes of ~45 grey levels: a few hundredths of a pixel
+    assert np.sqrt(np.mean(error[:, edge] ** 2)) < 0.2
+    assert np.sqrt(np.mean(error[:, ~edge] ** 2)) < 0.3
+    assert result.observed[0][:, edge].mean() > 0.95
+    # the reliable features' motion spans the space: Q B reproduces their own tracks
+    assert result.Q.shape == (1, 30, 2, 3) and result.B.shape == (len(edge), 3)
+
+
+def test_occluded_frames_of_an_edge_feature_are_filled_from_the_low_rank_model():
+    clean = plane(frames=30, seed=0)
+    j = int(np.flatnonzero(clean.kind == "edge")[0])
+    x, y = clean.uv[18, j]
+    video = plane(frames=30, seed=0, occluder=(18, x, y, 6))
+    result = _rank_tracks(video)
+    hidden = np.linalg.norm(video.uv[18:, j] - [x, y], axis=-1) < 4
+    assert hidden.sum() >= 3
+    assert not result.observed[0, 18:, j][hidden].any()
+    error = np.linalg.norm(result.uv[0, 18:, j] - video.uv[18:, j], axis=-1)
+    assert error[hidden].max() < 0.5
+
+
+def test_rank_above_the_reliable_features_is_refused(turning_plane):
+    video = turning_plane
+    reliable = video.kind == "reliable"
+    tracks = np.zeros((1,) + video.uv.shape)
+    known = np.zeros((1,) + video.uv.shape[:2], bool)
+    known[0][:, reliable] = True
+    with pytest.raises(SkelError, match="reliable features"):
+        rank_flow(video.frames[None], video.uv[None, 0], tracks, known, ~reliable,
+                  rank=int(reliable.sum()) + 1)
+    with pytest.raises(SkelError, match="positive integer"):
+        rank_flow(video.frames[None], video.uv[None, 0], tracks, known, ~reliable, rank=0)
