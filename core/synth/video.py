@@ -16,8 +16,9 @@ texture (the aperture problem):
 * an edge feature sits on a straight edge (a smoothed step of random orientation) that is long
   along itself and fades out only beyond the tracking window, so its neighbourhood is 1D.
 
-Patterns are drawn in the surface's tangent plane in mm, sized from the spacing of the features
-(0.45 of the distance to the nearest other feature), so they do not overlap.
+Patterns are drawn in the surface's tangent plane in mm, sized from the spacing of the features:
+a blob pattern has a radius of 0.4 of the distance to the nearest other feature, an edge is 1.2
+of that distance long and 0.64 wide, so that patterns barely touch.
 
 Rendering
 ---------
@@ -32,8 +33,8 @@ A pixel's centre is at integer coordinates (x = column, y = row), the convention
 of the true ``uv``.
 
 The true position of a feature is the projection of the scene's exact surface point; the mesh
-puts its texture at the projection of the piecewise-linear surface, which differs by far less
-than 0.05 px at these cell sizes (a test checks).
+puts its texture at the projection of the piecewise-linear surface, which differs by about
+h^2 kappa / 8 (cells h of about 1.5 mm, curvatures kappa below 1/20 mm: ~0.01 mm, ~0.02 px).
 """
 
 from __future__ import annotations
@@ -135,7 +136,7 @@ def _pattern(kind: str, s: np.ndarray, radius: float, rng, letters: bool) -> np.
         angle = rng.uniform(0, np.pi)
         normal = np.array([np.cos(angle), np.sin(angle)])
         across, along = s @ normal, s @ np.array([-normal[1], normal[0]])
-        return 0.28 * np.tanh(across / 1.2) * _smoothbox(along, radius, 1.5) \
+        return 0.28 * np.tanh(across / 1.2) * _smoothbox(along, 1.5 * radius, 1.5) \
             * _smoothbox(across, 0.8 * radius, 1.5)
     if letters:
         g = _glyph(GLYPHS[rng.integers(len(GLYPHS))])
@@ -215,8 +216,8 @@ class _Surface:
                 e1 = du / np.linalg.norm(du)
                 e2 = np.cross(np.cross(du, dv), e1)
                 e2 /= np.linalg.norm(e2)
-                radius = 0.45 * nn[p] * scale  # rest-scale px
-                reach = 1.6 * radius / scale  # mm
+                radius = 0.4 * nn[p] * scale  # rest-scale px
+                reach = 1.8 * radius / scale  # mm
                 cu = (u - u0) / (u1 - u0) * (tu - 1)
                 cv = (v - v0) / (v1 - v0) * (tv - 1)
                 ru = reach / np.linalg.norm(du) / (u1 - u0) * (tu - 1)
@@ -315,7 +316,8 @@ def rasterize(xy, depth, tris, width, height):
 
 def video(name: str, *, frames: int = 300, cameras: int = 1, reliable: int = 30,
           edge: int = 80, seed: int = 0, lighting: float = 0.25, noise: float = 1.0,
-          fill: float = 0.9, fps: float = 30.0, **options) -> VideoScene:
+          fill: float = 0.9, fps: float = 30.0, rig_deg: float = 40.0,
+          **options) -> VideoScene:
     """Render the scene ``name`` ("shoe", "torso", "face") as grey-level video.
 
     Parameters
@@ -337,6 +339,9 @@ def video(name: str, *, frames: int = 300, cameras: int = 1, reliable: int = 30,
         Object radius as a fraction of half the image height.
     fps : float
         Frame rate of the video, frames per second.
+    rig_deg : float
+        With two cameras, the turn of camera 1 from camera 0 about the vertical (the features
+        must face both cameras in the first frame).
     **options
         Passed to `core.synth.nrsfm.scene` (rotation_deg, tilt_deg, the scene's own).
 
@@ -351,7 +356,7 @@ def video(name: str, *, frames: int = 300, cameras: int = 1, reliable: int = 30,
         raise SkelError(f"expected non-negative counts with at least one feature, got "
                         f"{reliable} and {edge}", field="reliable, edge")
     sc = scene(name, frames=frames, cameras=cameras, seed=seed, points=min(8 * n_features, 2000),
-               self_occlusion=True, fill=fill, **options)
+               self_occlusion=True, fill=fill, rig_deg=rig_deg, **options)
     # candidates: facing every camera well in the first frame
     view = np.einsum("cj,jk->ck", sc.params["R_camera_world"][:, 2],
                      sc.params["R_world_object"][0])

@@ -198,12 +198,15 @@ def _terms(images, x, A, template, half):
 
 
 def _warps(Q, G):
-    """A_cfp = J_cf J_c0^-1 with J_cf = Q_cf G_p; identity where J_c0 is nearly singular."""
+    """A_cfp = J_cf J_c0^-1 with J_cf = Q_cf G_p; identity where J_c0 or A is degenerate."""
     J = Q[:, :, None] @ G[None, None]                                          # (C, F, P, 2, 2)
     J0 = J[:, :1]
     good = np.abs(np.linalg.det(J0)) > 1e-3
     J0 = np.where(good[..., None, None], J0, np.eye(2))
     A = J @ np.linalg.inv(J0)
+    # a patch squashed to a line or blown up tenfold is a failed fit of G: no warp
+    det = np.linalg.det(A)
+    good = good & (np.abs(det) > 0.01) & (np.abs(det) < 100)
     return np.where(good[..., None, None], A, np.eye(2))
 
 
@@ -326,6 +329,7 @@ def rank_flow(frames, x0, tracks, known, free, *, rank: int, window: int = 11,
                                - tracks[:, :, rel], axis=-1)
         limit = max(outlier_px, 4.0 * 1.4826 * float(np.median(resid[known[:, :, rel]])))
         drift = known[:, :, rel] & (resid > limit)
+        drift[:, 0] = False  # the given first positions are not tracked, hence never drift
         if not drift.any():
             break
         sub = known[:, :, rel]

@@ -1,0 +1,120 @@
+"""Video tracking against ground truth (paper section 3.2, Figure 4), side by side in one run.
+
+The synthetic videos of `core.synth.video` (640 x 480, the shoe, torso and face of
+`core.synth.nrsfm` textured and rendered, large rotations, lighting change, 1 grey level of
+noise), each with 30 reliable (2D texture) and 80 edge (1D texture) features given in the first
+frame with their kinds. Every scene goes through `core.pipeline.track` from a lossless video
+file (FFV1), the way `skel track` runs it.
+
+1. Accuracy: RMS error (px) over the entries where the feature truly faces the camera, of the
+   reliable and of the edge features: plain pyramidal Lucas-Kanade (cv2.calcOpticalFlowPyrLK
+   from frame to frame, every feature) against Skel's tracker (affine Lucas-Kanade for the
+   reliable features, then the rank-constrained flow for all). The rank is 3K + 1 (the exact
+   rank of the scene's tracks: K basis shapes and the translation); the shoe also with the
+   paper's r = 9. Targets: reliable <= 0.3 px, edge <= 1 px where plain LK drifts > 3 px.
+2. End to end: the tracks -> `core.pipeline.nrsfm` (BMM, the scene's K) -> Akhter's 3D error
+   against the scene's true 3D points, next to the same reconstruction from the true 2D
+   positions and from plain LK's tracks. Every entry is used (the tracker's low-rank fill where
+   a feature was not seen; the true projection of hidden points): BMM fails on the sparse
+   visibility of these sequences (a singular camera update; reported to the maintainer).
+3. Speed: 110 features over the shoe's 500 frames: the tracker against plain pyramidal LK on
+   the same frames (target: <= 3x).
+"""
+
+from __future__ import annotations
+
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+
+from common import report
+from core.nrsfm.metrics import shape_error
+from core.pipeline.nrsfm import read_tracks, reconstruct
+from core.pipeline.track import read_video, track, write_tracks
+from core.synth.nrsfm import K_TRUE
+from core.synth.video import video, write_video
+from core.track.lk import pyramidal_lk
+from core.types import Tracks
+
+SCENES = (("shoe", 500, 1), ("torso", 300, 1), ("face", 300, 2))
+
+
+def rms(estimate, truth, mask):
+    error = np.linalg.norm(estimate - truth, axis=-1)[mask]
+    return float(np.sqrt(np.mean(error ** 2))) if error.size else float("nan")
+
+
+def error_3d(uv, scene, k):
+    """Akhter's error of BMM on every entry of ``uv`` (C, F, P, 2); NaN if the fit fails."""
+    try:
+        result, _ = reconstruct(Tracks(uv, np.ones(uv.shape[:3], bool)), basis=k)
+    except (np.linalg.LinAlgError, ValueError) as exc:
+        print(f"  nrsfm failed: {exc}", flush=True)
+        return float("nan")
+    true_scale = np.linalg.norm(scene.scene.rotations[0], axis=-1).mean()
+    own = np.linalg.norm(result.rotations[0], axis=-1).mean()
+    return shape_error(result.points * own / true_scale, scene.points)
+
+
+def main() -> None:
+    accuracy, end_to_end, speed = [], [], []
+    with tempfile.TemporaryDirectory() as folder:
+        for name, frames, cameras in SCENES:
+            start = time.perf_counter()
+            sc = video(name, frames=frames, cameras=cameras, seed=0)
+            render_s = time.perf_counter() - start
+            paths = [Path(folder) / f"{name}{c}.avi" for c in range(cameras)]
+            for c, path in enumerate(paths):
+                write_video(path, sc.frames[c], fps=sc.fps)
+            videos = [read_video(path)[0] for path in paths]
+            reliable = sc.reliable
+            seen = sc.visible
+            start = time.perf_counter()
+            plain = np.stack([pyramidal_lk(v, sc.uv[c, 0])[0] for c, v in enumerate(videos)])
+            plain_s = time.perf_counter() - start
+            k = K_TRUE[name]
+            ranks = [3 * k + 1] + ([9] if name == "shoe" else [])
+            for rank in ranks:
+                start = time.perf_counter()
+                result = track(videos, list(sc.uv[:, 0]), rank=rank, kind=sc.kind, fps=sc.fps)
+                track_s = time.perf_counter() - start
+                out = Path(folder) / f"{name}_{rank}.npz"
+                write_tracks(out, result)
+                tracks = read_tracks(out)
+                accuracy.append({
+                    "scene": name, "cameras": cameras, "frames": frames, "rank": rank,
+                    "plain_reliable_px": rms(plain[:, :, reliable], sc.uv[:, :, reliable],
+                                             seen[:, :, reliable]),
+                    "skel_reliable_px": rms(result.uv[:, :, reliable], sc.uv[:, :, reliable],
+                                            seen[:, :, reliable]),
+                    "plain_edge_px": rms(plain[:, :, ~reliable], sc.uv[:, :, ~reliable],
+                                         seen[:, :, ~reliable]),
+                    "skel_edge_px": rms(result.uv[:, :, ~reliable], sc.uv[:, :, ~reliable],
+                                        seen[:, :, ~reliable]),
+                    "skel_edge_seen_px": rms(result.uv[:, :, ~reliable], sc.uv[:, :, ~reliable],
+                                             (seen & result.visible)[:, :, ~reliable]),
+                    "seen_%": 100 * float(result.visible[seen].mean()),
+                    "truly_visible_%": 100 * float(seen.mean()),
+                    "render_s": render_s, "track_s": track_s})
+                if rank == ranks[0]:
+                    end_to_end.append({
+                        "scene": name, "cameras": cameras, "K": k, "rank": rank,
+                        "3d_error_from_tracks": error_3d(result.uv, sc, k),
+                        "3d_error_from_true_2d": error_3d(sc.uv, sc, k),
+                        "3d_error_from_plain_lk": error_3d(plain, sc, k),
+                        "tracks_file_points_seen_%": 100 * float(tracks.visible.mean())})
+                if name == "shoe" and rank == ranks[0]:
+                    speed.append({"what": "110 features, 500 frames 640x480", "plain_lk_s":
+                                  plain_s, "skel_s": track_s, "ratio": track_s / plain_s,
+                                  "target_ratio": 3.0})
+                print(f"  {name} r={rank}: done", flush=True)
+    report("track_accuracy", "Tracking: RMS error (px) against ground truth, plain pyramidal "
+           "LK vs Skel (affine LK + rank-constrained flow)", accuracy)
+    report("track_end_to_end", "Video -> tracks -> nrsfm (BMM): Akhter's 3D error", end_to_end)
+    report("track_speed", "Tracking speed (shoe)", speed)
+
+
+if __name__ == "__main__":
+    main()
