@@ -9,7 +9,9 @@ is taken anew every ``refresh`` frames, to follow the changing appearance; befor
 feature is aligned once more against its first patch (drift correction, Matthews, Ishikawa &
 Baker 2004): the correction is kept when that patch still matches (normalised correlation at
 least ``min_ncc``) and the correction is less than ``drift_px``. A feature whose patch stops
-matching its reference (correlation below ``min_ncc``) is lost too; a lost feature stays lost.
+matching its reference (correlation below ``min_ncc``) is lost too. A lost feature is followed
+on by pyramidal LK alone and is seen again when its patch passes the checks again
+(``reacquire``); it is dropped for good when LK loses it or it leaves the image.
 
 Positions are pixels, x = column and y = row, pixel centres at integers (OpenCV's convention).
 """
@@ -179,7 +181,7 @@ def pyramidal_lk(frames, points, *, window: int = 15, levels: int = 3):
 
 def track_affine(frames, points, *, window: int = 15, levels: int = 3, refresh: int = 10,
                  fb_px: float = 1.0, min_ncc: float = 0.8, drift_px: float = 2.0,
-                 sigma: float = 0.0, progress=None) -> LkResult:
+                 sigma: float = 0.0, reacquire: bool = True, progress=None) -> LkResult:
     """Track features through a video with affine Lucas-Kanade (see the module notes).
 
     Parameters
@@ -202,6 +204,10 @@ def track_affine(frames, points, *, window: int = 15, levels: int = 3, refresh: 
         Largest correction accepted from the first patch.
     sigma : float
         Gaussian smoothing of the images for the affine fit, pixels.
+    reacquire : bool
+        Keep following a feature that failed the checks (by pyramidal LK alone, not marked
+        seen, its reference patch kept) and count it seen again when it passes them again;
+        without it a lost feature stays lost.
     progress : callable, optional
         ``progress(done, total)`` after each frame.
 
@@ -245,9 +251,14 @@ def track_affine(frames, points, *, window: int = 15, levels: int = 3, refresh: 
                                  A_rel[idx])
             inside = (xn[:, 0] >= 0) & (xn[:, 0] <= width - 1) & (xn[:, 1] >= 0) \
                 & (xn[:, 1] <= height - 1)
-            ok = (st1.ravel() == 1) & (st2.ravel() == 1) & (fb <= fb_px) & (corr >= min_ncc) \
-                & inside & (np.linalg.norm(xn - p1.reshape(-1, 2), axis=1) < fb_px + 1.0)
-            alive[idx[~ok]] = False
+            followed = (st1.ravel() == 1) & inside
+            ok = followed & (st2.ravel() == 1) & (fb <= fb_px) & (corr >= min_ncc) \
+                & (np.linalg.norm(xn - p1.reshape(-1, 2), axis=1) < fb_px + 1.0)
+            # a feature that fails the checks is not seen in this frame; pyramidal LK keeps
+            # following it, and it is seen again once its patch passes them again
+            hold = followed & ~ok if reacquire else np.zeros_like(ok)
+            x[idx[hold]] = p1.reshape(-1, 2)[hold]
+            alive[idx[~ok & ~hold]] = False
             idx = idx[ok]
             x[idx], A_rel[idx] = xn[ok], An[ok]
             if f % refresh == 0 and len(idx):
