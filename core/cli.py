@@ -99,8 +99,16 @@ def _track(args) -> int:
     from .pipeline.track import (auto_features, read_features, read_video, track, write_overlay,
                                  write_tracks)
 
-    if args.rank < 1:
-        raise SkelError(f"expected at least 1, got {args.rank}", field="--rank")
+    if args.rank.strip().lower() == "auto":
+        rank = None
+    else:
+        try:
+            rank = int(args.rank)
+        except ValueError:
+            raise SkelError(f"expected a rank or 'auto', got {args.rank!r}",
+                            field="--rank") from None
+        if rank < 1:
+            raise SkelError(f"expected at least 1, got {rank}", field="--rank")
     outputs = [args.out] + ([args.overlay] if args.overlay is not None else [])
     for out in outputs:   # before the work, not after it
         if out.exists() and not args.overwrite:
@@ -135,7 +143,7 @@ def _track(args) -> int:
         print(f"\rtrack: {step} [{done}/{total}]   ", end="" if done < total else "\n",
               file=sys.stderr, flush=True)
 
-    result = track(videos, features, rank=args.rank, kind=kind, window=args.window,
+    result = track(videos, features, rank=rank, kind=kind, window=args.window,
                    refresh=args.refresh, fps=fps[0], progress=progress)
     write_tracks(args.out, result, overwrite=args.overwrite)
     if args.overlay is not None:
@@ -143,7 +151,7 @@ def _track(args) -> int:
     n_cam, n_frames, n_points = result.visible.shape
     reliable = int((result.kind == "reliable").sum())
     print(f"wrote {args.out}: {n_frames} frames x {n_points} features ({reliable} reliable, "
-          f"{n_points - reliable} edge), {n_cam} camera(s), rank {args.rank}, "
+          f"{n_points - reliable} edge), {n_cam} camera(s), rank {result.rank}, "
           f"{100 * result.visible.mean():.0f}% seen"
           + (f"; overlay {args.overlay}" if args.overlay is not None else ""))
     return 0
@@ -241,9 +249,10 @@ def build_parser() -> argparse.ArgumentParser:
     trk.add_argument("--features", action="append", metavar="auto|FILE.csv",
                      help="'auto' (one video), or per video a CSV with header x,y (pixels in "
                           "its first frame; optional column kind: reliable|edge)")
-    trk.add_argument("--rank", type=int, required=True, metavar="R",
+    trk.add_argument("--rank", required=True, metavar="R|auto",
                      help="rank of the trajectory space (3K + 1 for K basis shapes; the paper "
-                          "found 9 on its shoe)")
+                          "found 9 on its shoe), or 'auto': the rank that best predicts "
+                          "hidden stretches of the reliable tracks")
     trk.add_argument("--reliable", type=int, default=30, metavar="N",
                      help="with --features auto: corners to find (default 30)")
     trk.add_argument("--edge", type=int, default=80, metavar="N",

@@ -30,7 +30,7 @@ def test_writes_tracks_that_nrsfm_reads_and_an_overlay(study, tmp_path, capsys):
     out, overlay = tmp_path / "tracks.npz", tmp_path / "overlay.mp4"
     assert main(["track", str(folder / "plane.avi"), "--features", str(folder / "features.csv"),
                  "--rank", "3", "--out", str(out), "--overlay", str(overlay)]) == 0
-    assert "18 features (12 reliable, 6 edge)" in capsys.readouterr().out
+    assert "18 features (12 reliable, 6 edge), 1 camera(s), rank 3" in capsys.readouterr().out
     tracks = read_tracks(out)
     assert tracks.uv.shape == (1, 24, 18, 2)
     # the order of the features given, and the positions of the truth (FFV1 is lossless)
@@ -49,11 +49,12 @@ def test_writes_tracks_that_nrsfm_reads_and_an_overlay(study, tmp_path, capsys):
     assert r > 150 and b < 100
 
 
-def test_auto_features_find_corners_and_edges(study, tmp_path):
+def test_auto_features_and_auto_rank(study, tmp_path, capsys):
     folder, video = study
     out = tmp_path / "tracks.npz"
     assert main(["track", str(folder / "plane.avi"), "--features", "auto", "--reliable", "10",
-                 "--edge", "5", "--rank", "3", "--out", str(out)]) == 0
+                 "--edge", "5", "--rank", "auto", "--out", str(out)]) == 0
+    assert "rank " in capsys.readouterr().out
     with np.load(out, allow_pickle=False) as data:
         kind = data["kind"]
     assert (kind == "reliable").sum() == 10 and (kind == "edge").sum() == 5

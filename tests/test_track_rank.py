@@ -8,7 +8,7 @@ import pytest
 from core.errors import SkelError
 from core.synth.video import plane
 from core.track.lk import pyramidal_lk, track_affine
-from core.track.rank import low_rank_fill, rank_flow
+from core.track.rank import choose_rank, low_rank_fill, rank_flow
 
 
 def _rank_tracks(video, rank=3):
@@ -76,3 +76,15 @@ def test_rank_above_the_reliable_features_is_refused(turning_plane):
                   rank=int(reliable.sum()) + 1)
     with pytest.raises(SkelError, match="positive integer"):
         rank_flow(video.frames[None], video.uv[None, 0], tracks, known, ~reliable, rank=0)
+
+
+def test_choose_rank_finds_the_rank_of_affine_motion(turning_plane):
+    # x_f = A_f x_0 + t_f: rank 3; some entries unknown as if features were lost for a while
+    video = turning_plane
+    tracks = video.uv[None]
+    known = np.ones(tracks.shape[:3], bool)
+    known[0, 10:20, :5] = False
+    noisy = tracks + np.random.default_rng(0).normal(scale=0.1, size=tracks.shape)
+    best, errors = choose_rank(noisy, known, ranks=range(2, 8))
+    assert best == 3
+    assert errors[3] < 0.3 < errors[2]

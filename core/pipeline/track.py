@@ -24,7 +24,7 @@ import numpy as np
 from ..errors import SkelError
 from ..io.atomic import atomic_path
 from ..track.lk import check_points, track_affine
-from ..track.rank import rank_flow
+from ..track.rank import choose_rank, rank_flow
 
 KINDS = ("reliable", "edge")
 BLUE, RED = (255, 0, 0), (0, 0, 255)  # BGR
@@ -157,7 +157,7 @@ def auto_features(frame: np.ndarray, *, reliable: int = 30, edge: int = 80,
     return xy, kind
 
 
-def track(videos, features, *, rank: int, kind=None, window: int = 15,
+def track(videos, features, *, rank: int | None, kind=None, window: int = 15,
           refresh: int = 10, fps: float = 30.0, progress=None) -> TrackResult:
     """Track the features through the videos of a fixed set of cameras.
 
@@ -167,8 +167,9 @@ def track(videos, features, *, rank: int, kind=None, window: int = 15,
         One grey video per camera, the same F instants.
     features : sequence of ndarray of shape (P, 2)
         Each video's feature positions in its first frame, row i the same feature in all.
-    rank : int
-        Rank of the trajectory space (`core.track.rank.rank_flow`).
+    rank : int or None
+        Rank of the trajectory space (`core.track.rank.rank_flow`); None chooses it by
+        held-out prediction of the reliable tracks (`core.track.rank.choose_rank`).
     kind : ndarray of str, shape (P,), optional
         "reliable" or "edge" per feature; by default `classify` on the first video.
     window : int
@@ -207,9 +208,14 @@ def track(videos, features, *, rank: int, kind=None, window: int = 15,
         tracks[c][:, reliable] = lk.uv
         known[c][:, reliable] = lk.visible
 
+    if rank is None:
+        if progress is not None:
+            progress("choosing the rank", 0, 1)
+        rank, _ = choose_rank(np.nan_to_num(tracks[:, :, reliable]), known[:, :, reliable])
+
     def step(done, total):
         if progress is not None:
-            progress("rank-constrained flow", done, total)
+            progress(f"rank-constrained flow, r = {rank}", done, total)
     result = rank_flow(frames, x0, tracks, known, ~reliable, rank=rank, progress=step)
     return TrackResult(uv=result.uv, visible=result.observed, kind=kind, rank=rank, fps=fps)
 

@@ -263,6 +263,7 @@ def rasterize(xy, depth, tris, width, height):
     depth : ndarray of shape (V,)
         Distance along the optical axis (smaller is nearer).
     tris : ndarray of int, shape (T, 3)
+        Triangles; any more than 128 pixels across is skipped (a renderer's cells are small).
     width, height : int
 
     Returns
@@ -282,7 +283,7 @@ def rasterize(xy, depth, tris, width, height):
     keep = (np.abs(area) > 1e-12) & (hi >= lo).all(axis=1)
     pix, zs, ids, ws = [], [], [], []
     low = 0
-    for top in (2, 3, 4, 5, 6, 8, 12, 16, 24, 32):
+    for top in (2, 3, 4, 5, 6, 8, 12, 16, 24, 32, 64, 128):
         sel = np.flatnonzero(keep & (size > low) & (size <= top))
         low = top
         if len(sel) == 0:

@@ -8,10 +8,11 @@ patch by Gauss-Newton (`align`), with a gain and an offset for the lighting. The
 is taken anew every ``refresh`` frames, to follow the changing appearance; before it is, the
 feature is aligned once more against its first patch (drift correction, Matthews, Ishikawa &
 Baker 2004): the correction is kept when that patch still matches (normalised correlation at
-least ``min_ncc``) and the correction is less than ``drift_px``. A feature whose patch stops
-matching its reference (correlation below ``min_ncc``) is lost too. A lost feature is followed
-on by pyramidal LK alone and is seen again when its patch passes the checks again
-(``reacquire``); it is dropped for good when LK loses it or it leaves the image.
+least ``min_ncc``) and the correction is less than ``drift_px``; where it is not, the old
+reference patch is kept (``strict``), so that an error is not carried into the new reference.
+A feature whose patch stops matching its reference (correlation below ``min_ncc``) is lost too.
+A lost feature is followed on by pyramidal LK alone and is seen again when its patch passes the
+checks again (``reacquire``); it is dropped for good when LK loses it or it leaves the image.
 
 Positions are pixels, x = column and y = row, pixel centres at integers (OpenCV's convention).
 """
@@ -181,7 +182,8 @@ def pyramidal_lk(frames, points, *, window: int = 15, levels: int = 3):
 
 def track_affine(frames, points, *, window: int = 15, levels: int = 3, refresh: int = 10,
                  fb_px: float = 1.0, min_ncc: float = 0.8, drift_px: float = 2.0,
-                 sigma: float = 0.0, reacquire: bool = True, progress=None) -> LkResult:
+                 sigma: float = 0.0, reacquire: bool = True, strict: bool = True,
+                 progress=None) -> LkResult:
     """Track features through a video with affine Lucas-Kanade (see the module notes).
 
     Parameters
@@ -204,6 +206,10 @@ def track_affine(frames, points, *, window: int = 15, levels: int = 3, refresh: 
         Largest correction accepted from the first patch.
     sigma : float
         Gaussian smoothing of the images for the affine fit, pixels.
+    strict : bool
+        Take a new reference patch only where the first patch confirms the position (the
+        drift correction succeeded); elsewhere keep the old reference. Without it the
+        reference is refreshed every ``refresh`` frames whatever the correction did.
     reacquire : bool
         Keep following a feature that failed the checks (by pyramidal LK alone, not marked
         seen, its reference patch kept) and count it seen again when it passes them again;
@@ -265,11 +271,16 @@ def track_affine(frames, points, *, window: int = 15, levels: int = 3, refresh: 
                 A_tot = A_rel[idx] @ A_ref[idx]
                 xc, Ac, c0 = align(img, gx, gy, first[idx], grid, x[idx], A_tot)
                 keep = (c0 >= min_ncc) & (np.linalg.norm(xc - x[idx], axis=1) < drift_px)
+                if not strict:
+                    keep_ref = np.ones_like(keep)
+                else:
+                    keep_ref = keep  # a patch the first one does not confirm is not a reference
                 x[idx[keep]] = xc[keep]
                 A_tot[keep] = Ac[keep]
-                A_ref[idx] = A_tot
-                A_rel[idx] = eye[idx]
-                template[idx] = sample(img, x[idx], eye[idx], grid)
+                new = idx[keep_ref]
+                A_ref[new] = A_tot[keep_ref]
+                A_rel[new] = eye[new]
+                template[new] = sample(img, x[new], eye[new], grid)
             uv[f, idx] = x[idx]
             affine[f, idx] = A_rel[idx] @ A_ref[idx]
             visible[f, idx] = True

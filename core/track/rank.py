@@ -9,8 +9,10 @@ aperture problem) needs only its r coefficients b_p, which every frame's brightn
 a little.
 
 1. Q from the reliable tracks (affine Lucas-Kanade): a rank-r factorisation of their matrix,
-   missing entries (lost features) filled by iterated SVD (`low_rank_fill`); entries far from
-   the fit (a track that drifted) are dropped and the fit repeated.
+   missing entries (lost features) filled by alternating least squares (`low_rank_fill`);
+   entries far from the fit (a track that drifted) are dropped and the fit repeated. The rank
+   is given, or chosen by held-out prediction of hidden stretches of the tracks
+   (`choose_rank`).
 2. b_p of every other feature by Gauss-Newton on the brightness constancy of its patch over all
    frames, coarse to fine on an image pyramid::
 
@@ -75,9 +77,14 @@ class RankResult:
     history: tuple = ()
 
 
-def low_rank_fill(W: np.ndarray, mask: np.ndarray, rank: int, *, iterations: int = 500,
-                  tol: float = 1e-8):
-    """Rank-``rank`` factors of a matrix with missing entries (iterated SVD, "hard impute").
+def low_rank_fill(W: np.ndarray, mask: np.ndarray, rank: int, *, iterations: int = 300,
+                  tol: float = 1e-6, ridge: float = 1e-9):
+    """Rank-``rank`` factors of a matrix with missing entries, by alternating least squares.
+
+    Starts from the SVD of the matrix with each column's missing entries set to its known mean,
+    then solves in turn for the rows of Q and the columns of B on the known entries only
+    (a ``ridge`` relative to the normal matrices keeps rows and columns with few entries
+    determined).
 
     Parameters
     ----------
@@ -95,23 +102,83 @@ def low_rank_fill(W: np.ndarray, mask: np.ndarray, rank: int, *, iterations: int
     if rank > min(W.shape):
         raise SkelError(f"expected a rank of at most {min(W.shape)} (the reliable features and "
                         f"frames available), got {rank}", field="rank")
-    filled = np.where(mask, W, 0.0)
-    # start the unknown entries of each column at its known mean (a track's rough position)
     counts = mask.sum(axis=0)
     if (counts == 0).any():
         raise SkelError("a reliable feature is seen in no frame", field="tracks")
-    col_mean = filled.sum(axis=0) / counts
-    filled = np.where(mask, W, col_mean[None])
-    scale = float(np.sqrt(np.mean(W[mask] ** 2))) or 1.0
-    for _ in range(iterations):
-        U, s, Vt = np.linalg.svd(filled, full_matrices=False)
-        model = (U[:, :rank] * s[:rank]) @ Vt[:rank]
-        change = np.sqrt(np.mean((model[~mask] - filled[~mask]) ** 2)) if (~mask).any() else 0
-        filled = np.where(mask, W, model)
-        if change < tol * scale:
-            break
+    known = np.where(mask, W, 0.0)
+    filled = np.where(mask, W, (known.sum(axis=0) / counts)[None])
     U, s, Vt = np.linalg.svd(filled, full_matrices=False)
-    return U[:, :rank] * s[:rank], Vt[:rank]
+    Q, B = U[:, :rank] * s[:rank], Vt[:rank]
+    M = mask.astype(float)
+    eye = np.eye(rank)
+    scale = float(np.mean(W[mask] ** 2)) or 1.0
+    previous = np.inf
+    for _ in range(iterations):
+        G = np.einsum("mn,mi,mj->nij", M, Q, Q)
+        G += (ridge * np.trace(G, axis1=1, axis2=2) / rank + 1e-12)[:, None, None] * eye
+        B = np.linalg.solve(G, (Q.T @ known).T[..., None])[..., 0].T
+        G = np.einsum("mn,in,jn->mij", M, B, B)
+        G += (ridge * np.trace(G, axis1=1, axis2=2) / rank + 1e-12)[:, None, None] * eye
+        Q = np.linalg.solve(G, (known @ B.T)[..., None])[..., 0]
+        cost = float(np.sum(M * (Q @ B - W) ** 2)) / max(M.sum(), 1) / scale
+        if previous - cost < tol * cost:
+            break
+        previous = cost
+    return Q, B
+
+
+def choose_rank(tracks: np.ndarray, known: np.ndarray, *, ranks=None, runs: float = 0.1,
+                seed: int = 0):
+    """The rank that best predicts hidden stretches of the reliable tracks.
+
+    In each track a contiguous run of ``runs`` of the frames where it is known (never the first
+    frame) is hidden; each candidate rank is fitted to the rest (`low_rank_fill`) and scored by
+    the RMS error (px) of its prediction of the hidden entries. The fill of a lost feature is an
+    extrapolation of this kind, and a rank above what the tracks support overfits it.
+
+    Parameters
+    ----------
+    tracks : ndarray of shape (C, F, N, 2)
+        The reliable tracks (any value where not ``known``).
+    known : ndarray of bool, shape (C, F, N)
+    ranks : iterable of int, optional
+        Candidates; by default 2 to min(N - 1, 16).
+    runs : float
+        Fraction of each track's known frames hidden.
+    seed : int
+
+    Returns
+    -------
+    best : int
+    errors : dict
+        Rank -> held-out RMS error, px.
+    """
+    C, F, N = known.shape
+    rng = np.random.default_rng(seed)
+    hidden = np.zeros_like(known)
+    for c in range(C):
+        for n in range(N):
+            frames = np.flatnonzero(known[c, 1:, n]) + 1
+            length = int(round(runs * len(frames)))
+            if length < 1 or len(frames) - length < 2:
+                continue
+            start = int(rng.integers(0, len(frames) - length + 1))
+            hidden[c, frames[start:start + length], n] = True
+    W = np.swapaxes(np.where(known[..., None], tracks, 0.0), 2, 3).reshape(2 * C * F, N)
+    train = np.repeat((known & ~hidden)[:, :, None], 2, axis=2).reshape(2 * C * F, N)
+    test = np.repeat(hidden[:, :, None], 2, axis=2).reshape(2 * C * F, N)
+    ranks = range(2, min(N - 1, 16) + 1) if ranks is None else ranks
+    errors = {}
+    for r in ranks:
+        if r > min(W.shape):
+            continue
+        Q, B = low_rank_fill(W, train, r)
+        errors[int(r)] = float(np.sqrt(2 * np.mean(((Q @ B - W)[test]) ** 2))) if test.any() \
+            else float("nan")
+    if not errors:
+        raise SkelError(f"no candidate rank fits {N} reliable features", field="rank")
+    best = min(errors, key=lambda r: (np.nan_to_num(errors[r], nan=np.inf), r))
+    return best, errors
 
 
 def local_fit(x_ref: np.ndarray, b_ref: np.ndarray, x: np.ndarray, *, neighbours: int = 6,
@@ -415,4 +482,4 @@ def rank_flow(frames, x0, tracks, known, free, *, rank: int, window: int = 11,
     return RankResult(uv=uv, observed=observed, Q=Q, B=B, history=tuple(history))
 
 
-__all__ = ["RankResult", "rank_flow", "low_rank_fill", "local_fit"]
+__all__ = ["RankResult", "rank_flow", "low_rank_fill", "local_fit", "choose_rank"]
