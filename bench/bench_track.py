@@ -9,16 +9,19 @@ file (FFV1), the way `skel track` runs it.
 1. Accuracy: RMS error (px) over the entries where the feature truly faces the camera, of the
    reliable and of the edge features: plain pyramidal Lucas-Kanade (cv2.calcOpticalFlowPyrLK
    from frame to frame, every feature) against Skel's tracker (affine Lucas-Kanade for the
-   reliable features, then the rank-constrained flow for all). The rank is 3K + 1 (the exact
-   rank of the scene's tracks: K basis shapes and the translation); the shoe also with the
-   paper's r = 9. Targets: reliable <= 0.3 px, edge <= 1 px where plain LK drifts > 3 px.
+   reliable features, then the rank-constrained flow for all). The rank is chosen by held-out
+   prediction of the reliable tracks (``--rank auto``); the shoe also with r = 3K + 1 (the
+   exact rank of the scene's tracks: K basis shapes and the translation) and the paper's r = 9.
+   ``*_seen_px`` is the error over the entries the tracker reports as seen (``visible``); the
+   others include its low-rank fill of the entries it did not see. Targets: reliable <= 0.3 px,
+   edge <= 1 px where plain LK drifts > 3 px.
 2. End to end: the tracks -> `core.pipeline.nrsfm` (BMM, the scene's K) -> Akhter's 3D error
    against the scene's true 3D points, next to the same reconstruction from the true 2D
    positions and from plain LK's tracks. Every entry is used (the tracker's low-rank fill where
    a feature was not seen; the true projection of hidden points): BMM fails on the sparse
    visibility of these sequences (a singular camera update; reported to the maintainer).
-3. Speed: 110 features over the shoe's 500 frames: the tracker against plain pyramidal LK on
-   the same frames (target: <= 3x).
+3. Speed: 110 features over the shoe's 500 frames: the tracker (rank chosen automatically)
+   against plain pyramidal LK on the same frames (target: <= 3x).
 """
 
 from __future__ import annotations
@@ -38,7 +41,7 @@ from core.synth.video import video, write_video
 from core.track.lk import pyramidal_lk
 from core.types import Tracks
 
-SCENES = (("shoe", 500, 1), ("torso", 300, 1), ("face", 300, 2))
+SCENES = (("shoe", 500, 1), ("torso", 300, 1), ("face", 200, 2))
 
 
 def rms(estimate, truth, mask):
@@ -75,22 +78,26 @@ def main() -> None:
             plain = np.stack([pyramidal_lk(v, sc.uv[c, 0])[0] for c, v in enumerate(videos)])
             plain_s = time.perf_counter() - start
             k = K_TRUE[name]
-            ranks = [3 * k + 1] + ([9] if name == "shoe" else [])
+            ranks = [None] + ([3 * k + 1, 9] if name == "shoe" else [])
             for rank in ranks:
                 start = time.perf_counter()
                 result = track(videos, list(sc.uv[:, 0]), rank=rank, kind=sc.kind, fps=sc.fps)
                 track_s = time.perf_counter() - start
-                out = Path(folder) / f"{name}_{rank}.npz"
+                out = Path(folder) / f"{name}_{result.rank}.npz"
                 write_tracks(out, result)
                 tracks = read_tracks(out)
                 accuracy.append({
-                    "scene": name, "cameras": cameras, "frames": frames, "rank": rank,
+                    "scene": name, "cameras": cameras, "frames": frames,
+                    "rank": f"{result.rank}" + (" (auto)" if rank is None else ""),
                     "plain_reliable_px": rms(plain[:, :, reliable], sc.uv[:, :, reliable],
                                              seen[:, :, reliable]),
                     "skel_reliable_px": rms(result.uv[:, :, reliable], sc.uv[:, :, reliable],
                                             seen[:, :, reliable]),
                     "plain_edge_px": rms(plain[:, :, ~reliable], sc.uv[:, :, ~reliable],
                                          seen[:, :, ~reliable]),
+                    "skel_reliable_seen_px": rms(
+                        result.uv[:, :, reliable], sc.uv[:, :, reliable],
+                        (seen & result.visible)[:, :, reliable]),
                     "skel_edge_px": rms(result.uv[:, :, ~reliable], sc.uv[:, :, ~reliable],
                                         seen[:, :, ~reliable]),
                     "skel_edge_seen_px": rms(result.uv[:, :, ~reliable], sc.uv[:, :, ~reliable],
@@ -98,18 +105,18 @@ def main() -> None:
                     "seen_%": 100 * float(result.visible[seen].mean()),
                     "truly_visible_%": 100 * float(seen.mean()),
                     "render_s": render_s, "track_s": track_s})
-                if rank == ranks[0]:
+                if rank is None:
                     end_to_end.append({
-                        "scene": name, "cameras": cameras, "K": k, "rank": rank,
+                        "scene": name, "cameras": cameras, "K": k, "rank": result.rank,
                         "3d_error_from_tracks": error_3d(result.uv, sc, k),
                         "3d_error_from_true_2d": error_3d(sc.uv, sc, k),
                         "3d_error_from_plain_lk": error_3d(plain, sc, k),
                         "tracks_file_points_seen_%": 100 * float(tracks.visible.mean())})
-                if name == "shoe" and rank == ranks[0]:
+                if name == "shoe" and rank is None:
                     speed.append({"what": "110 features, 500 frames 640x480", "plain_lk_s":
                                   plain_s, "skel_s": track_s, "ratio": track_s / plain_s,
                                   "target_ratio": 3.0})
-                print(f"  {name} r={rank}: done", flush=True)
+                print(f"  {name} r={result.rank}: done", flush=True)
     report("track_accuracy", "Tracking: RMS error (px) against ground truth, plain pyramidal "
            "LK vs Skel (affine LK + rank-constrained flow)", accuracy)
     report("track_end_to_end", "Video -> tracks -> nrsfm (BMM): Akhter's 3D error", end_to_end)

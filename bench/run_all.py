@@ -2,7 +2,8 @@
 
 Includes bench_mocap_global (thigh + shank with a knee model against the STA pins; it reuses
 bench_mocap_sta's methods and error definitions). `python bench/run_all.py mocap_global` runs it
-alone.
+alone. bench_track (video tracking on rendered scenes, plain LK against the rank-constrained
+tracker, end to end through nrsfm, speed) takes about 7 minutes: `python bench/run_all.py track`.
 """
 
 from __future__ import annotations

@@ -79,6 +79,8 @@ def patch_grid(half: int) -> np.ndarray:
 def sample(image: np.ndarray, x: np.ndarray, A: np.ndarray, grid: np.ndarray) -> np.ndarray:
     """Bilinear samples (P, n) of ``image`` at ``x[p] + A[p] @ grid`` (cv2.remap; outside the
     image the border is replicated)."""
+    if len(x) == 0:
+        return np.zeros((0, len(grid)), np.float32)
     coords = x[:, None, :] + np.einsum("pij,nj->pni", A, grid)
     coords = coords.astype(np.float32)
     return cv2.remap(image, coords[..., 0], coords[..., 1], cv2.INTER_LINEAR,
