@@ -26,17 +26,19 @@ a little.
    features starts b_p (the paper's linear extrapolation from the reliable points). w_cfp is 1
    where the warped patch still correlates with T_cp (at least ``min_ncc`` at the finest level)
    and 0 elsewhere (occluded, out of the image).
+   Every feature's first position is given and pins it (a neighbour on the same 1D texture
+   is as bright, and of rank r too).
 3. Q re-estimated with all features: per frame, a Gauss-Newton step on the brightness terms of
    every feature plus the positions of the reliable ones, at the finest level; steps 3 and 2
-   then alternate. The reliable features take part in
-   step 2 as well (their brightness plus their tracked positions, each position weighted like
-   one well-matched patch), so that a reliable feature that Lucas-Kanade lost is found again in
-   the frames where it shows, and Q stays determined in frames where few tracks survive.
+   then alternate. The reliable features take part in step 2 as well (their brightness plus
+   their tracked positions, each position weighted like one well-matched patch), so that a
+   reliable feature that Lucas-Kanade lost is found again in the frames where it shows.
 
 The output keeps the reliable features' own tracks where they have them; every other entry,
 seen or not, is the low-rank model ``Q_cf b_p`` (frames where a feature was not seen are filled
 from it). A weak prior keeps each trajectory near the one its neighbours' coefficients predict
 (``smooth``), for the directions of b that no frame decides.
+
 Positions are pixels, pixel centres at integers (OpenCV's convention); pyramid level l has
 coordinates x / 2^l.
 """
