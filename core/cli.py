@@ -96,6 +96,10 @@ def _mri(args) -> int:
 
 
 def _track(args) -> int:
+    from dataclasses import replace
+
+    import numpy as np
+
     from .pipeline.track import (auto_features, read_features, read_video, track, write_overlay,
                                  write_tracks)
 
@@ -145,6 +149,12 @@ def _track(args) -> int:
 
     result = track(videos, features, rank=rank, kind=kind, window=args.window,
                    refresh=args.refresh, fps=fps[0], progress=progress)
+    if args.visible == "all":   # the low-rank fill counts as seen
+        result = replace(result, visible=np.ones_like(result.visible))
+    empty = int((~result.visible.any(axis=(0, 2))).sum())
+    if empty:
+        warnings.warn(f"{empty} frame(s) have no feature seen; skel nrsfm needs at least one "
+                      "per frame (--visible all passes the low-rank fill as seen)")
     write_tracks(args.out, result, overwrite=args.overwrite)
     if args.overlay is not None:
         write_overlay(args.overlay, videos, result, overwrite=args.overwrite)
@@ -261,6 +271,9 @@ def build_parser() -> argparse.ArgumentParser:
                      help="Lucas-Kanade patch side, odd (default 15)")
     trk.add_argument("--refresh", type=int, default=10, metavar="FRAMES",
                      help="frames between reference-patch updates (default 10)")
+    trk.add_argument("--visible", default="seen", choices=["seen", "all"],
+                     help="'seen' (default): visible where the feature was seen; 'all': every "
+                          "entry, the low-rank fill of unseen ones included")
     trk.add_argument("--out", type=Path, required=True, metavar="TRACKS.npz")
     trk.add_argument("--overlay", type=Path, default=None, metavar="OVERLAY.mp4",
                      help="also write the first video with the tracks drawn (reliable: hollow "

@@ -96,3 +96,14 @@ def test_an_existing_output_is_kept_without_overwrite(study, tmp_path, capsys):
     assert out.read_bytes() == b"keep me"
     assert main(args + ["--overwrite"]) == 0
     assert read_tracks(out).n_points == 18
+
+
+def test_visible_all_passes_the_low_rank_fill_as_seen(study, tmp_path):
+    folder, video = study
+    out = tmp_path / "tracks.npz"
+    assert main(["track", str(folder / "plane.avi"), "--features", str(folder / "features.csv"),
+                 "--rank", "3", "--visible", "all", "--out", str(out)]) == 0
+    tracks = read_tracks(out)
+    assert tracks.visible.all()
+    error = np.linalg.norm(tracks.uv[0] - video.uv, axis=-1)
+    assert np.sqrt(np.mean(error ** 2)) < 0.3

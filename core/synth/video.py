@@ -356,13 +356,16 @@ def video(name: str, *, frames: int = 300, cameras: int = 1, reliable: int = 30,
     if reliable < 0 or edge < 0 or n_features < 1:
         raise SkelError(f"expected non-negative counts with at least one feature, got "
                         f"{reliable} and {edge}", field="reliable, edge")
-    sc = scene(name, frames=frames, cameras=cameras, seed=seed, points=min(8 * n_features, 2000),
-               self_occlusion=True, fill=fill, rig_deg=rig_deg, **options)
-    # candidates: facing every camera well in the first frame
-    view = np.einsum("cj,jk->ck", sc.params["R_camera_world"][:, 2],
-                     sc.params["R_world_object"][0])
-    facing = -view @ sc.normals[0].T  # (C, N)
-    ok = np.flatnonzero((facing > np.cos(np.radians(FACING_DEG))).all(axis=0))
+    for candidates in sorted({min(8 * n_features, 2000), 2000}):
+        sc = scene(name, frames=frames, cameras=cameras, seed=seed, points=candidates,
+                   self_occlusion=True, fill=fill, rig_deg=rig_deg, **options)
+        # candidates: facing every camera well in the first frame
+        view = np.einsum("cj,jk->ck", sc.params["R_camera_world"][:, 2],
+                         sc.params["R_world_object"][0])
+        facing = -view @ sc.normals[0].T  # (C, N)
+        ok = np.flatnonzero((facing > np.cos(np.radians(FACING_DEG))).all(axis=0))
+        if len(ok) >= n_features:
+            break
     if len(ok) < n_features:
         raise SkelError(f"only {len(ok)} surface points face the camera(s); ask for fewer "
                         f"features", field="reliable, edge")
