@@ -64,6 +64,7 @@ def read_video(path) -> tuple[np.ndarray, float]:
         if not capture.isOpened():
             raise SkelError("not a readable video (OpenCV could not open it)", source=path)
         fps = capture.get(cv2.CAP_PROP_FPS) or 0.0
+        declared = int(capture.get(cv2.CAP_PROP_FRAME_COUNT) or 0)
         while True:
             ok, frame = capture.read()
             if not ok:
@@ -74,6 +75,11 @@ def read_video(path) -> tuple[np.ndarray, float]:
     if len(frames) < 2:
         raise SkelError(f"not a readable video: expected at least 2 frames, decoded "
                         f"{len(frames)}", source=path)
+    # Containers estimate their frame count from the duration, so allow a little slack; far
+    # fewer frames than declared is a file cut short (a partial copy), not a short recording.
+    if declared > 0 and len(frames) < 0.9 * declared - 1:
+        raise SkelError(f"truncated video: the container declares {declared} frames, "
+                        f"{len(frames)} could be decoded", source=path)
     return np.stack(frames), float(fps) if fps > 0 else 30.0
 
 

@@ -470,6 +470,46 @@ def npz_unknown_kind(folder):
     return BadInput(["info", str(path)], path.name, "Spaceship")
 
 
+def _video(path: Path, frames: int = 12) -> Path:
+    from .video import plane, write_video
+
+    write_video(path, plane(frames=frames).frames)
+    return path
+
+
+def _track(video: Path, folder: Path, *extra) -> list[str]:
+    return ["track", str(video), "--rank", "3", "--out", str(folder / "tracks.npz"), *extra]
+
+
+def video_random_bytes(folder):
+    path = _random_bytes(folder / "noise.avi", 20_000)
+    return BadInput(_track(path, folder, "--features", "auto"), path.name, "video")
+
+
+def video_truncated(folder):
+    path = _cut(_video(folder / "cut.avi", frames=30), 0.05)
+    return BadInput(_track(path, folder, "--features", "auto"), path.name, "video")
+
+
+def video_missing(folder):
+    path = folder / "no_such_video.mp4"
+    return BadInput(_track(path, folder, "--features", "auto"), path.name, "no such file")
+
+
+def features_outside_image(folder):
+    video = _video(folder / "plane.avi")
+    features = folder / "features.csv"
+    features.write_text("x,y\n10,10\n500,20\n")          # the frames are 200 x 200
+    return BadInput(_track(video, folder, "--features", str(features)), "outside", "200")
+
+
+def features_csv_without_header(folder):
+    video = _video(folder / "plane.avi")
+    features = folder / "points.csv"
+    features.write_text("10,10\n20,20\n")
+    return BadInput(_track(video, folder, "--features", str(features)), features.name, "x,y")
+
+
 CASES: dict[str, Callable[[Path], BadInput]] = {
     fn.__name__: fn for fn in (
         c3d_random_bytes, c3d_empty, c3d_header_only, c3d_truncated_data, c3d_corrupt_parameters,
@@ -485,7 +525,8 @@ CASES: dict[str, Callable[[Path], BadInput]] = {
         npz_random_bytes, npz_truncated, npz_pickled_object, npz_gzip_not_zip,
         tracks_missing_uv, tracks_all_occluded, tracks_nan_where_visible, tracks_k_too_large,
         tracks_bad_basis, mesh_random_bytes, mesh_truncated_ply, mesh_no_faces,
-        npz_unknown_kind)
+        npz_unknown_kind, video_random_bytes, video_truncated, video_missing,
+        features_outside_image, features_csv_without_header)
 }
 
 
