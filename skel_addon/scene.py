@@ -45,31 +45,42 @@ def _enum_value(struct, prop: str, identifier: str) -> int:
 
 
 class _Keyer:
-    """Makes F-curves for objects, hiding the 4.4+ slotted / 4.2 legacy Action split."""
+    """Makes F-curves for objects (or other IDs, e.g. a mesh's shape-key block), hiding the
+    4.4+ slotted / 4.2 legacy Action split.
 
-    def __init__(self, name: str):
+    ``fake_user`` keeps the Actions in the file even while no ID uses them (the Actions of the
+    correction methods that are not shown).
+    """
+
+    def __init__(self, name: str, *, fake_user: bool = False):
         self.name = name
+        self.fake_user = fake_user
         self.layered = hasattr(bpy.types, "ActionSlot")
         self.actions: list[bpy.types.Action] = []
         if self.layered:
-            self.actions.append(bpy.data.actions.new(name))
+            self._new_action(name)
 
-    def new_fcurve_fn(self, obj: bpy.types.Object):
-        """A function ``(data_path, index, group) -> FCurve`` animating ``obj``."""
-        obj.animation_data_create()
+    def _new_action(self, name: str) -> bpy.types.Action:
+        action = bpy.data.actions.new(name)
+        action.use_fake_user = self.fake_user
+        self.actions.append(action)
+        return action
+
+    def new_fcurve_fn(self, id_block):
+        """A function ``(data_path, index, group) -> FCurve`` animating ``id_block``."""
+        id_block.animation_data_create()
         if self.layered:
             # Blender 5.0 removed Action.fcurves: curves live in a channelbag per slot.
             from bpy_extras.anim_utils import action_ensure_channelbag_for_slot
 
             action = self.actions[0]
-            slot = action.slots.new(id_type='OBJECT', name=obj.name)
-            obj.animation_data.action = action
-            obj.animation_data.action_slot = slot
+            slot = action.slots.new(id_type=id_block.id_type, name=id_block.name)
+            id_block.animation_data.action = action
+            id_block.animation_data.action_slot = slot
             fcurves = action_ensure_channelbag_for_slot(action, slot).fcurves
             return lambda path, index, group: fcurves.new(path, index=index, group_name=group)
-        action = bpy.data.actions.new(f"{self.name}|{obj.name}")
-        self.actions.append(action)
-        obj.animation_data.action = action
+        action = self._new_action(f"{self.name}|{id_block.name}")
+        id_block.animation_data.action = action
         return lambda path, index, group: action.fcurves.new(path, index=index,
                                                               action_group=group)
 

@@ -61,3 +61,46 @@ def fps_from_rate(rate_hz: float) -> tuple[int, float]:
     if abs(rate_hz - fps) < 1e-6 * fps:
         return fps, 1.0
     return fps, fps / rate_hz
+
+
+def blender_from_lab(up_axis: str = "Z") -> np.ndarray:
+    """``T_blender_lab`` (4, 4): the rotation that puts the lab's up axis on Blender's Z."""
+    try:
+        rotation = _R_BLENDER_LAB[up_axis]
+    except KeyError:
+        raise ValueError(f"up_axis must be one of {UP_AXES}, got {up_axis!r}") from None
+    T = np.eye(4)
+    T[:3, :3] = rotation
+    return T
+
+
+def poses_to_blender(matrix_mm) -> tuple[np.ndarray, np.ndarray]:
+    """Rigid transforms in mm -> Blender's (location in m, quaternion w-first).
+
+    Parameters
+    ----------
+    matrix_mm : array_like of shape (N, 4, 4)
+        ``T_parent_child`` with translations in mm; a frame with NaN is NaN in both outputs.
+
+    Returns
+    -------
+    location : ndarray of shape (N, 3), metres
+    quaternion : ndarray of shape (N, 4), (w, x, y, z), signs made continuous over the frames
+        so that Blender's per-channel interpolation never swings the long way round.
+    """
+    from ..core.geometry import quaternion_from_rotation
+
+    T = np.asarray(matrix_mm, dtype=np.float64)
+    if T.ndim != 3 or T.shape[1:] != (4, 4):
+        raise ValueError(f"matrix_mm must have shape (N, 4, 4), got {T.shape}")
+    known = np.isfinite(T).all(axis=(1, 2))
+    location = np.full((len(T), 3), np.nan)
+    quat = np.full((len(T), 4), np.nan)
+    location[known] = T[known, :3, 3] / MM_PER_M
+    if known.any():
+        q = quaternion_from_rotation(T[known, :3, :3], scalar_first=True)
+        # q and -q are the same rotation: flip each so it is on the side of the previous one.
+        flips = np.r_[False, np.einsum("ij,ij->i", q[1:], q[:-1]) < 0]
+        q *= np.where(np.logical_xor.accumulate(flips), -1.0, 1.0)[:, None]
+        quat[known] = q
+    return location, quat
