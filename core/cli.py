@@ -95,6 +95,38 @@ def _mri(args) -> int:
     return 0
 
 
+def _addon_package():
+    """The Skel extension package of this checkout (the folder holding core and skel_addon),
+    loaded under its own name; `skel render` drives Blender through it."""
+    import importlib
+    import importlib.util
+
+    root = Path(__file__).resolve().parents[1]
+    if not ((root / "__init__.py").is_file() and (root / "skel_addon").is_dir()):
+        raise SkelError("needs the Blender extension (skel_addon) next to core, as in a Skel "
+                        "checkout; or run `blender -b -P skel_addon/batch.py -- ...`",
+                        field="render")
+    name = "skel_render_ext"
+    if name not in sys.modules:
+        spec = importlib.util.spec_from_file_location(
+            name, root / "__init__.py", submodule_search_locations=[str(root)])
+        module = importlib.util.module_from_spec(spec)
+        sys.modules[name] = module
+        spec.loader.exec_module(module)
+    return importlib.import_module(f"{name}.skel_addon.batch")
+
+
+def _render(args) -> int:
+    # bpy only here: users of core alone need not have Blender.
+    try:
+        import bpy
+    except ImportError as exc:
+        raise SkelError(f"needs Blender's Python module: pip install bpy (the version of your "
+                        f"Blender, for Python 3.11), or run blender -b -P skel_addon/batch.py "
+                        f"-- ... ({exc})", field="render") from None
+    return _addon_package().run(args, bpy)
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
         prog="skel", description="Skel: bone motion from MRI, skin markers and video.")
@@ -196,6 +228,17 @@ def build_parser() -> argparse.ArgumentParser:
     mri.add_argument("--out", type=Path, required=True, metavar="DIR", help="output folder")
     mri.add_argument("--overwrite", action="store_true", help="replace an existing folder")
     mri.set_defaults(func=_mri)
+
+    render = commands.add_parser(
+        "render", help="a headless MP4 of a chain study or a reconstruction (Blender)",
+        description="Build a Blender scene with the add-on's scene code and render it "
+                    "headless: knee flexion in the tibia's frame from an anterior and a lateral "
+                    "view side by side (Figure 3), or reconstructed shapes over their ground "
+                    "truth (Figures 5-8). Saves VIDEO.blend beside the video. Needs the bpy "
+                    "module.")
+    from .pipeline.render_args import add_render_arguments
+    add_render_arguments(render)
+    render.set_defaults(func=_render)
     return parser
 
 

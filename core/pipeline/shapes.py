@@ -1,0 +1,94 @@
+"""Reconstructions for display: read SHAPES.npz, align an estimate onto its ground truth, and
+the shoe / torso / face sample reconstructions (Figures 5-8).
+
+A ground-truth file has the layout of SHAPES.npz (``points``, ``basis``, ``coeffs``) with
+``method = "truth"``; the add-on draws it red under the blue estimate.
+"""
+
+from __future__ import annotations
+
+import zipfile
+from pathlib import Path
+
+import numpy as np
+
+from ..errors import SkelError
+from ..io.atomic import atomic_path
+from ..types import Shapes
+
+
+def read_shapes(path) -> tuple[Shapes, str]:
+    """SHAPES.npz -> (Shapes with ``points (F, P, 3)``, ``basis (K, P, 3)``, ``coeffs (F, K)``,
+    the method name). Never unpickles."""
+    path = Path(path)
+    if not path.is_file():
+        raise SkelError("no such file", source=path)
+    try:
+        with np.load(path, allow_pickle=False) as data:
+            missing = [k for k in ("points", "basis", "coeffs") if k not in data.files]
+            if missing:
+                raise SkelError(f"expected arrays points, basis and coeffs; {missing} missing "
+                                f"(found {sorted(data.files)})", source=path)
+            arrays = {k: np.asarray(data[k]) for k in ("points", "basis", "coeffs")}
+            method = str(data["method"]) if "method" in data.files else ""
+    except SkelError:
+        raise
+    except (OSError, ValueError, zipfile.BadZipFile, EOFError) as exc:
+        raise SkelError(f"not a readable NPZ file ({exc})", source=path) from None
+    try:
+        return Shapes(arrays["points"], arrays["basis"], arrays["coeffs"]), method
+    except SkelError as exc:
+        raise SkelError(exc.reason, source=path, field=exc.field) from None
+
+
+def write_shapes_npz(path, shapes: Shapes, *, method: str, overwrite: bool = False) -> None:
+    """``points``, ``basis``, ``coeffs`` in the SHAPES.npz layout (``method="truth"`` for a
+    ground truth), through a temporary file."""
+    path = Path(path)
+    if path.suffix.lower() != ".npz":
+        raise SkelError(f"unsupported suffix {path.suffix or '(none)'!r}, expected .npz",
+                        source=path)
+    with atomic_path(path, overwrite=overwrite) as tmp:
+        with open(tmp, "wb") as f:
+            np.savez(f, points=shapes.points, basis=shapes.basis, coeffs=shapes.coeffs,
+                     method=np.array(method), k=np.array(shapes.k))
+
+
+def align_to(estimate: Shapes, truth: Shapes) -> Shapes:
+    """The estimate in the truth's frame: Akhter's orthogonal alignment (`core.nrsfm.metrics.
+    align`, reflection allowed, as the depth ambiguity needs), then the least-squares scale
+    (the truth is centred on its centroid, so is the result). The basis moves with the points,
+    so ``points = coeffs @ basis`` still holds with the same coefficients."""
+    from ..nrsfm.metrics import align
+
+    if estimate.points.shape != truth.points.shape:
+        raise SkelError(f"expected the truth's shape {truth.points.shape}, got "
+                        f"{estimate.points.shape}", field="estimate")
+    est = estimate.points - estimate.points.mean(axis=1, keepdims=True)
+    tru = truth.points - truth.points.mean(axis=1, keepdims=True)
+    Q = align(est, tru)
+    rotated = est @ Q.T
+    scale = float(np.sum(rotated * tru) / max(np.sum(rotated * rotated), 1e-300))
+    # The per-frame centring is linear in the coefficients only if every basis is centred too.
+    basis = (estimate.basis - estimate.basis.mean(axis=1, keepdims=True)) @ Q.T * scale
+    points = np.einsum("fk,kpc->fpc", estimate.coeffs, basis)
+    return Shapes(points, basis, estimate.coeffs)
+
+
+def sample_reconstruction(name: str, *, frames: int = 120, seed: int = 0,
+                          method: str = "bmm") -> tuple[Shapes, Shapes, float]:
+    """The sample scene ``name`` ("shoe", "torso", "face") reconstructed from its tracks with
+    the true K, aligned onto its truth: ``(estimate, truth, error)`` with Akhter's normalised
+    3D error."""
+    from ..nrsfm.metrics import shape_error
+    from ..synth.nrsfm import K_TRUE, scene
+    from .nrsfm import reconstruct
+
+    synthetic = scene(name, frames=frames, seed=seed)
+    result, _ = reconstruct(synthetic.tracks, basis=K_TRUE[name], method=method)
+    truth = synthetic.shapes
+    estimate = align_to(result.shapes, truth)
+    return estimate, truth, float(shape_error(result.shapes.points, truth.points))
+
+
+__all__ = ["read_shapes", "write_shapes_npz", "align_to", "sample_reconstruction"]
