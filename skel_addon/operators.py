@@ -6,8 +6,14 @@ import warnings
 from pathlib import Path
 
 import bpy
-from bpy.props import StringProperty
+from bpy.props import CollectionProperty, EnumProperty, StringProperty
 from bpy_extras.io_utils import ImportHelper
+
+from .properties import METHOD_ITEMS
+
+
+def _one_line(exc) -> str:
+    return " ".join(str(exc).split())
 
 
 class SKEL_OT_import_markers(bpy.types.Operator, ImportHelper):
@@ -62,8 +68,310 @@ class SKEL_OT_import_markers(bpy.types.Operator, ImportHelper):
         return {'FINISHED'}
 
 
+class SKEL_OT_import_meshes(bpy.types.Operator, ImportHelper):
+    """Import bone and cartilage meshes (PLY, STL, OBJ in mm) into a new collection, in metres"""
+
+    bl_idname = "skel.import_meshes"
+    bl_label = "Import Meshes"
+    bl_options = {'REGISTER', 'UNDO'}
+
+    filter_glob: StringProperty(default="*.ply;*.stl;*.obj", options={'HIDDEN'})
+    files: CollectionProperty(type=bpy.types.OperatorFileListElement,
+                              options={'HIDDEN', 'SKIP_SAVE'})
+    directory: StringProperty(subtype='DIR_PATH', options={'HIDDEN', 'SKIP_SAVE'})
+
+    def execute(self, context):
+        from ..core.errors import SkelError
+        from ..core.io.mesh import read_mesh
+        from .chains import ESTIMATE_RGBA, _mesh_object
+
+        paths = [Path(self.directory) / f.name for f in self.files if f.name] \
+            if self.directory and len(self.files) else [Path(bpy.path.abspath(self.filepath))]
+        if not paths or not str(paths[0]).strip() or paths[0] == Path("."):
+            self.report({'ERROR'}, "No mesh file given: choose .ply, .stl or .obj files")
+            return {'CANCELLED'}
+        collection = bpy.data.collections.new("Meshes")
+        made = []
+        try:
+            for path in paths:
+                mesh = read_mesh(path)
+                obj = _mesh_object(path.stem, mesh, collection, None, ESTIMATE_RGBA)
+                obj["skel_source"] = str(path)
+                made.append(obj)
+            context.scene.collection.children.link(collection)
+        except (SkelError, OSError) as exc:
+            for obj in made:
+                data = obj.data
+                bpy.data.objects.remove(obj, do_unlink=True)
+                bpy.data.meshes.remove(data)
+            bpy.data.collections.remove(collection)
+            self.report({'ERROR'}, _one_line(exc))
+            return {'CANCELLED'}
+        self.report({'INFO'}, f"Imported {len(made)} mesh(es) into '{collection.name}'")
+        return {'FINISHED'}
+
+
+class SKEL_OT_import_chains(bpy.types.Operator, ImportHelper):
+    """Import a CHAINS.npz: every segment's Table 1 chain as parented, keyed empties, the bone
+    and cartilage meshes children of the last link, one Action per correction method"""
+
+    bl_idname = "skel.import_chains"
+    bl_label = "Import Chains"
+    bl_options = {'REGISTER', 'UNDO'}
+
+    filter_glob: StringProperty(default="*.npz", options={'HIDDEN'})
+
+    def invoke(self, context, event):
+        if not self.filepath:
+            self.filepath = context.scene.skel.chains_path
+        return super().invoke(context, event)
+
+    def execute(self, context):
+        from ..core.errors import SkelError
+        from ..core.pipeline.chains import read_study
+
+        settings = context.scene.skel
+        raw = self.filepath or settings.chains_path
+        if not raw:
+            self.report({'ERROR'}, "No chains file given: choose a CHAINS.npz")
+            return {'CANCELLED'}
+        path = bpy.path.abspath(raw)
+        try:
+            study = read_study(path)
+        except SkelError as exc:
+            self.report({'ERROR'}, _one_line(exc))
+            return {'CANCELLED'}
+        settings.chains_path = path
+        return _build_study(self, context, study)
+
+
+def _build_study(op, context, study):
+    from .chains import build_chain_study
+
+    settings = context.scene.skel
+    method = settings.method if settings.method in study.methods else study.methods[0]
+    try:
+        summary = build_chain_study(context.scene, study, method=method,
+                                    up_axis=settings.up_axis)
+    except (ValueError, KeyError) as exc:
+        op.report({'ERROR'}, _one_line(exc))
+        return {'CANCELLED'}
+    if settings.method != method:
+        settings.method = method
+    settings.status = (f"{summary.collection_name}: {len(summary.segments)} segments, methods "
+                       f"{', '.join(summary.methods)}; showing {method}")
+    op.report({'INFO'}, f"Built the chains of {', '.join(summary.segments)} in "
+                        f"'{summary.collection_name}' ({summary.n_frames} frames, methods "
+                        f"{', '.join(summary.methods)}; showing {method})")
+    return {'FINISHED'}
+
+
+class SKEL_OT_knee_flexion_sample(bpy.types.Operator):
+    """Make the knee flexion sample (synthetic MRI meshes and skin markers, every correction
+    method) and build its chains; with the UI it shows progress and stops on Esc"""
+
+    bl_idname = "skel.knee_flexion_sample"
+    bl_label = "Knee Flexion Sample"
+    bl_options = {'REGISTER', 'UNDO'}
+
+    _timer = None
+    _steps = None
+
+    def execute(self, context):
+        from ..core.errors import SkelError
+        from ..core.pipeline.chains import knee_flexion_study
+
+        try:
+            study = knee_flexion_study()
+        except SkelError as exc:
+            self.report({'ERROR'}, _one_line(exc))
+            return {'CANCELLED'}
+        return _build_study(self, context, study)
+
+    def invoke(self, context, event):
+        from ..core.pipeline.chains import knee_flexion_steps
+
+        self._steps = knee_flexion_steps()
+        wm = context.window_manager
+        self._timer = wm.event_timer_add(0.05, window=context.window)
+        wm.progress_begin(0, 100)
+        wm.modal_handler_add(self)
+        return {'RUNNING_MODAL'}
+
+    def _finish(self, context):
+        wm = context.window_manager
+        wm.event_timer_remove(self._timer)
+        wm.progress_end()
+        context.workspace.status_text_set(None)
+
+    def modal(self, context, event):
+        from ..core.errors import SkelError
+
+        if event.type == 'ESC':
+            self._steps.close()   # nothing was added to the scene yet
+            self._finish(context)
+            context.scene.skel.status = "Knee flexion sample cancelled"
+            self.report({'WARNING'}, "Knee flexion sample cancelled; nothing was added")
+            return {'CANCELLED'}
+        if event.type != 'TIMER':
+            return {'PASS_THROUGH'}
+        try:
+            what, done, total = next(self._steps)
+        except StopIteration as end:
+            self._finish(context)
+            return _build_study(self, context, end.value)
+        except SkelError as exc:
+            self._finish(context)
+            self.report({'ERROR'}, _one_line(exc))
+            return {'CANCELLED'}
+        context.window_manager.progress_update(int(100 * done / total))
+        text = f"Skel: {what} ({done}/{total}), Esc to cancel"
+        context.workspace.status_text_set(text)
+        context.scene.skel.status = text
+        return {'RUNNING_MODAL'}
+
+
+class SKEL_OT_set_method(bpy.types.Operator):
+    """Show the bone poses of another correction method on every chain (swaps the keyed
+    Actions; nothing is rebuilt)"""
+
+    bl_idname = "skel.set_method"
+    bl_label = "Set Correction Method"
+    bl_options = {'REGISTER', 'UNDO'}
+
+    method: EnumProperty(name="Method", items=METHOD_ITEMS)
+
+    def execute(self, context):
+        from .chains import chain_roots
+
+        roots = [r for r in chain_roots(context.scene)
+                 if self.method in list(r["skel_methods"])]
+        if not roots:
+            self.report({'ERROR'}, f"No chain in this scene has the method '{self.method}'")
+            return {'CANCELLED'}
+        context.scene.skel.method = self.method   # its update swaps the Actions
+        self.report({'INFO'}, f"Chains show the {self.method} correction "
+                              f"({', '.join(r.name for r in roots)})")
+        return {'FINISHED'}
+
+
+class SKEL_OT_import_shapes(bpy.types.Operator, ImportHelper):
+    """Import a reconstruction (SHAPES.npz): basis shapes as shape keys, their coefficients
+    keyed per frame (eq. 9), as a point cloud; with a ground truth file, the truth in red and the
+    estimate aligned onto it in blue"""
+
+    bl_idname = "skel.import_shapes"
+    bl_label = "Import Shapes"
+    bl_options = {'REGISTER', 'UNDO'}
+
+    filter_glob: StringProperty(default="*.npz", options={'HIDDEN'})
+    truth: StringProperty(name="Ground Truth", subtype='FILE_PATH',
+                          description="Optional SHAPES.npz with the true shapes")
+
+    def invoke(self, context, event):
+        if not self.filepath:
+            self.filepath = context.scene.skel.shapes_path
+        if not self.truth:
+            self.truth = context.scene.skel.truth_path
+        return super().invoke(context, event)
+
+    def execute(self, context):
+        from ..core.errors import SkelError
+        from ..core.pipeline.shapes import align_to, read_shapes
+        from .shapes import build_shapes
+
+        settings = context.scene.skel
+        raw = self.filepath or settings.shapes_path
+        if not raw:
+            self.report({'ERROR'}, "No shapes file given: choose a SHAPES.npz")
+            return {'CANCELLED'}
+        path = Path(bpy.path.abspath(raw))
+        truth_raw = self.truth or settings.truth_path
+        scene = context.scene
+        collection = bpy.data.collections.new(path.stem)
+        try:
+            estimate, _ = read_shapes(path)
+            truth = read_shapes(bpy.path.abspath(truth_raw))[0] if truth_raw else None
+            if truth is not None:
+                estimate = align_to(estimate, truth)
+            scene.collection.children.link(collection)
+            names = []
+            if truth is not None:
+                names.append(build_shapes(scene, truth, name=f"{path.stem} truth", truth=True,
+                                          collection=collection).object_name)
+            names.append(build_shapes(scene, estimate, name=f"{path.stem} estimate",
+                                      collection=collection).object_name)
+        except SkelError as exc:
+            for obj in list(collection.objects):
+                data = obj.data
+                bpy.data.objects.remove(obj, do_unlink=True)
+                bpy.data.meshes.remove(data)
+            bpy.data.collections.remove(collection)
+            self.report({'ERROR'}, _one_line(exc))
+            return {'CANCELLED'}
+        settings.shapes_path = str(path)
+        self.report({'INFO'}, f"Imported {', '.join(names)}: {estimate.k} basis shapes, "
+                              f"{len(estimate.coeffs)} frames, {estimate.points.shape[1]} points")
+        return {'FINISHED'}
+
+
+class SKEL_OT_render_video(bpy.types.Operator):
+    """Render the scene's chains (side-by-side views in the fixed segment's frame) or
+    reconstructions to an MP4; from the UI with Blender's render progress (Esc cancels)"""
+
+    bl_idname = "skel.render_video"
+    bl_label = "Render Video"
+    bl_options = {'REGISTER'}
+
+    filepath: StringProperty(subtype='FILE_PATH', options={'SKIP_SAVE'})
+
+    def _setup(self, context):
+        from .chains import chain_roots
+        from .render import setup_knee_video, setup_shapes_video
+
+        settings = context.scene.skel
+        scene = context.scene
+        path = bpy.path.abspath(self.filepath or settings.video_path)
+        if not path.lower().endswith(".mp4"):
+            raise ValueError(f"the video must be a .mp4 file, got {path!r}")
+        roots = chain_roots(scene)
+        if roots:
+            views = [v.strip() for v in settings.views.split(",") if v.strip()]
+            return setup_knee_video(scene, roots[0], path, views=views, engine=settings.engine)
+        shapes = [o for o in scene.objects
+                  if o.get("skel_kind") in ("shapes_estimate", "shapes_truth")]
+        if shapes:
+            return setup_shapes_video(scene, shapes, path, engine=settings.engine)
+        raise ValueError("nothing to render: import chains or shapes first")
+
+    def execute(self, context):
+        try:
+            video = self._setup(context)
+            bpy.ops.render.render(animation=True, scene=video.name)
+        except (ValueError, RuntimeError) as exc:
+            self.report({'ERROR'}, _one_line(exc))
+            return {'CANCELLED'}
+        self.report({'INFO'}, f"Rendered {video.render.filepath}")
+        return {'FINISHED'}
+
+    def invoke(self, context, event):
+        try:
+            video = self._setup(context)
+        except ValueError as exc:
+            self.report({'ERROR'}, _one_line(exc))
+            return {'CANCELLED'}
+        # Blender's own render job: progress in the status bar, Esc cancels.
+        bpy.ops.render.render('INVOKE_DEFAULT', animation=True, scene=video.name)
+        return {'FINISHED'}
+
+
 def menu_import(self, context):
     self.layout.operator(SKEL_OT_import_markers.bl_idname, text="Skel Markers (.c3d, .trc)")
+    self.layout.operator(SKEL_OT_import_meshes.bl_idname, text="Skel Meshes (.ply, .stl, .obj)")
+    self.layout.operator(SKEL_OT_import_chains.bl_idname, text="Skel Chains (CHAINS.npz)")
+    self.layout.operator(SKEL_OT_import_shapes.bl_idname, text="Skel Shapes (SHAPES.npz)")
 
 
-CLASSES = (SKEL_OT_import_markers,)
+CLASSES = (SKEL_OT_import_markers, SKEL_OT_import_meshes, SKEL_OT_import_chains,
+           SKEL_OT_knee_flexion_sample, SKEL_OT_set_method, SKEL_OT_import_shapes,
+           SKEL_OT_render_video)

@@ -4,7 +4,8 @@ from __future__ import annotations
 
 import bpy
 
-from .operators import SKEL_OT_import_markers
+from .operators import (SKEL_OT_import_chains, SKEL_OT_import_markers, SKEL_OT_import_meshes,
+                        SKEL_OT_import_shapes, SKEL_OT_knee_flexion_sample, SKEL_OT_render_video)
 
 
 def _coming(layout, text: str) -> None:
@@ -31,7 +32,8 @@ class SKEL_PT_main(bpy.types.Panel):
         settings = context.scene.skel
 
         if body := _section(layout, "skel_mri", "MRI"):
-            _coming(body, "Bone and cartilage meshes: coming")
+            body.operator(SKEL_OT_import_meshes.bl_idname, icon='IMPORT')
+            _coming(body, "MRI pipeline on a scan: use `skel mri`")
 
         if body := _section(layout, "skel_markers", "Markers", closed=False):
             body.prop(settings, "up_axis")
@@ -46,11 +48,22 @@ class SKEL_PT_main(bpy.types.Panel):
                                   icon='FILE_REFRESH')
                 op.filepath = settings.marker_path
 
+            body.separator()
+            body.operator(SKEL_OT_import_chains.bl_idname, icon='CON_CHILDOF')
+            body.operator(SKEL_OT_knee_flexion_sample.bl_idname, icon='EXPERIMENTAL')
+            body.prop(settings, "method")
+
         if body := _section(layout, "skel_markerless", "Markerless"):
-            _coming(body, "Shapes from video: coming")
+            body.prop(settings, "truth_path")
+            body.operator(SKEL_OT_import_shapes.bl_idname, icon='IMPORT')
 
         if body := _section(layout, "skel_render", "Render"):
-            _coming(body, "Headless MP4 render: coming")
+            body.prop(settings, "video_path", text="")
+            body.prop(settings, "engine")
+            body.prop(settings, "views")
+            body.operator(SKEL_OT_render_video.bl_idname, icon='RENDER_ANIMATION')
+            if settings.status:
+                body.label(text=settings.status)
 
 
 CLASSES = (SKEL_PT_main,)

@@ -5,6 +5,22 @@ from __future__ import annotations
 import bpy
 from bpy.props import EnumProperty, FloatProperty, StringProperty
 
+METHOD_ITEMS = (
+    ('rigid', "Rigid", "Spoor & Veldpaus least squares rigid fit of the cluster"),
+    ('pct', "PCT", "Point cluster technique (Andriacchi 1998)"),
+    ('interval', "Interval", "Interval deformation (Alexander 2001, eq. 2-8)"),
+    ('factor', "Factorisation", "Homogeneous factorisation with basis shapes (eq. 15-21)"),
+)
+
+
+def _method_changed(self, context):
+    # Switching shows another method's Actions; nothing is rebuilt (chains.set_chain_method).
+    from .chains import chain_roots, set_chain_method
+
+    for root in chain_roots(context.scene):
+        if self.method in list(root["skel_methods"]):
+            set_chain_method(root, self.method)
+
 
 class SkelSettings(bpy.types.PropertyGroup):
     """Per-scene settings of the Skel panels and operators."""
@@ -34,6 +50,52 @@ class SkelSettings(bpy.types.PropertyGroup):
         subtype='DISTANCE',
         unit='LENGTH',
     )
+    chains_path: StringProperty(
+        name="Chains File",
+        description="CHAINS.npz: Table 1 chains per correction method and the meshes (last "
+                    "imported)",
+        subtype='FILE_PATH',
+    )
+    method: EnumProperty(
+        name="Correction",
+        description="Skin-motion correction whose bone poses the chains show (switching swaps "
+                    "the keyed Actions, nothing is rebuilt)",
+        items=METHOD_ITEMS,
+        default='rigid',
+        update=_method_changed,
+    )
+    shapes_path: StringProperty(
+        name="Shapes File",
+        description="SHAPES.npz reconstruction (the last one imported)",
+        subtype='FILE_PATH',
+    )
+    truth_path: StringProperty(
+        name="Ground Truth",
+        description="Optional SHAPES.npz with the true shapes: drawn red, the estimate is "
+                    "aligned onto it",
+        subtype='FILE_PATH',
+    )
+    video_path: StringProperty(
+        name="Video",
+        description="MP4 file the Render section writes",
+        default="//skel.mp4",
+        subtype='FILE_PATH',
+    )
+    views: StringProperty(
+        name="Views",
+        description="Cameras of a chain video, side by side: anterior, lateral, medial, "
+                    "posterior (comma separated)",
+        default="anterior,lateral",
+    )
+    engine: EnumProperty(
+        name="Engine",
+        description="Render engine of the video",
+        items=(('workbench', "Workbench", "Fast, object colours (the paper's figures)"),
+               ('eevee', "EEVEE", "Real-time engine"),
+               ('cycles', "Cycles", "Path tracing on the CPU (slow)")),
+        default='workbench',
+    )
+    status: StringProperty(name="Status", description="What Skel did last")
 
 
 CLASSES = (SkelSettings,)

@@ -119,10 +119,20 @@ def segment_chains(markers: Markers, segments: dict, registrations: dict, *,
 _R_KNEE_ISB = np.array([[0.0, 0.0, 1.0], [1.0, 0.0, 0.0], [0.0, 1.0, 0.0]])
 
 
-def knee_flexion_study(*, seed: int = 0, duration_s: float = 4.0, rate_hz: float = 30.0,
+def knee_flexion_study(**options) -> ChainStudy:
+    """`knee_flexion_steps` run to the end: the study."""
+    steps = knee_flexion_steps(**options)
+    while True:
+        try:
+            next(steps)
+        except StopIteration as done:
+            return done.value
+
+
+def knee_flexion_steps(*, seed: int = 0, duration_s: float = 4.0, rate_hz: float = 30.0,
                        max_flexion_deg: float = 60.0, artefact_mm: float = 15.0,
                        noise_mm: float = 0.3, mri_scale: float = 0.5,
-                       methods=CHAIN_METHODS) -> ChainStudy:
+                       methods=CHAIN_METHODS):
     """A right knee flexing, seen by skin markers, with bone meshes from a synthetic MRI.
 
     The meshes are the phantom's labels (`core.synth.mri.knee_phantom`) meshed by
@@ -132,6 +142,9 @@ def knee_flexion_study(*, seed: int = 0, duration_s: float = 4.0, rate_hz: float
     markers where the true bone puts them (as if the scan had covered the clusters), and the
     anatomical frames come from landmarks on the true bones. The truth of every segment is
     ``T_world_true(t) inv(T_mrglobal_true)``.
+
+    A generator, so that a user interface can show progress and stop between steps: it yields
+    ``(what is next, steps done, steps in all)`` and returns the `ChainStudy`.
     """
     from ..mocap.anatomy import femur_frame, tibia_frame
     from ..mri.surface import mesh_from_mask
@@ -142,9 +155,12 @@ def knee_flexion_study(*, seed: int = 0, duration_s: float = 4.0, rate_hz: float
         if m not in CHAIN_METHODS:
             raise SkelError(f"expected methods among {CHAIN_METHODS}, got {m!r}",
                             field="methods")
+    total = 3 + len(methods)
+    yield "skin-marker trial", 0, total
     trial = knee_flexion(seed=seed, duration_s=duration_s, rate_hz=rate_hz,
                          max_flexion_deg=max_flexion_deg, artefact_mm=artefact_mm,
                          noise_mm=noise_mm)
+    yield "knee MRI phantom", 1, total
     phantom = knee_phantom(seed=seed, scale=mri_scale, markers=0)
     a = phantom.params["anatomy"]
     T_mrglobal_knee = np.asarray(phantom.params["T_world_knee"], dtype=float)
@@ -170,8 +186,11 @@ def knee_flexion_study(*, seed: int = 0, duration_s: float = 4.0, rate_hz: float
         seg: Registration(frame, dict(zip(trial.segments[seg], in_mri(seg, trial.local[seg]))))
         for seg, frame in (("thigh", femur), ("shank", tibia))}
     segments = {seg: list(trial.segments[seg]) for seg in ("thigh", "shank")}
-    chains = {m: segment_chains(trial.markers, segments, registrations, method=m)
-              for m in methods}
+    chains = {}
+    for i, m in enumerate(methods):
+        yield f"correction: {m}", 2 + i, total
+        chains[m] = segment_chains(trial.markers, segments, registrations, method=m)
+    yield "bone and cartilage meshes", 2 + len(methods), total
 
     labels = phantom.labels
     parts = {"thigh": ((1, "femur"), (2, "femoral cartilage"), (5, "patella"),
@@ -257,4 +276,4 @@ def read_study(path) -> ChainStudy:
 
 
 __all__ = ["CHAIN_METHODS", "Registration", "ChainStudy", "segment_chains",
-           "knee_flexion_study", "write_study", "read_study"]
+           "knee_flexion_study", "knee_flexion_steps", "write_study", "read_study"]

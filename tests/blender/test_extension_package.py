@@ -140,17 +140,40 @@ class _Layout:
     def row(self, **_):
         return self
 
+    def separator(self, **_):
+        pass
 
-def test_panel_has_four_sections_and_only_the_working_operator(bpy, addon):
+
+def test_panel_draws_every_section_with_its_operators(bpy, addon):
     from types import SimpleNamespace
 
     for marker_path, extra in (("", []), ("/data/trial.c3d", ["EXEC_DEFAULT"])):
         bpy.context.scene.skel.marker_path = marker_path
+        bpy.context.scene.skel.status = "done" if marker_path else ""
         log = []
         bpy.types.SKEL_PT_main.draw(SimpleNamespace(layout=_Layout(bpy, log)), bpy.context)
         assert [e[1] for e in log if e[0] == "section"] == [
             "skel_mri", "skel_markers", "skel_markerless", "skel_render"]
         operators = [e for e in log if e[0] == "operator"]
-        assert {e[1] for e in operators} == {"skel.import_markers"}
-        assert [e[2] for e in operators] == ["INVOKE_DEFAULT"] + extra
-        assert {"up_axis", "marker_size"} <= {e[1] for e in log if e[0] == "prop"}
+        assert {e[1] for e in operators} == {
+            "skel.import_meshes", "skel.import_markers", "skel.import_chains",
+            "skel.knee_flexion_sample", "skel.import_shapes", "skel.render_video"}
+        markers = [e[2] for e in operators if e[1] == "skel.import_markers"]
+        assert markers == ["INVOKE_DEFAULT"] + extra
+        assert {"up_axis", "marker_size", "method", "engine", "views"} <= {
+            e[1] for e in log if e[0] == "prop"}
+
+
+def test_every_operator_has_a_tooltip(bpy, addon):
+    import importlib
+
+    operators = importlib.import_module(f"{ADDON}.skel_addon.operators")
+    for cls in operators.CLASSES:
+        assert cls.__doc__ and cls.__doc__.strip(), cls.__name__
+
+
+def test_disable_and_enable_again_without_errors(bpy, addon):
+    bpy.ops.preferences.addon_disable(module=ADDON)
+    assert not hasattr(bpy.types.Scene, "skel")
+    bpy.ops.preferences.addon_enable(module=ADDON)
+    assert hasattr(bpy.types.Scene, "skel") and bpy.ops.skel.import_chains.poll()

@@ -1,0 +1,79 @@
+"""Headless videos: a short chain render writes an MP4 whose frames move and show the bone."""
+
+from __future__ import annotations
+
+import importlib
+from types import SimpleNamespace
+
+import numpy as np
+import pytest
+
+
+def read_frames(path):
+    import cv2
+
+    cap = cv2.VideoCapture(str(path))
+    frames = []
+    while True:
+        ok, frame = cap.read()
+        if not ok:
+            break
+        frames.append(frame[..., ::-1])   # RGB
+    cap.release()
+    return np.array(frames)
+
+
+def blue_fraction(frame):
+    r, g, b = (frame[..., i].astype(int) for i in range(3))
+    return float(np.mean((b > 120) & (b > r + 40) & (b > g + 20)))
+
+
+@pytest.fixture(scope="module")
+def tiny_chains(tmp_path_factory):
+    from core.pipeline.chains import knee_flexion_study, write_study
+
+    path = tmp_path_factory.mktemp("render") / "tiny_CHAINS.npz"
+    write_study(path, knee_flexion_study(duration_s=1.0, rate_hz=20.0, mri_scale=0.3,
+                                         methods=("rigid",)))
+    return path
+
+
+def args(scene, out, **extra):
+    base = dict(scene=str(scene), out=out, engine="workbench", views="anterior,lateral",
+                frames="1-10", size="160x120", method=None, truth=None, cache=None,
+                no_blend=False, overwrite=False)
+    return SimpleNamespace(**{**base, **extra})
+
+
+def test_ten_frame_render_writes_an_mp4_that_moves_and_shows_the_bone(bpy, addon, tiny_chains,
+                                                                     tmp_path):
+    batch = importlib.import_module(f"{addon.__name__}.skel_addon.batch")
+    out = tmp_path / "knee.mp4"
+    assert batch.run(args(tiny_chains, out), bpy) == 0
+    frames = read_frames(out)
+    assert frames.shape[0] == 10 and frames.shape[1:3] == (120, 320)   # two views side by side
+    assert np.abs(frames[0].astype(int) - frames[-1].astype(int)).mean() > 0.5
+    for half in (frames[5, :, :160], frames[5, :, 160:]):   # each view shows the blue bones
+        assert blue_fraction(half) > 0.02
+    # the .blend beside it reloads with its video scene and chains
+    bpy.ops.wm.open_mainfile(filepath=str(out.with_suffix(".blend")))
+    assert [s for s in bpy.data.scenes if "skel_video_of" in s]
+    assert bpy.data.objects["shank tibia"].parent.name == "shank: MR global -> MR anatomic"
+
+
+def test_render_refuses_to_overwrite(bpy, addon, tiny_chains, tmp_path):
+    from core.errors import SkelError
+
+    batch = importlib.import_module(f"{addon.__name__}.skel_addon.batch")
+    out = tmp_path / "knee.mp4"
+    out.write_bytes(b"old")
+    with pytest.raises(Exception, match="exists already"):
+        batch.run(args(tiny_chains, out, frames="1-2"), bpy)
+    assert out.read_bytes() == b"old"
+
+
+def test_engine_names_follow_the_blender_version(bpy, addon):
+    render = importlib.import_module(f"{addon.__name__}.skel_addon.render")
+    items = bpy.types.RenderSettings.bl_rna.properties["engine"].enum_items.keys()
+    assert render.engine_id("eevee") in items
+    assert render.engine_id("workbench") == 'BLENDER_WORKBENCH'
