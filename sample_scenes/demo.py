@@ -2,8 +2,12 @@
 
     .venv/bin/python sample_scenes/demo.py --out out
 
-For each scene: make (or find) the marker file, import it with the add-on's operator, save a
-.blend, and render a short Workbench MP4. The extension is built and installed exactly as a user
+For each marker scene: make (or find) the marker file, import it with the add-on's operator, save
+a .blend, and render a short Workbench MP4. Then the figures' videos, with the add-on's `skel
+render` code: out/videos/knee_flexion.mp4 (the Table 1 chains of a flexing knee in the tibia's
+frame, anterior and lateral views side by side, Figure 3) and shoe.mp4, torso.mp4, face.mp4
+(reconstructions in blue over their ground truth in red, Figures 5-8), each with its .blend and
+one frame as PNG; their sample data are cached in out/cache. The extension is built and installed exactly as a user
 gets it (build.py zip -> Blender's own installer), into out/.blender_user so the user's own
 Blender set-up is never touched. Running it again rebuilds and overwrites the outputs.
 """
@@ -25,6 +29,8 @@ HERE = Path(__file__).resolve().parent
 ADDON = "bl_ext.user_default.skel"
 # The scenes this demo knows how to make, in order: a marker recipe each.
 SCENES = ("knee_markers", "pyomeca_box")
+# The figures' videos (skel render's sample scenes), in order.
+VIDEOS = ("knee_flexion", "shoe", "torso", "face")
 
 
 class DemoError(Exception):
@@ -141,7 +147,41 @@ def render_video(render, scene_obj, video: Path, first: int, last: int) -> None:
         raise DemoError(f"rendering {video.name} failed ({exc}); see {log}") from None
 
 
-def check_video(video: Path) -> str:
+def make_figure_video(bpy, stages: Stages, name: str, out: Path) -> None:
+    """One of the figures' videos through the installed add-on's batch renderer."""
+    from types import SimpleNamespace
+
+    batch = importlib.import_module(f"{ADDON}.skel_addon.batch")
+    folder = out / "videos"
+    folder.mkdir(parents=True, exist_ok=True)
+    video = folder / f"{name}.mp4"
+    cache = out / "cache"
+    if name == "knee_flexion":
+        stages.run(f"{name}: chains of every correction method (core.pipeline.chains)",
+                   batch.sample_chains, cache)
+    else:
+        stages.run(f"{name}: reconstruct from tracks (core.pipeline.shapes)",
+                   batch.sample_shapes, name, cache)
+    args = SimpleNamespace(scene=name, out=video, engine="workbench", views="anterior,lateral",
+                           frames=None, size="640x480", method=None, truth=None, cache=cache,
+                           no_blend=False, overwrite=True)
+    log = video.with_suffix(".log")
+
+    def render():
+        with output_to(log):
+            batch.run(args, bpy)
+
+    try:
+        stages.run(f"{name}: build, save {video.stem}.blend, render {video.name}", render)
+    except RuntimeError as exc:
+        raise DemoError(f"rendering {video.name} failed ({exc}); see {log}") from None
+    report = stages.run(f"{name}: check {video.name}", check_video, video,
+                        video.with_suffix(".png"))
+    print(f"  {video}: {report}", flush=True)
+    stages.outputs += [video, video.with_suffix(".blend"), video.with_suffix(".png")]
+
+
+def check_video(video: Path, still: Path | None = None) -> str:
     """Decode the first and last frames: the video exists and shows something."""
     import cv2
     import numpy as np
@@ -155,6 +195,11 @@ def check_video(video: Path) -> str:
         if not ok:
             raise DemoError(f"{video}: frame {index} cannot be decoded")
         frames.append(frame)
+    if still is not None:
+        cap.set(cv2.CAP_PROP_POS_FRAMES, n // 2)
+        ok, frame = cap.read()
+        if ok:
+            cv2.imwrite(str(still), frame)
     cap.release()
     # Pixels that differ from the background colour (the corner pixel) are markers.
     shown = [float(np.mean(np.abs(f.astype(int) - f[0, 0]).sum(-1) > 30)) for f in frames]
@@ -234,6 +279,8 @@ def main(argv=None) -> int:
         render = stages.run(f"install {zip_path.name}", install_extension, bpy, zip_path)
         for name in SCENES:
             make_scene(bpy, render, stages, name, out)
+        for name in VIDEOS:
+            make_figure_video(bpy, stages, name, out)
     except (DemoError, SkelError) as exc:
         print(f"demo.py: error: {' '.join(str(exc).split())}", file=sys.stderr)
         return 2

@@ -365,3 +365,60 @@ def setup_shapes_video(scene: bpy.types.Scene, objects, filepath: str, *,
     scene.frame_set(scene.frame_start)
     setup_video_output(scene, filepath)
     return scene
+
+
+def render_side_by_side(video: bpy.types.Scene, filepath: str, frames_dir: str) -> None:
+    """Render ``video`` (made by `side_by_side`) to ``filepath`` in two passes, which is faster
+    than letting the sequencer render each scene strip: each camera's frames straight to BMP
+    files in ``frames_dir``, then the sequencer of a temporary scene puts them side by side
+    and encodes the MP4. ``video`` itself is left as it was (a saved .blend renders the same
+    picture from its scene strips)."""
+    import os
+
+    source = bpy.data.scenes[video["skel_video_of"]]
+    strips_in = video.sequence_editor.strips if hasattr(video.sequence_editor, "strips") \
+        else video.sequence_editor.sequences
+    views = sorted(strips_in, key=lambda s: s.channel)
+    first, last = video.frame_start, video.frame_end
+    settings = source.render.image_settings
+    saved = (source.camera, source.render.filepath, source.frame_start, source.frame_end,
+             getattr(settings, "media_type", None), settings.file_format)
+    composite = bpy.data.scenes.new(f"{video.name} (passes)")
+    try:
+        if hasattr(settings, "media_type"):
+            settings.media_type = 'IMAGE'
+        settings.file_format = 'BMP'       # no compression: the cheapest to write and read
+        source.frame_start, source.frame_end = first, last
+        source.render.use_file_extension = True
+        folders = []
+        for i, strip in enumerate(views):
+            folder = os.path.join(frames_dir, f"view{i}")
+            os.makedirs(folder, exist_ok=True)
+            source.camera = strip.scene_camera
+            source.render.filepath = os.path.join(folder, "f#####")
+            bpy.ops.render.render(animation=True, scene=source.name)
+            folders.append(folder)
+        composite.render.resolution_x = video.render.resolution_x
+        composite.render.resolution_y = video.render.resolution_y
+        composite.render.resolution_percentage = 100
+        composite.render.fps, composite.render.fps_base = video.render.fps, video.render.fps_base
+        composite.frame_start, composite.frame_end = first, last
+        editor = composite.sequence_editor_create()
+        strips = editor.strips if hasattr(editor, "strips") else editor.sequences
+        for i, (folder, view) in enumerate(zip(folders, views)):
+            names = [f"f{frame:05d}.bmp" for frame in range(first, last + 1)]
+            strip = strips.new_image(name=f"view{i}", filepath=os.path.join(folder, names[0]),
+                                     channel=i + 1, frame_start=first, fit_method='ORIGINAL')
+            for name in names[1:]:
+                strip.elements.append(name)
+            strip.transform.offset_x = view.transform.offset_x
+            strip.blend_type = 'ALPHA_OVER'
+        composite.render.use_sequencer = True
+        setup_video_output(composite, filepath)
+        bpy.ops.render.render(animation=True, scene=composite.name)
+    finally:
+        (source.camera, source.render.filepath, source.frame_start, source.frame_end) = saved[:4]
+        if saved[4] is not None:
+            settings.media_type = saved[4]
+        settings.file_format = saved[5]
+        bpy.data.scenes.remove(composite)
