@@ -98,23 +98,26 @@ def bench_keys(bpy, addon) -> list[dict]:
 
 
 def bare_render(bpy, study, out: Path, cameras: list[tuple]) -> None:
-    """The same meshes keyed by their composed world matrices, two cameras, one MP4 each."""
+    """The same meshes keyed by their composed world matrices, and per view a camera keyed to
+    follow the tibia (``T_world_tibia(t) @ T_tibia_camera``) rendered to its own MP4."""
     bpy.ops.wm.read_homefile(use_empty=True, app_template="")
     scene = bpy.context.scene
     scene.frame_start, scene.frame_end = 1, RENDER_FRAMES
+    world = {}
     for segment, meshes in study.meshes.items():
-        T = study.chains["rigid"][segment].compose().matrix
+        T = study.chains["rigid"][segment].compose().matrix[:RENDER_FRAMES].copy()
+        T[:, :3, 3] /= 1000.0
+        world[segment] = T
         for mesh in meshes:
             data = bpy.data.meshes.new(mesh.name)
             data.from_pydata((mesh.vertices / 1000.0).tolist(), [], mesh.faces.tolist())
+            data.polygons.foreach_set("use_smooth", np.ones(len(mesh.faces), dtype=bool))
             obj = bpy.data.objects.new(mesh.name, data)
             scene.collection.objects.link(obj)
             obj.color = (0.1, 0.35, 0.9, 1.0)
             obj.rotation_mode = 'QUATERNION'
             for f in range(RENDER_FRAMES):
-                M = T[f].copy()
-                M[:3, 3] /= 1000.0
-                obj.matrix_world = [list(r) for r in M]
+                obj.matrix_world = [list(r) for r in T[f]]
                 obj.keyframe_insert("location", frame=f + 1)
                 obj.keyframe_insert("rotation_quaternion", frame=f + 1)
     render = scene.render
@@ -122,28 +125,60 @@ def bare_render(bpy, study, out: Path, cameras: list[tuple]) -> None:
     scene.display.shading.color_type = 'OBJECT'
     scene.display.render_aa = 'FXAA'
     render.resolution_x, render.resolution_y = SIZE
-    settings = render.image_settings
-    if hasattr(settings, "media_type"):
-        settings.media_type = 'VIDEO'
-    settings.file_format = 'FFMPEG'
     # The add-on's look and encoder settings, so that only the scene differs.
     scene.display.shading.light = 'STUDIO'
     scene.display.shading.show_shadows = False
     scene.world = bpy.data.worlds.new("bare")
     scene.world.color = (0.9, 0.9, 0.92)
+    settings = render.image_settings
+    if hasattr(settings, "media_type"):
+        settings.media_type = 'VIDEO'
+    settings.file_format = 'FFMPEG'
     render.ffmpeg.format, render.ffmpeg.codec = 'MPEG4', 'H264'
     render.ffmpeg.constant_rate_factor = 'HIGH'
     render.ffmpeg.gopsize = round(render.fps / render.fps_base)
     render.use_file_extension = False
-    for name, matrix_world, lens in cameras:
+    for name, T_tibia_camera, ortho_scale in cameras:
         data = bpy.data.cameras.new(name)
-        data.lens = lens
+        data.type = 'ORTHO'
+        data.ortho_scale = ortho_scale
         cam = bpy.data.objects.new(name, data)
         scene.collection.objects.link(cam)
-        cam.matrix_world = matrix_world
+        cam.rotation_mode = 'QUATERNION'
+        for f in range(RENDER_FRAMES):
+            cam.matrix_world = [list(r) for r in world["shank"][f] @ T_tibia_camera]
+            cam.keyframe_insert("location", frame=f + 1)
+            cam.keyframe_insert("rotation_quaternion", frame=f + 1)
         scene.camera = cam
         render.filepath = str(out.with_name(f"bare_{name}.mp4"))
         bpy.ops.render.render(animation=True)
+
+
+def bare_cameras(bpy, render_mod, study) -> list[tuple]:
+    """Per view, the camera in the tibia's MR frame that frames both bones from that side
+    (placed with the add-on's own framing arithmetic), and its orthographic scale."""
+    from mathutils import Matrix
+
+    T_w_tib = study.chains["rigid"]["shank"].compose().matrix
+    T_w_fem = study.chains["rigid"]["thigh"].compose().matrix
+    points = []
+    for f in range(0, RENDER_FRAMES, 10):
+        T = np.linalg.inv(T_w_tib[f]) @ T_w_fem[f]
+        for mesh in study.meshes["thigh"]:
+            points.append(mesh.vertices[::20] @ T[:3, :3].T + T[:3, 3])
+        for mesh in study.meshes["shank"]:
+            points.append(mesh.vertices[::20])
+    points = np.vstack(points) / 1000.0
+    cameras = []
+    for view in ("anterior", "lateral"):
+        location, rotation, _, _ = render_mod.camera_pose(
+            points, direction=render_mod.KNEE_VIEWS[view], aspect=SIZE[0] / SIZE[1],
+            margin=1.05)
+        local = (points - np.array(location)) @ np.array(rotation.to_matrix())
+        extent = np.ptp(local, axis=0)
+        T = np.array(Matrix.LocRotScale(location, rotation, None))
+        cameras.append((view, T, 1.05 * max(extent[0], extent[1] * SIZE[0] / SIZE[1])))
+    return cameras
 
 
 def bench_render(bpy, batch, tmp: Path) -> list[dict]:
@@ -155,21 +190,27 @@ def bench_render(bpy, batch, tmp: Path) -> list[dict]:
                            views="anterior,lateral", frames=f"1-{RENDER_FRAMES}",
                            size=f"{SIZE[0]}x{SIZE[1]}", method=None, truth=None, cache=tmp,
                            no_blend=False, overwrite=True)
-    start = time.perf_counter()
+    # Warm-up (untimed): the first render of a process compiles Workbench's shaders.
     with _quiet():
-        batch.run(args, bpy)
-    addon_s = time.perf_counter() - start
-    # The add-on's cameras, in the world, at frame 1 (they follow the tibia, which the rigid
-    # chain keeps nearly still; the bare render uses them fixed).
-    scene = next(s for s in bpy.data.scenes if "skel_video_of" not in s)
-    scene.frame_set(1)
-    cameras = [(o.name.replace(" ", "_"), o.matrix_world.copy(), o.data.lens)
-               for o in scene.objects if o.type == 'CAMERA']
+        batch.run(SimpleNamespace(**{**vars(args), "frames": "1-2", "out": tmp / "warm.mp4"}),
+                  bpy)
     study = read_study(chains)
-    start = time.perf_counter()
-    with _quiet():
-        bare_render(bpy, study, out, cameras)
-    bare_s = time.perf_counter() - start
+    import importlib
+
+    cameras = bare_cameras(bpy, importlib.import_module(
+        f"{batch.__name__.rsplit('.', 1)[0]}.render"), study)
+    # Alternated, best of two each: the machine is shared, and neither goes first always.
+    addon_times, bare_times = [], []
+    for _ in range(2):
+        start = time.perf_counter()
+        with _quiet():
+            bare_render(bpy, study, out, cameras)
+        bare_times.append(time.perf_counter() - start)
+        start = time.perf_counter()
+        with _quiet():
+            batch.run(args, bpy)
+        addon_times.append(time.perf_counter() - start)
+    addon_s, bare_s = min(addon_times), min(bare_times)
     frames = RENDER_FRAMES * 2   # two views
     return [
         {"task": f"knee video {RENDER_FRAMES} frames, 2 views {SIZE[0]}x{SIZE[1]}",

@@ -184,15 +184,7 @@ def run(args, bpy=None) -> int:
                 bpy.ops.wm.save_as_mainfile(filepath=str(tmp_blend), copy=True)
             video.render.filepath = str(tmp)
         t1 = time.perf_counter()
-        if "skel_video_of" in video:
-            import tempfile
-
-            from .render import render_side_by_side
-
-            with tempfile.TemporaryDirectory(prefix="skel_views_") as frames_dir:
-                render_side_by_side(video, str(tmp), frames_dir)
-        else:
-            bpy.ops.render.render(animation=True, scene=video.name)
+        bpy.ops.render.render(animation=True, scene=video.name)
         rendered = time.perf_counter() - t1
         if not os.path.isfile(tmp) or os.path.getsize(tmp) == 0:
             raise SkelError("the render wrote no video", source=out)

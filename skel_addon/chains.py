@@ -73,6 +73,25 @@ def _key_poses(new_fcurve, frames: np.ndarray, matrix_mm: np.ndarray, *, constan
                     group)
 
 
+def colour_material(name: str, rgba) -> bpy.types.Material:
+    """A material of one colour for every engine: Workbench (its viewport colour, which
+    instances keep, unlike object colours) and EEVEE / Cycles (the base colour)."""
+    material = bpy.data.materials.get(name)
+    if material is None:
+        material = bpy.data.materials.new(name)
+        material.diffuse_color = rgba
+        if bpy.app.version < (5, 0, 0):   # always on (and deprecated) in 5.x
+            material.use_nodes = True
+        bsdf = next((n for n in material.node_tree.nodes if n.type == 'BSDF_PRINCIPLED'), None)
+        if bsdf is not None:
+            bsdf.inputs["Base Color"].default_value = rgba
+    return material
+
+
+_MATERIALS = {ESTIMATE_RGBA: "Skel estimate", CARTILAGE_RGBA: "Skel estimate cartilage",
+              TRUTH_RGBA: "Skel truth"}
+
+
 def _mesh_object(name: str, mesh, collection, parent, color) -> bpy.types.Object:
     data = bpy.data.meshes.new(name)
     vertices = np.asarray(mesh.vertices, dtype=np.float64) / MM_PER_M
@@ -86,6 +105,7 @@ def _mesh_object(name: str, mesh, collection, parent, color) -> bpy.types.Object
     data.polygons.foreach_set("use_smooth", np.ones(len(faces), dtype=bool))
     data.update()
     data.validate()
+    data.materials.append(colour_material(_MATERIALS.get(tuple(color), "Skel mesh"), color))
     obj = bpy.data.objects.new(name, data)
     collection.objects.link(obj)
     obj.parent = parent
@@ -192,6 +212,9 @@ def build_chain_study(scene: bpy.types.Scene, study, *, name: str | None = None,
                     collection.objects.link(ghost)
                     ghost.parent = truth
                     ghost.color = TRUTH_RGBA
+                    # Red whatever the shading: the mesh data (shared) carries the blue one.
+                    ghost.material_slots[0].link = 'OBJECT'
+                    ghost.material_slots[0].material = colour_material("Skel truth", TRUTH_RGBA)
                     ghost.display_type = 'WIRE'
                     ghost.hide_render = True   # shown in the viewport; a render shows the estimate
                     ghost["skel_truth"] = True
@@ -227,7 +250,46 @@ def chain_roots(scene: bpy.types.Scene) -> list[bpy.types.Object]:
 
 
 def link_objects(root: bpy.types.Object) -> list[bpy.types.Object]:
-    return [o for o in root.children_recursive if "skel_link" in o]
+    """The keyed objects whose Action follows the method: the links, and the followers (e.g.
+    the render's view copies, `add_follower`)."""
+    followers = [bpy.data.objects[n] for n in root.get("skel_followers", ())
+                 if n in bpy.data.objects]
+    return [o for o in root.children_recursive if "skel_link" in o] + followers
+
+
+def add_follower(root: bpy.types.Object, obj: bpy.types.Object, poses: dict) -> None:
+    """Key ``obj`` in every method's Action with ``poses[method] = (frames, (N, 4, 4) world
+    matrices in m)``, so that switching the method moves it too."""
+    interpolation = {k: _enum_value(bpy.types.Keyframe, "interpolation", k)
+                     for k in ("LINEAR", "CONSTANT")}
+    obj.rotation_mode = 'QUATERNION'
+    obj.animation_data_create()
+    layered = hasattr(bpy.types, "ActionSlot")
+    obj["skel_actions"] = {}
+    for method, (frames, matrix_m) in poses.items():
+        matrix_mm = np.array(matrix_m, dtype=float)
+        matrix_mm[:, :3, 3] *= MM_PER_M
+        if layered:
+            from bpy_extras.anim_utils import action_ensure_channelbag_for_slot
+
+            action = bpy.data.actions[root["skel_actions"][method]]
+            slot = action.slots.new(id_type='OBJECT', name=obj.name)
+            obj["skel_slot"] = slot.identifier
+            fcurves = action_ensure_channelbag_for_slot(action, slot).fcurves
+
+            def new_fcurve(path, index, group, fcurves=fcurves):
+                return fcurves.new(path, index=index, group_name=group)
+        else:
+            action = bpy.data.actions.new(f"{root.name} | {method}|{obj.name}")
+            action.use_fake_user = True
+            obj["skel_actions"][method] = action.name
+
+            def new_fcurve(path, index, group, action=action):
+                return action.fcurves.new(path, index=index, action_group=group)
+        _key_poses(new_fcurve, np.asarray(frames, dtype=np.float64), matrix_mm, constant=False,
+                   group=obj.name, interpolation=interpolation)
+    root["skel_followers"] = list(root.get("skel_followers", ())) + [obj.name]
+    set_chain_method(root, root["skel_method"])
 
 
 def set_chain_method(root: bpy.types.Object, method: str) -> None:

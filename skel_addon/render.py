@@ -119,7 +119,7 @@ def camera_pose(points: np.ndarray, *, direction, aspect: float, lens_mm: float 
 
 def add_camera(scene: bpy.types.Scene, points: np.ndarray, *, name: str = "Skel camera",
                direction=(0.35, -1.0, 0.3), lens_mm: float = 50.0, margin: float = 1.1,
-               parent: bpy.types.Object | None = None,
+               parent: bpy.types.Object | None = None, orthographic: bool = False,
                collection: bpy.types.Collection | None = None) -> bpy.types.Object:
     """A camera framing ``points`` (K, 3), given in ``parent``'s frame (the world if None);
     a child of ``parent`` it follows it (a video in a fixed bone frame)."""
@@ -131,6 +131,14 @@ def add_camera(scene: bpy.types.Scene, points: np.ndarray, *, name: str = "Skel 
     location, rotation, distance, span = camera_pose(points, direction=direction, aspect=aspect,
                                                      lens_mm=lens_mm,
                                                      sensor_mm=data.sensor_width, margin=margin)
+    if orthographic:
+        data.type = 'ORTHO'
+        local = (np.asarray(points, dtype=float) - np.array(location)) \
+            @ np.array(rotation.to_matrix())
+        extent = np.ptp(local, axis=0)
+        # ortho_scale spans the longer side of the picture (sensor fit AUTO).
+        data.ortho_scale = margin * (max(extent[0], extent[1] * aspect) if aspect >= 1
+                                     else max(extent[1], extent[0] / aspect))
     cam.parent = parent
     cam.location = location
     cam.rotation_euler = rotation.to_euler()
@@ -227,7 +235,8 @@ def _object_colour_material() -> bpy.types.Material:
     if material is not None:
         return material
     material = bpy.data.materials.new("Skel object colour")
-    material.use_nodes = True
+    if bpy.app.version < (5, 0, 0):   # always on (and deprecated) in 5.x
+        material.use_nodes = True
     nodes = material.node_tree.nodes
     bsdf = next(n for n in nodes if n.type == 'BSDF_PRINCIPLED')
     info = nodes.new('ShaderNodeObjectInfo')
@@ -278,61 +287,101 @@ def chain_meshes(root: bpy.types.Object, segment: str | None = None) -> list[bpy
             and (segment is None or o.get("skel_segment") == segment)]
 
 
-def side_by_side(scene: bpy.types.Scene, cameras, filepath: str, *,
-                 name: str | None = None) -> bpy.types.Scene:
-    """A video scene whose sequencer shows ``scene`` through each camera, side by side.
+def _rotation_z(angle: float) -> np.ndarray:
+    c, s = np.cos(angle), np.sin(angle)
+    T = np.eye(4)
+    T[:2, :2] = [[c, -s], [s, c]]
+    return T
 
-    Each view is a scene strip with its own camera (the scene is rendered once per view by its
-    own engine); the video scene only composites and writes the MP4.
-    """
-    width, height = scene.render.resolution_x, scene.render.resolution_y
-    video = bpy.data.scenes.new(name or f"{scene.name} video")
-    video.render.resolution_x, video.render.resolution_y = width * len(cameras), height
-    video.render.resolution_percentage = 100
-    video.render.fps, video.render.fps_base = scene.render.fps, scene.render.fps_base
-    video.frame_start, video.frame_end = scene.frame_start, scene.frame_end
-    editor = video.sequence_editor_create()
-    strips = editor.strips if hasattr(editor, "strips") else editor.sequences
-    for i, cam in enumerate(cameras):
-        strip = strips.new_scene(name=cam.name, scene=scene, channel=i + 1,
-                                 frame_start=scene.frame_start)
-        strip.scene_camera = cam
-        strip.transform.offset_x = (i - (len(cameras) - 1) / 2) * width
-        strip.blend_type = 'ALPHA_OVER'
-    video.render.use_sequencer = True
-    video["skel_video_of"] = scene.name
-    setup_video_output(video, filepath)
-    return video
+
+def _translation(v) -> np.ndarray:
+    T = np.eye(4)
+    T[:3, 3] = v
+    return T
 
 
 def setup_knee_video(scene: bpy.types.Scene, root: bpy.types.Object, filepath: str, *,
                      views=("anterior", "lateral"), resolution=(640, 480),
                      engine: str = "workbench") -> bpy.types.Scene:
-    """Knee flexion in the fixed segment's frame (the tibia), one camera per view, side by side.
+    """Knee flexion in the fixed segment's frame (the tibia), the views side by side (Figure 3).
 
-    The cameras are children of the fixed segment's MR global empty, so the tibia stands still
-    in the picture and the femur moves over it (Figure 3). Returns the scene to render.
+    One orthographic camera, a child of the fixed segment's MR global empty, so the tibia stands
+    still in the picture and the femur moves over it. The first view is the study itself; each
+    further view is an instance of the study's collection beside it, turned about the fixed
+    bone's long axis so that the camera sees it from that view's side. One render of the whole
+    picture costs what one render per view would, with no compositing pass. The copies are
+    keyed for every correction method (they follow the method shown). Returns ``scene``.
     """
     fixed = root.get("skel_fixed") or root["skel_segments"][-1]
     anchor = next(o for o in root.children_recursive
                   if o.get("skel_segment") == fixed and o.get("skel_link") == 0)
-    setup_workbench_video(scene, filepath, resolution=resolution)
-    set_engine(scene, engine)
-    frames = list(range(scene.frame_start, scene.frame_end + 1,
-                        max(1, (scene.frame_end - scene.frame_start) // 12)))
-    points = _world_points(chain_meshes(root), frames, scene, frame_of=anchor)
-    cameras = []
     for view in views:
         if view not in KNEE_VIEWS:
             raise ValueError(f"unknown view {view!r}; expected some of {', '.join(KNEE_VIEWS)}")
-        cameras.append(add_camera(scene, points, name=f"Skel {view}", parent=anchor,
-                                  direction=KNEE_VIEWS[view], margin=1.05))
-    scene.camera = cameras[0]
+    if not views:
+        raise ValueError("expected at least one view")
+    width, height = resolution
+    setup_workbench_video(scene, filepath, resolution=(width * len(views), height))
+    # Material colours, not object colours: the view copies are instances, and Workbench
+    # would paint an instance in its instancer's object colour.
+    scene.display.shading.color_type = 'MATERIAL'
+    set_engine(scene, engine)
+    frames = list(range(scene.frame_start, scene.frame_end + 1,
+                        max(1, (scene.frame_end - scene.frame_start) // 12)))
+    points = _world_points(chain_meshes(root), frames, scene, frame_of=anchor)  # anchor's frame
+    centre = 0.5 * (points.min(0) + points.max(0))
+    directions = [np.array(KNEE_VIEWS[v]) for v in views]
+    heading = [np.arctan2(d[0], d[1]) for d in directions]   # about z, from anterior (+y)
+    forward = -directions[0] / np.linalg.norm(directions[0])
+    right = np.cross(forward, [0.0, 0.0, 1.0])
+    right /= np.linalg.norm(right)
+    spread = max(float(np.ptp((points - centre) @ _rotation_z(h - heading[0])[:3, :3].T @ right))
+                 for h in heading)
+    step = 1.08 * spread
+    # M_i, in the anchor's frame: turn view i's side to face the camera, then step it right.
+    copies = [_translation(i * step * right) @ _translation(centre)
+              @ _rotation_z(heading[i] - heading[0]) @ _translation(-centre)
+              for i in range(len(views))]
+    all_points = np.vstack([points @ M[:3, :3].T + M[:3, 3] for M in copies])
+
+    collection = root.users_collection[0]
+    followers = []
+    for view, M in zip(views[1:], copies[1:]):
+        inst = bpy.data.objects.new(f"Skel view {view}", None)
+        scene.collection.objects.link(inst)
+        inst.instance_type = 'COLLECTION'
+        inst.instance_collection = collection
+        followers.append((inst, M))
+    if followers:
+        # I_i(t) = A(t) M_i A(t)^-1 moves the whole study so that, seen from the anchor, it is
+        # the study turned and stepped by M_i; keyed per method from the evaluated anchor.
+        shown = root["skel_method"]
+        poses = {inst.name: {} for inst, _ in followers}
+        all_frames = np.arange(scene.frame_start, scene.frame_end + 1)
+        from .chains import add_follower, set_chain_method
+
+        for method in root["skel_methods"]:
+            set_chain_method(root, method)
+            stacks = {inst.name: [] for inst, _ in followers}
+            for frame in all_frames:
+                scene.frame_set(int(frame))
+                A = np.array(anchor.matrix_world)
+                A_inv = np.linalg.inv(A)
+                for inst, M in followers:
+                    stacks[inst.name].append(A @ M @ A_inv)
+            for name, stack in stacks.items():
+                poses[name][method] = (all_frames, np.array(stack))
+        set_chain_method(root, shown)
+        for inst, _ in followers:
+            add_follower(root, inst, poses[inst.name])
+
+    cam = add_camera(scene, all_points, name="Skel camera", parent=anchor,
+                     direction=directions[0], orthographic=True, margin=1.05)
+    scene.camera = cam
+    scene["skel_views"] = list(views)
     scene.frame_set(scene.frame_start)
-    if len(cameras) == 1:
-        setup_video_output(scene, filepath)
-        return scene
-    return side_by_side(scene, cameras, filepath)
+    setup_video_output(scene, filepath)
+    return scene
 
 
 def setup_shapes_video(scene: bpy.types.Scene, objects, filepath: str, *,
@@ -365,60 +414,3 @@ def setup_shapes_video(scene: bpy.types.Scene, objects, filepath: str, *,
     scene.frame_set(scene.frame_start)
     setup_video_output(scene, filepath)
     return scene
-
-
-def render_side_by_side(video: bpy.types.Scene, filepath: str, frames_dir: str) -> None:
-    """Render ``video`` (made by `side_by_side`) to ``filepath`` in two passes, which is faster
-    than letting the sequencer render each scene strip: each camera's frames straight to BMP
-    files in ``frames_dir``, then the sequencer of a temporary scene puts them side by side
-    and encodes the MP4. ``video`` itself is left as it was (a saved .blend renders the same
-    picture from its scene strips)."""
-    import os
-
-    source = bpy.data.scenes[video["skel_video_of"]]
-    strips_in = video.sequence_editor.strips if hasattr(video.sequence_editor, "strips") \
-        else video.sequence_editor.sequences
-    views = sorted(strips_in, key=lambda s: s.channel)
-    first, last = video.frame_start, video.frame_end
-    settings = source.render.image_settings
-    saved = (source.camera, source.render.filepath, source.frame_start, source.frame_end,
-             getattr(settings, "media_type", None), settings.file_format)
-    composite = bpy.data.scenes.new(f"{video.name} (passes)")
-    try:
-        if hasattr(settings, "media_type"):
-            settings.media_type = 'IMAGE'
-        settings.file_format = 'BMP'       # no compression: the cheapest to write and read
-        source.frame_start, source.frame_end = first, last
-        source.render.use_file_extension = True
-        folders = []
-        for i, strip in enumerate(views):
-            folder = os.path.join(frames_dir, f"view{i}")
-            os.makedirs(folder, exist_ok=True)
-            source.camera = strip.scene_camera
-            source.render.filepath = os.path.join(folder, "f#####")
-            bpy.ops.render.render(animation=True, scene=source.name)
-            folders.append(folder)
-        composite.render.resolution_x = video.render.resolution_x
-        composite.render.resolution_y = video.render.resolution_y
-        composite.render.resolution_percentage = 100
-        composite.render.fps, composite.render.fps_base = video.render.fps, video.render.fps_base
-        composite.frame_start, composite.frame_end = first, last
-        editor = composite.sequence_editor_create()
-        strips = editor.strips if hasattr(editor, "strips") else editor.sequences
-        for i, (folder, view) in enumerate(zip(folders, views)):
-            names = [f"f{frame:05d}.bmp" for frame in range(first, last + 1)]
-            strip = strips.new_image(name=f"view{i}", filepath=os.path.join(folder, names[0]),
-                                     channel=i + 1, frame_start=first, fit_method='ORIGINAL')
-            for name in names[1:]:
-                strip.elements.append(name)
-            strip.transform.offset_x = view.transform.offset_x
-            strip.blend_type = 'ALPHA_OVER'
-        composite.render.use_sequencer = True
-        setup_video_output(composite, filepath)
-        bpy.ops.render.render(animation=True, scene=composite.name)
-    finally:
-        (source.camera, source.render.filepath, source.frame_start, source.frame_end) = saved[:4]
-        if saved[4] is not None:
-            settings.media_type = saved[4]
-        settings.file_format = saved[5]
-        bpy.data.scenes.remove(composite)

@@ -57,7 +57,8 @@ def test_ten_frame_render_writes_an_mp4_that_moves_and_shows_the_bone(bpy, addon
         assert blue_fraction(half) > 0.02
     # the .blend beside it reloads with its video scene and chains
     bpy.ops.wm.open_mainfile(filepath=str(out.with_suffix(".blend")))
-    assert [s for s in bpy.data.scenes if "skel_video_of" in s]
+    assert list(bpy.context.scene["skel_views"]) == ["anterior", "lateral"]
+    assert bpy.context.scene.camera.parent.name == "shank: MR global -> MR anatomic"
     assert bpy.data.objects["shank tibia"].parent.name == "shank: MR global -> MR anatomic"
 
 
