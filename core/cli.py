@@ -207,6 +207,17 @@ def build_parser() -> argparse.ArgumentParser:
     nrsfm.add_argument("--overwrite", action="store_true", help="replace an existing output")
     nrsfm.set_defaults(func=_nrsfm)
 
+    render = commands.add_parser(
+        "render", help="a headless MP4 of a chain study or a reconstruction (Blender)",
+        description="Build a Blender scene with the add-on's scene code and render it "
+                    "headless: knee flexion in the tibia's frame from an anterior and a lateral "
+                    "view side by side (Figure 3), or reconstructed shapes over their ground "
+                    "truth (Figures 5-8). Saves VIDEO.blend beside the video. Needs the bpy "
+                    "module.")
+    from .pipeline.render_args import add_render_arguments
+    add_render_arguments(render)
+    render.set_defaults(func=_render)
+
     mri = commands.add_parser(
         "mri", help="bone and cartilage meshes of a knee MRI",
         description="Subject-specific femur, tibia and patella with their cartilage from a "
@@ -228,17 +239,6 @@ def build_parser() -> argparse.ArgumentParser:
     mri.add_argument("--out", type=Path, required=True, metavar="DIR", help="output folder")
     mri.add_argument("--overwrite", action="store_true", help="replace an existing folder")
     mri.set_defaults(func=_mri)
-
-    render = commands.add_parser(
-        "render", help="a headless MP4 of a chain study or a reconstruction (Blender)",
-        description="Build a Blender scene with the add-on's scene code and render it "
-                    "headless: knee flexion in the tibia's frame from an anterior and a lateral "
-                    "view side by side (Figure 3), or reconstructed shapes over their ground "
-                    "truth (Figures 5-8). Saves VIDEO.blend beside the video. Needs the bpy "
-                    "module.")
-    from .pipeline.render_args import add_render_arguments
-    add_render_arguments(render)
-    render.set_defaults(func=_render)
     return parser
 
 
