@@ -199,9 +199,9 @@ def bench_render(bpy, batch, tmp: Path) -> list[dict]:
 
     cameras = bare_cameras(bpy, importlib.import_module(
         f"{batch.__name__.rsplit('.', 1)[0]}.render"), study)
-    # Alternated, best of two each: the machine is shared, and neither goes first always.
+    # Alternated, best of three each: the machine is shared, and neither goes first always.
     addon_times, bare_times = [], []
-    for _ in range(2):
+    for _ in range(3):
         start = time.perf_counter()
         with _quiet():
             bare_render(bpy, study, out, cameras)
@@ -216,10 +216,10 @@ def bench_render(bpy, batch, tmp: Path) -> list[dict]:
         {"task": f"knee video {RENDER_FRAMES} frames, 2 views {SIZE[0]}x{SIZE[1]}",
          "method": "skel render (add-on)", "seconds": addon_s,
          "view_frames_per_s": frames / addon_s, "ratio": addon_s / bare_s,
-         "target": "<= 1.2x"},
+         "target": "<= 1.2x", "all_s": " ".join(f"{t:.1f}" for t in addon_times)},
         {"task": f"knee video {RENDER_FRAMES} frames, 2 views {SIZE[0]}x{SIZE[1]}",
          "method": "bare bpy", "seconds": bare_s, "view_frames_per_s": frames / bare_s,
-         "ratio": 1.0, "target": ""},
+         "ratio": 1.0, "target": "", "all_s": " ".join(f"{t:.1f}" for t in bare_times)},
     ]
 
 

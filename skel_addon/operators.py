@@ -278,7 +278,7 @@ class SKEL_OT_import_shapes(bpy.types.Operator, ImportHelper):
     def execute(self, context):
         from ..core.errors import SkelError
         from ..core.pipeline.shapes import align_to, read_shapes
-        from .shapes import build_shapes
+        from .shapes import build_shapes, remove_shapes_object
 
         settings = context.scene.skel
         raw = self.filepath or settings.shapes_path
@@ -301,12 +301,13 @@ class SKEL_OT_import_shapes(bpy.types.Operator, ImportHelper):
                                           collection=collection).object_name)
             names.append(build_shapes(scene, estimate, name=f"{path.stem} estimate",
                                       collection=collection).object_name)
-        except SkelError as exc:
+        except BaseException as exc:
+            # Whatever failed, the truth that was already built goes too: nothing half-made.
             for obj in list(collection.objects):
-                data = obj.data
-                bpy.data.objects.remove(obj, do_unlink=True)
-                bpy.data.meshes.remove(data)
+                remove_shapes_object(obj)
             bpy.data.collections.remove(collection)
+            if not isinstance(exc, SkelError):
+                raise
             self.report({'ERROR'}, _one_line(exc))
             return {'CANCELLED'}
         settings.shapes_path = str(path)

@@ -125,6 +125,23 @@ def build_shapes(scene: bpy.types.Scene, shapes, *, name: str, truth: bool = Fal
     return ShapesSummary(obj.name, n_frames, n_points, k)
 
 
+def remove_shapes_object(obj: bpy.types.Object) -> None:
+    """Remove an object made by `build_shapes` with everything it made (mesh, keys' Actions,
+    point-cloud node group)."""
+    mesh = obj.data
+    groups = [m.node_group for m in obj.modifiers if m.type == 'NODES' and m.node_group]
+    keys = mesh.shape_keys if mesh is not None else None
+    action = keys.animation_data.action if keys is not None and keys.animation_data else None
+    bpy.data.objects.remove(obj, do_unlink=True)
+    if mesh is not None and mesh.users == 0:
+        bpy.data.meshes.remove(mesh)
+    for group in groups:
+        if group.users == 0:
+            bpy.data.node_groups.remove(group)
+    if action is not None and action.users == 0:
+        bpy.data.actions.remove(action)
+
+
 def shape_key_values(obj: bpy.types.Object) -> np.ndarray:
     """The weights shown now, in core's units (the stored scale undone), (K,)."""
     keys = obj.data.shape_keys.key_blocks[1:]

@@ -69,3 +69,24 @@ def test_a_file_without_basis_is_cancelled_and_adds_nothing(bpy, tmp_path):
     with pytest.raises(RuntimeError, match="basis"):
         bpy.ops.skel.import_shapes(filepath=str(path))
     assert (len(bpy.data.objects), len(bpy.data.collections)) == before
+
+
+def test_failure_after_the_truth_leaves_nothing(bpy, addon, shapes_files, monkeypatch):
+    import importlib
+
+    est_path, truth_path, _, _ = shapes_files
+    shapes = importlib.import_module(f"{addon.__name__}.skel_addon.shapes")
+    real, calls = shapes._point_cloud_modifier, []
+
+    def failing(*args, **kwargs):
+        calls.append(1)
+        if len(calls) == 2:   # the truth is built, the estimate fails
+            raise RuntimeError("simulated failure")
+        return real(*args, **kwargs)
+
+    monkeypatch.setattr(shapes, "_point_cloud_modifier", failing)
+    kinds = ("objects", "collections", "actions", "meshes", "node_groups")
+    before = {k: len(getattr(bpy.data, k)) for k in kinds}
+    with pytest.raises(RuntimeError, match="simulated failure"):
+        bpy.ops.skel.import_shapes(filepath=str(est_path), truth=str(truth_path))
+    assert {k: len(getattr(bpy.data, k)) for k in kinds} == before
