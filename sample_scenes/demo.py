@@ -156,20 +156,25 @@ def make_figure_video(bpy, stages: Stages, name: str, out: Path) -> None:
     folder.mkdir(parents=True, exist_ok=True)
     video = folder / f"{name}.mp4"
     cache = out / "cache"
-    if name == "knee_flexion":
-        stages.run(f"{name}: chains of every correction method (core.pipeline.chains)",
-                   batch.sample_chains, cache)
-    else:
-        stages.run(f"{name}: reconstruct from tracks (core.pipeline.shapes)",
-                   batch.sample_shapes, name, cache)
-    args = SimpleNamespace(scene=name, out=video, engine="workbench", views="anterior,lateral",
-                           frames=None, size="640x480", method=None, truth=None, cache=cache,
-                           no_blend=False, overwrite=True)
+    # The sample data come from the checkout's core (core.synth is not in the extension).
+    from core.pipeline.samples import sample_files
+
+    what = "chains of every correction method (core.pipeline.chains)" if name == "knee_flexion" \
+        else "reconstruct from tracks (core.pipeline.shapes)"
+    source, truth = stages.run(f"{name}: {what}", sample_files, name, cache)
+    args = SimpleNamespace(scene=str(source), out=video, engine="workbench",
+                           views="anterior,lateral", frames=None, size="640x480", method=None,
+                           truth=truth, cache=cache, no_blend=False, overwrite=True)
     log = video.with_suffix(".log")
 
     def render():
-        with output_to(log):
-            batch.run(args, bpy)
+        try:
+            with output_to(log):
+                batch.run(args, bpy)
+        except Exception as exc:
+            if type(exc).__name__ != "SkelError":   # the extension's own copy of the class
+                raise
+            raise DemoError(" ".join(str(exc).split())) from None
 
     try:
         stages.run(f"{name}: build, save {video.stem}.blend, render {video.name}", render)

@@ -18,11 +18,6 @@ import argparse
 import sys
 from pathlib import Path
 
-# The sample reconstructions' method: the one that recovers each best on its sample scene
-# (normalised 3D error at 120 frames: shoe 0.39 Bregler vs 1.15 BMM; face BMM).
-SAMPLE_NRSFM = {"shoe": "bregler", "torso": "bregler", "face": "bmm"}
-
-
 def build_parser(prog: str = "skel render") -> argparse.ArgumentParser:
     from ..core.pipeline.render_args import add_render_arguments
 
@@ -60,31 +55,10 @@ def _size(text: str) -> tuple[int, int]:
 
 
 def sample_chains(cache: Path, *, overwrite: bool = False) -> Path:
-    """CHAINS.npz of the knee flexion sample, made once into ``cache``."""
-    from ..core.pipeline.chains import knee_flexion_study, write_study
+    """CHAINS.npz of the knee flexion sample, made once into ``cache`` (needs core.synth)."""
+    from ..core.pipeline.samples import sample_files
 
-    path = cache / "knee_flexion_CHAINS.npz"
-    if overwrite or not path.is_file():
-        cache.mkdir(parents=True, exist_ok=True)
-        write_study(path, knee_flexion_study(), overwrite=True)
-    return path
-
-
-def sample_shapes(name: str, cache: Path, *, overwrite: bool = False) -> tuple[Path, Path]:
-    """``(SHAPES.npz, truth SHAPES.npz)`` of a sample reconstruction, made once into ``cache``."""
-    from ..core.pipeline.shapes import sample_reconstruction, write_shapes_npz
-
-    estimate_path = cache / f"{name}_SHAPES.npz"
-    truth_path = cache / f"{name}_TRUTH.npz"
-    if overwrite or not (estimate_path.is_file() and truth_path.is_file()):
-        cache.mkdir(parents=True, exist_ok=True)
-        method = SAMPLE_NRSFM[name]
-        estimate, truth, error = sample_reconstruction(name, method=method)
-        write_shapes_npz(estimate_path, estimate, method=method, overwrite=True)
-        write_shapes_npz(truth_path, truth, method="truth", overwrite=True)
-        print(f"{name}: reconstructed with {method}, normalised 3D error {error:.3f}",
-              file=sys.stderr)
-    return estimate_path, truth_path
+    return sample_files("knee_flexion", cache, overwrite=overwrite)[0]
 
 
 def build_scene(bpy, args) -> tuple[object, str]:
@@ -95,10 +69,10 @@ def build_scene(bpy, args) -> tuple[object, str]:
     cache = args.cache or args.out.parent
     source = args.scene
     truth = args.truth
-    if source == "knee_flexion":
-        source = sample_chains(cache)
-    elif source in SAMPLES:
-        source, truth = sample_shapes(source, cache)
+    if source in SAMPLES:
+        from ..core.pipeline.samples import sample_files
+
+        source, truth = sample_files(source, cache)
     source = Path(source)
     if not source.is_file():
         raise SkelError(f"not a sample scene ({', '.join(SAMPLES)}) nor a file", source=source)

@@ -177,6 +177,17 @@ class SKEL_OT_knee_flexion_sample(bpy.types.Operator):
     _timer = None
     _steps = None
 
+    @classmethod
+    def poll(cls, context):
+        from ..core.pipeline.samples import _synth_available
+
+        if not _synth_available():
+            # The extension ships no core.synth; a checkout (or `skel render`) has it.
+            cls.poll_message_set("The sample generators (core.synth) are not in the "
+                                 "extension: use `skel render knee_flexion` from a checkout")
+            return False
+        return True
+
     def execute(self, context):
         from ..core.errors import SkelError
         from ..core.pipeline.chains import knee_flexion_study

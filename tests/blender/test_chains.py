@@ -150,3 +150,9 @@ def test_meshes_import_in_metres(bpy, tmp_path):
     assert np.abs(co).max() == pytest.approx(0.3)
     with pytest.raises(RuntimeError, match="nothere.stl"):
         bpy.ops.skel.import_meshes(filepath=str(tmp_path / "nothere.stl"))
+
+
+def test_the_sample_operator_says_why_it_is_off_in_the_extension(bpy):
+    # core.synth is not shipped in the extension (blender_manifest.toml), so the sample
+    # generator is greyed out there rather than failing half-way.
+    assert not bpy.ops.skel.knee_flexion_sample.poll()
