@@ -165,7 +165,7 @@ def run(args, bpy=None) -> int:
     n = video.frame_end - video.frame_start + 1
     print(f"wrote {out}: {n} frames, {video.render.resolution_x}x{video.render.resolution_y}, "
           f"{args.engine}; built in {built:.1f} s, rendered in {rendered:.1f} s "
-          f"({n / rendered:.1f} frames/s)" + ("" if args.no_blend else f"; saved {blend}"))
+          f"({n / rendered:.2g} frames/s)" + ("" if args.no_blend else f"; saved {blend}"))
     return 0
 
 

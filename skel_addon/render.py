@@ -228,6 +228,27 @@ def set_engine(scene: bpy.types.Scene, engine: str) -> None:
         for obj in scene.objects:
             if obj.type == 'MESH' and not obj.material_slots:
                 obj.data.materials.append(material)
+        _light_for_shading_engines(scene)
+
+
+def _light_for_shading_engines(scene: bpy.types.Scene) -> None:
+    """EEVEE and Cycles light the scene from its world and lamps (Workbench needs neither):
+    the world's colour as an even background light, and a sun from above and in front."""
+    if scene.world is None:
+        scene.world = bpy.data.worlds.new("Skel world")
+    world = scene.world
+    if bpy.app.version < (5, 0, 0):
+        world.use_nodes = True
+    background = next((n for n in world.node_tree.nodes if n.type == 'BACKGROUND'), None) \
+        if world.node_tree else None
+    if background is not None:
+        background.inputs["Color"].default_value = (*world.color[:3], 1.0)
+        background.inputs["Strength"].default_value = 0.6
+    if not any(o.type == 'LIGHT' for o in scene.objects):
+        sun = bpy.data.objects.new("Skel sun", bpy.data.lights.new("Skel sun", 'SUN'))
+        sun.data.energy = 3.0
+        sun.rotation_euler = (0.8, 0.2, 0.4)
+        scene.collection.objects.link(sun)
 
 
 def _object_colour_material() -> bpy.types.Material:

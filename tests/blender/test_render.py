@@ -78,3 +78,13 @@ def test_engine_names_follow_the_blender_version(bpy, addon):
     items = bpy.types.RenderSettings.bl_rna.properties["engine"].enum_items.keys()
     assert render.engine_id("eevee") in items
     assert render.engine_id("workbench") == 'BLENDER_WORKBENCH'
+
+
+def test_cycles_renders_the_same_scene_lit(bpy, addon, tiny_chains, tmp_path):
+    batch = importlib.import_module(f"{addon.__name__}.skel_addon.batch")
+    out = tmp_path / "cycles.mp4"
+    assert batch.run(args(tiny_chains, out, engine="cycles", frames="1-2", size="96x72",
+                          no_blend=True), bpy) == 0
+    frames = read_frames(out)
+    assert frames.shape[:3] == (2, 72, 192)
+    assert blue_fraction(frames[0]) > 0.02
