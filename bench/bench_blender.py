@@ -154,9 +154,10 @@ def bare_render(bpy, study, out: Path, cameras: list[tuple]) -> None:
         bpy.ops.render.render(animation=True)
 
 
-def bare_cameras(bpy, render_mod, study) -> list[tuple]:
-    """Per view, the camera in the tibia's MR frame that frames both bones from that side
-    (placed with the add-on's own framing arithmetic), and its orthographic scale."""
+def bare_cameras(bpy, render_mod, study, ortho_scale: float) -> list[tuple]:
+    """Per view, the camera in the tibia's MR frame that looks at both bones from that side
+    (placed with the add-on's own framing arithmetic), at ``ortho_scale``: the add-on's scale
+    per view, so both draw the bones at the same size in pixels."""
     from mathutils import Matrix
 
     T_w_tib = study.chains["rigid"]["shank"].compose().matrix
@@ -174,10 +175,8 @@ def bare_cameras(bpy, render_mod, study) -> list[tuple]:
         location, rotation, _, _ = render_mod.camera_pose(
             points, direction=render_mod.KNEE_VIEWS[view], aspect=SIZE[0] / SIZE[1],
             margin=1.05)
-        local = (points - np.array(location)) @ np.array(rotation.to_matrix())
-        extent = np.ptp(local, axis=0)
         T = np.array(Matrix.LocRotScale(location, rotation, None))
-        cameras.append((view, T, 1.05 * max(extent[0], extent[1] * SIZE[0] / SIZE[1])))
+        cameras.append((view, T, ortho_scale))
     return cameras
 
 
@@ -194,11 +193,13 @@ def bench_render(bpy, batch, tmp: Path) -> list[dict]:
     with _quiet():
         batch.run(SimpleNamespace(**{**vars(args), "frames": "1-2", "out": tmp / "warm.mp4"}),
                   bpy)
+    # The add-on's picture holds the two views side by side at one orthographic scale.
+    per_view_scale = bpy.context.scene.camera.data.ortho_scale / 2
     study = read_study(chains)
     import importlib
 
     cameras = bare_cameras(bpy, importlib.import_module(
-        f"{batch.__name__.rsplit('.', 1)[0]}.render"), study)
+        f"{batch.__name__.rsplit('.', 1)[0]}.render"), study, per_view_scale)
     # Alternated, best of three each: the machine is shared, and neither goes first always.
     addon_times, bare_times = [], []
     for _ in range(3):
