@@ -70,31 +70,6 @@ def _nrsfm(args) -> int:
     return 0
 
 
-def _mri(args) -> int:
-    from .io import read_volume
-    from .pipeline.mri import STRUCTURES, segment_knee, write_outputs
-
-    if args.out.exists() and not args.overwrite:   # before the work, not after it
-        raise SkelError("exists already; pass --overwrite to replace it", source=args.out)
-    if args.markers is not None and args.markers < 1:
-        raise SkelError(f"expected at least 1 marker, got {args.markers}", field="--markers")
-    subject = read_volume(args.subject)
-    template = read_volume(args.template_scan)
-    labels = read_volume(args.template_labels)
-
-    def progress(step, done, total):
-        print(f"\rmri: [{done}/{total}] {step:<22}", end="" if done < total else "\n",
-              file=sys.stderr, flush=True)
-
-    result = segment_knee(subject, template, labels, markers=args.markers,
-                          mirror_template=args.mirror_template, progress=progress)
-    write_outputs(args.out, result, overwrite=args.overwrite)
-    found = [name for name in STRUCTURES.values() if name in result.meshes]
-    print(f"wrote {args.out}: labels.nii.gz, {len(found)} structures ({', '.join(found)}), "
-          f"{len(result.markers_mm)} markers")
-    return 0
-
-
 def _addon_package():
     """The Skel extension package of this checkout (the folder holding core and skel_addon),
     loaded under its own name; `skel render` drives Blender through it."""
@@ -125,6 +100,31 @@ def _render(args) -> int:
                         f"Blender, for Python 3.11), or run blender -b -P skel_addon/batch.py "
                         f"-- ... ({exc})", field="render") from None
     return _addon_package().run(args, bpy)
+
+
+def _mri(args) -> int:
+    from .io import read_volume
+    from .pipeline.mri import STRUCTURES, segment_knee, write_outputs
+
+    if args.out.exists() and not args.overwrite:   # before the work, not after it
+        raise SkelError("exists already; pass --overwrite to replace it", source=args.out)
+    if args.markers is not None and args.markers < 1:
+        raise SkelError(f"expected at least 1 marker, got {args.markers}", field="--markers")
+    subject = read_volume(args.subject)
+    template = read_volume(args.template_scan)
+    labels = read_volume(args.template_labels)
+
+    def progress(step, done, total):
+        print(f"\rmri: [{done}/{total}] {step:<22}", end="" if done < total else "\n",
+              file=sys.stderr, flush=True)
+
+    result = segment_knee(subject, template, labels, markers=args.markers,
+                          mirror_template=args.mirror_template, progress=progress)
+    write_outputs(args.out, result, overwrite=args.overwrite)
+    found = [name for name in STRUCTURES.values() if name in result.meshes]
+    print(f"wrote {args.out}: labels.nii.gz, {len(found)} structures ({', '.join(found)}), "
+          f"{len(result.markers_mm)} markers")
+    return 0
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -187,6 +187,17 @@ def build_parser() -> argparse.ArgumentParser:
     corr.add_argument("--overwrite", action="store_true", help="replace existing outputs")
     corr.set_defaults(func=_correct)
 
+    render = commands.add_parser(
+        "render", help="a headless MP4 of a chain study or a reconstruction (Blender)",
+        description="Build a Blender scene with the add-on's scene code and render it "
+                    "headless: knee flexion in the tibia's frame from an anterior and a lateral "
+                    "view side by side (Figure 3), or reconstructed shapes over their ground "
+                    "truth (Figures 5-8). Saves VIDEO.blend beside the video. Needs the bpy "
+                    "module.")
+    from .pipeline.render_args import add_render_arguments
+    add_render_arguments(render)
+    render.set_defaults(func=_render)
+
     nrsfm = commands.add_parser(
         "nrsfm", help="non-rigid 3D shapes from image tracks",
         description="Non-rigid structure from motion: the 3D shape of every frame as a "
@@ -206,17 +217,6 @@ def build_parser() -> argparse.ArgumentParser:
                        help="output: points, rotations, translations, basis, coeffs")
     nrsfm.add_argument("--overwrite", action="store_true", help="replace an existing output")
     nrsfm.set_defaults(func=_nrsfm)
-
-    render = commands.add_parser(
-        "render", help="a headless MP4 of a chain study or a reconstruction (Blender)",
-        description="Build a Blender scene with the add-on's scene code and render it "
-                    "headless: knee flexion in the tibia's frame from an anterior and a lateral "
-                    "view side by side (Figure 3), or reconstructed shapes over their ground "
-                    "truth (Figures 5-8). Saves VIDEO.blend beside the video. Needs the bpy "
-                    "module.")
-    from .pipeline.render_args import add_render_arguments
-    add_render_arguments(render)
-    render.set_defaults(func=_render)
 
     mri = commands.add_parser(
         "mri", help="bone and cartilage meshes of a knee MRI",
