@@ -88,3 +88,15 @@ def test_cycles_renders_the_same_scene_lit(bpy, addon, tiny_chains, tmp_path):
     frames = read_frames(out)
     assert frames.shape[:3] == (2, 72, 192)
     assert blue_fraction(frames[0]) > 0.02
+
+
+def test_render_operator_writes_the_video_of_the_scene(bpy, tiny_chains, tmp_path):
+    with pytest.raises(RuntimeError, match="nothing to render"):
+        bpy.ops.skel.render_video(filepath=str(tmp_path / "none.mp4"))
+    assert bpy.ops.skel.import_chains(filepath=str(tiny_chains)) == {'FINISHED'}
+    scene = bpy.context.scene
+    scene.frame_end = scene.frame_start + 2
+    out = tmp_path / "op.mp4"
+    assert bpy.ops.skel.render_video(filepath=str(out)) == {'FINISHED'}
+    frames = read_frames(out)
+    assert len(frames) == 3 and blue_fraction(frames[1]) > 0.02
