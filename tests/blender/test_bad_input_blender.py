@@ -50,3 +50,23 @@ def test_blender_still_imports_after_the_bad_files(bpy, tmp_path):
     write_markers(good, _trial())
     assert bpy.ops.skel.import_markers(filepath=str(good)) == {'FINISHED'}
     assert len([o for o in bpy.data.objects if "skel_marker" in o]) == 4
+
+
+# the other file operators: meshes, chains and shapes
+OPERATOR_CASES = [(name, op) for op, prefix in (("import_meshes", "mesh_"),
+                                                 ("import_chains", "npz_"),
+                                                 ("import_shapes", "npz_"))
+                  for name in sorted(CASES) if name.startswith(prefix)]
+
+
+@pytest.mark.parametrize("name, operator", OPERATOR_CASES)
+def test_bad_file_through_each_import_operator_adds_nothing(bpy, tmp_path, name, operator):
+    case = CASES[name](tmp_path)
+    path = next(arg for arg in case.argv if arg.startswith(str(tmp_path)))
+    before = _counts(bpy)
+    with pytest.raises(RuntimeError) as info:
+        getattr(bpy.ops.skel, operator)(filepath=path)
+    message = str(info.value).strip()
+    assert message.startswith("Error:") and "\n" not in message, message
+    assert path.rsplit("/", 1)[-1] in message and "Traceback" not in message
+    assert _counts(bpy) == before
