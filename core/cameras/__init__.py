@@ -1,0 +1,1 @@
+"""Calibrated cameras (issue J): rig files, calibration, triangulation, correspondence."""

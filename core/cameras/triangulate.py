@@ -1,0 +1,153 @@
+"""Triangulation of tracked points from calibrated cameras.
+
+Per point and frame, from every camera that saw it (any subset of two or more):
+
+1. undistort the pixels to normalised image coordinates (cv2.undistortPoints, iterated);
+2. linear triangulation (DLT): the two rows ``x P_3 - P_1``, ``y P_3 - P_2`` per camera, solved
+   in least squares with the point's fourth coordinate fixed at 1 (a 3 x 3 system per point, so
+   the whole set is one batched solve);
+3. non-linear refinement: Gauss-Newton with a small Levenberg-Marquardt damping on the
+   reprojection error in undistorted pixels (normalised coordinates times the focal lengths),
+   all points at once;
+4. the reprojection error per point and frame: the RMS over its cameras of the distance in the
+   distorted image (cv2.projectPoints) between the point and the measured pixel.
+
+Points seen by fewer than two cameras are NaN (xyz and error). Everything is vectorised over
+points and frames; the per-camera loops are over C only.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from ..errors import SkelError
+from .rig import Camera
+
+
+@dataclass(frozen=True)
+class Triangulation:
+    """Attributes
+    ----------
+    xyz : ndarray of shape (F, P, 3)
+        Points in the rig's world (lab) frame, mm; NaN where fewer than two cameras saw them.
+    reprojection_px : ndarray of shape (F, P)
+        RMS over the point's cameras of the reprojection distance, pixels; NaN likewise.
+    n_cameras : ndarray of shape (F, P), int
+        The number of cameras that saw the point.
+    """
+
+    xyz: np.ndarray
+    reprojection_px: np.ndarray
+    n_cameras: np.ndarray
+
+
+def check_tracks_for_rig(cameras, uv, visible=None, *, source=None):
+    """``uv`` (C, F, P, 2) float and ``visible`` (C, F, P) bool checked against the rig."""
+    uv = np.asarray(uv, dtype=float)
+    if uv.ndim != 4 or uv.shape[-1] != 2:
+        raise SkelError(f"expected shape (C, F, P, 2), got {uv.shape}", source=source, field="uv")
+    if uv.shape[0] != len(cameras):
+        raise SkelError(f"the tracks have {uv.shape[0]} cameras but the rig has "
+                        f"{len(cameras)}", source=source, field="uv")
+    if visible is None:
+        visible = np.isfinite(uv).all(axis=-1)
+    visible = np.asarray(visible, dtype=bool) & np.isfinite(uv).all(axis=-1)
+    if visible.shape != uv.shape[:3]:
+        raise SkelError(f"expected shape {uv.shape[:3]}, got {visible.shape}", source=source,
+                        field="visible")
+    return uv, visible
+
+
+def _camera_arrays(cameras):
+    R = np.stack([c.R for c in cameras])
+    t = np.stack([c.translation for c in cameras])
+    f = np.stack([c.matrix[[0, 1], [0, 1]] for c in cameras])
+    return R, t, f
+
+
+def triangulate(cameras, uv, visible=None, *, iterations: int = 10) -> Triangulation:
+    """Triangulate tracks ``uv`` (C, F, P, 2) pixels of a calibrated rig.
+
+    Parameters
+    ----------
+    cameras : sequence of Camera
+        One per camera of ``uv``, extrinsics in the lab frame (mm).
+    uv : ndarray of shape (C, F, P, 2)
+        Pixels, NaN (or ``visible`` False) where not seen.
+    visible : ndarray of shape (C, F, P), bool, optional
+    iterations : int
+        Gauss-Newton steps of the refinement (it stops early when the steps are < 1e-9 mm).
+
+    Returns
+    -------
+    Triangulation
+    """
+    uv, vis = check_tracks_for_rig(cameras, uv, visible)
+    n_cam, n_frames, n_points = vis.shape
+    R, t, f = _camera_arrays(cameras)
+    x = np.stack([cam.normalized(uv[c]) for c, cam in enumerate(cameras)])  # (C, F, P, 2)
+    x = np.where(vis[..., None], x, 0.0).reshape(n_cam, -1, 2)
+    w = vis.reshape(n_cam, -1).astype(float)
+    n_seen = vis.sum(axis=0).reshape(-1)
+    ok = n_seen >= 2
+
+    # DLT rows a X + b = 0 with X the 3 coordinates: (x R_3 - R_1) X + (x t_3 - t_1)
+    A = np.zeros((x.shape[1], 3, 3))
+    rhs = np.zeros((x.shape[1], 3))
+    for c in range(n_cam):
+        for k in range(2):
+            a = x[c, :, k, None] * R[c, 2] - R[c, k]                  # (N, 3)
+            b = x[c, :, k] * t[c, 2] - t[c, k]                         # (N,)
+            a = a * (w[c] * f[c, k])[:, None]     # pixel-like weight: cameras count alike
+            b = b * w[c] * f[c, k]
+            A += a[:, :, None] * a[:, None, :]
+            rhs -= a * b[:, None]
+    X = np.full((x.shape[1], 3), np.nan)
+    X[ok] = _solve(A[ok], rhs[ok])
+
+    for _ in range(iterations):
+        H = np.zeros((ok.sum(), 3, 3))
+        g = np.zeros((ok.sum(), 3))
+        Xo = X[ok]
+        for c in range(n_cam):
+            pc = Xo @ R[c].T + t[c]
+            z = pc[:, 2]
+            z = np.where(np.abs(z) < 1e-9, 1e-9, z)
+            r = (pc[:, :2] / z[:, None] - x[c, ok]) * f[c]            # (N, 2) px
+            J = np.zeros((len(Xo), 2, 3))
+            J[:, 0] = (R[c, 0] - (pc[:, 0] / z)[:, None] * R[c, 2]) / z[:, None] * f[c, 0]
+            J[:, 1] = (R[c, 1] - (pc[:, 1] / z)[:, None] * R[c, 2]) / z[:, None] * f[c, 1]
+            wc = w[c, ok]
+            H += wc[:, None, None] * np.einsum("nki,nkj->nij", J, J)
+            g += wc[:, None] * np.einsum("nki,nk->ni", J, r)
+        H += 1e-9 * np.trace(H, axis1=1, axis2=2)[:, None, None] / 3 * np.eye(3)
+        step = _solve(H, -g)
+        X[ok] = Xo + step
+        if not np.all(np.abs(step) < 1e-9):
+            continue
+        break
+
+    xyz = X.reshape(n_frames, n_points, 3)
+    err2 = np.zeros(n_frames * n_points)
+    for c, cam in enumerate(cameras):
+        proj = np.full((x.shape[1], 2), np.nan)
+        proj[ok] = cam.project(X[ok])
+        d2 = np.sum((proj - uv[c].reshape(-1, 2)) ** 2, axis=1)
+        err2 += np.where(w[c] > 0, np.nan_to_num(d2), 0.0)
+    err = np.where(ok, np.sqrt(err2 / np.maximum(n_seen, 1)), np.nan)
+    return Triangulation(xyz, err.reshape(n_frames, n_points),
+                         n_seen.reshape(n_frames, n_points).astype(int))
+
+
+def _solve(A, b):
+    """Batched 3 x 3 solves; a singular system (all rays parallel) gives NaN."""
+    out = np.full(b.shape, np.nan)
+    good = np.abs(np.linalg.det(A)) > 1e-300
+    if good.any():
+        out[good] = np.linalg.solve(A[good], b[good][..., None])[..., 0]
+    return out
+
+
+__all__ = ["triangulate", "Triangulation", "check_tracks_for_rig"]
