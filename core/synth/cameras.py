@@ -75,7 +75,7 @@ class BoardSpec:
         return np.stack([i.ravel(), j.ravel(), np.zeros(i.size)], axis=1) * self.square_mm
 
 
-def board_texture(board: BoardSpec, px_per_mm: float = 4.0, margin_squares: float = 1.0):
+def board_texture(board: BoardSpec, px_per_mm: float = 2.0, margin_squares: float = 1.0):
     """The board image (uint8) and the map mm -> texture pixel ``(scale, offset_mm)``: the
     square outside inner corner 0 (diagonally) is black, with a white margin."""
     s = board.square_mm
@@ -105,7 +105,7 @@ def board_poses(n: int, *, seed: int = 0, max_tilt_deg: float = 30.0,
                                                    degrees=True)).as_matrix()
         T[i, :3, 3] = [rng.uniform(-spread_mm, spread_mm) - 240,
                        rng.uniform(-spread_mm, spread_mm) - 150, rng.uniform(0, 300)]
-    T[0, :3, 3] = [-240.0, -150.0, 0.0]   # the board's centre near the origin
+    # frame 0: T[0] = identity, corner 0 of the board at the lab origin
     return T
 
 
