@@ -99,6 +99,66 @@ def _mri(args) -> int:
     return 0
 
 
+def _calibrate(args) -> int:
+    from .pipeline.cameras import calibrate_sources, write_calibration
+
+    if args.out.exists() and not args.overwrite:   # before the work, not after it
+        raise SkelError("exists already; pass --overwrite to replace it", source=args.out)
+
+    def progress(camera, done, total):
+        print(f"\rcalibrate: camera {camera + 1}/{len(args.sources)}, frame {done}/{total}",
+              end="" if done < total else "\n", file=sys.stderr, flush=True)
+
+    cal = calibrate_sources(args.sources, args.board, origin_frame=args.origin_frame,
+                            refine_intrinsics=not args.fixed_intrinsics, progress=progress)
+    write_calibration(args.out, cal, board_spec=args.board, overwrite=args.overwrite)
+    views = ", ".join(f"{c.name} {n}" for c, n in zip(cal.cameras, cal.n_views))
+    print(f"wrote {args.out}: {len(cal.cameras)} cameras (boards found: {views}), "
+          f"reprojection RMS {cal.rms_px:.3g} px, lab frame = {cal.lab_frame}")
+    return 0
+
+
+def _match(args) -> int:
+    import numpy as np
+
+    from .pipeline.cameras import load_rig, match, write_matched
+    from .pipeline.nrsfm import read_tracks
+
+    if args.out.exists() and not args.overwrite:
+        raise SkelError("exists already; pass --overwrite to replace it", source=args.out)
+    cameras = load_rig(args.rig)
+    uv, vis, m = match(read_tracks(args.tracks), cameras, threshold_px=args.threshold,
+                       source=args.tracks)
+    write_matched(args.out, uv, vis, m, overwrite=args.overwrite)
+    print(f"wrote {args.out}: {m.index.shape[1]} matched points, median score "
+          f"{np.nanmedian(m.score_px) if len(m.score_px) else float('nan'):.3g} px")
+    return 0
+
+
+def _triangulate(args) -> int:
+    import numpy as np
+
+    from .pipeline.cameras import load_rig, match, triangulate, write_points
+    from .pipeline.nrsfm import read_tracks
+
+    if args.out.exists() and not args.overwrite:
+        raise SkelError("exists already; pass --overwrite to replace it", source=args.out)
+    cameras = load_rig(args.rig)
+    tracks = read_tracks(args.tracks)
+    if args.match:
+        uv, vis, _ = match(tracks, cameras, threshold_px=args.threshold, source=args.tracks)
+    else:
+        from .cameras.triangulate import check_tracks_for_rig
+        uv, vis = check_tracks_for_rig(cameras, tracks.uv, tracks.visible, source=args.tracks)
+    result = triangulate(cameras, uv, vis)
+    write_points(args.out, result, overwrite=args.overwrite)
+    ok = np.isfinite(result.reprojection_px)
+    print(f"wrote {args.out}: {result.xyz.shape[0]} frames x {result.xyz.shape[1]} points, "
+          f"{ok.mean():.0%} triangulated, median reprojection "
+          f"{np.median(result.reprojection_px[ok]) if ok.any() else float('nan'):.3g} px")
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
         prog="skel", description="Skel: bone motion from MRI, skin markers and video.")
@@ -200,6 +260,59 @@ def build_parser() -> argparse.ArgumentParser:
     mri.add_argument("--out", type=Path, required=True, metavar="DIR", help="output folder")
     mri.add_argument("--overwrite", action="store_true", help="replace an existing folder")
     mri.set_defaults(func=_mri)
+
+    cal = commands.add_parser(
+        "calibrate", help="intrinsics and poses of a fixed camera rig from a board",
+        description="Calibrate a fixed rig of cameras from a checkerboard or ChArUco board "
+                    "filmed by all of them: OpenCV intrinsics with distortion per camera, "
+                    "then a bundle adjustment of every camera pose and board pose. The lab "
+                    "frame is the first camera's, or with --origin-frame the board's in that "
+                    "frame (board on the floor). Writes the Pose2Sim camera TOML "
+                    "(translation in metres).")
+    cal.add_argument("sources", nargs="+", type=Path, metavar="IMAGES_OR_VIDEO",
+                     help="one folder of images or one video per camera, frames taken at the "
+                          "same instants")
+    cal.add_argument("--board", required=True, metavar="SPEC",
+                     help="checkerboard:COLSxROWS:SQUARE_MM (inner corners, e.g. "
+                          "checkerboard:9x6:25) or charuco:COLSxROWS:SQUARE_MM:MARKER_MM[:DICT]")
+    cal.add_argument("--origin-frame", type=int, default=None, metavar="N",
+                     help="the frame in which the board lies on the floor: its frame becomes "
+                          "the lab frame")
+    cal.add_argument("--fixed-intrinsics", action="store_true",
+                     help="keep each camera's own intrinsics in the bundle adjustment")
+    cal.add_argument("--out", type=Path, required=True, metavar="RIG.toml")
+    cal.add_argument("--overwrite", action="store_true", help="replace an existing output")
+    cal.set_defaults(func=_calibrate)
+
+    mat = commands.add_parser(
+        "match", help="correspond tracked features between the cameras of a rig",
+        description="Find which track of each camera is which 3D point, from the rig's "
+                    "epipolar geometry over whole trajectories; writes the tracks re-ordered "
+                    "(column g is point g in every camera), with index, score_px and frames. "
+                    "Unmatched tracks are left out.")
+    mat.add_argument("tracks", type=Path, metavar="TRACKS.npz")
+    mat.add_argument("--rig", type=Path, required=True, metavar="RIG.toml")
+    mat.add_argument("--threshold", type=float, default=3.0, metavar="PX",
+                     help="largest mean symmetric epipolar distance of a match (default 3)")
+    mat.add_argument("--out", type=Path, required=True, metavar="MATCHED.npz")
+    mat.add_argument("--overwrite", action="store_true", help="replace an existing output")
+    mat.set_defaults(func=_match)
+
+    tri = commands.add_parser(
+        "triangulate", help="3D points in the lab frame from tracks of a calibrated rig",
+        description="Triangulate every tracked point in every frame from the cameras that saw "
+                    "it (DLT, then reprojection refinement; undistorted first). Writes xyz "
+                    "(F, P, 3) mm, reprojection_px (F, P) and n_cameras (F, P); NaN where "
+                    "fewer than two cameras saw a point.")
+    tri.add_argument("tracks", type=Path, metavar="TRACKS.npz")
+    tri.add_argument("--rig", type=Path, required=True, metavar="RIG.toml")
+    tri.add_argument("--match", action="store_true",
+                     help="correspond the tracks between cameras first (as skel match)")
+    tri.add_argument("--threshold", type=float, default=3.0, metavar="PX",
+                     help="with --match: largest mean epipolar distance of a match")
+    tri.add_argument("--out", type=Path, required=True, metavar="POINTS.npz")
+    tri.add_argument("--overwrite", action="store_true", help="replace an existing output")
+    tri.set_defaults(func=_triangulate)
     for sub in commands.choices.values():
         # core names its inputs as Python parameters ("reference"); say them as options here
         sub.set_defaults(options={action.dest: action.option_strings[0]

@@ -186,6 +186,8 @@ class Calibration:
         Board pose per frame (NaN where no camera saw it).
     n_views : ndarray (C,)
         Frames in which each camera found the board.
+    lab_frame : str
+        What the lab frame is ("camera cam_1", "board in frame 0").
     """
 
     cameras: list
@@ -194,6 +196,7 @@ class Calibration:
     intrinsic_rms_px: np.ndarray
     T_lab_board: np.ndarray
     n_views: np.ndarray
+    lab_frame: str
 
 
 def calibrate_rig(detections, board: Board, sizes, *, names=None, origin_frame: int | None = None,
@@ -366,7 +369,9 @@ def calibrate_rig(detections, board: Board, sizes, *, names=None, origin_frame: 
     T_lab_board = np.full((n_frames, 4, 4), np.nan)
     for f, i in slot.items():
         T_lab_board[f] = T_lab_ref @ _T(brd[i, :3], brd[i, 3:])
-    return Calibration(cameras, rms, per_cam, np.array(irms), T_lab_board, np.array(n_views))
+    lab = f"camera {names[0]}" if origin_frame is None else f"board in frame {origin_frame}"
+    return Calibration(cameras, rms, per_cam, np.array(irms), T_lab_board, np.array(n_views),
+                       lab)
 
 
 __all__ = ["Board", "parse_board", "detect", "calibrate_rig", "Calibration"]

@@ -1,0 +1,189 @@
+"""Calibrated cameras as `skel calibrate`, `skel match` and `skel triangulate` run them, and the
+calibrated markerless pipeline (paper section 2.6): tracks of a rig -> correspondence ->
+triangulation -> homogeneous factorisation with K basis shapes, in the lab frame.
+
+Files
+-----
+* rig.toml: the Pose2Sim camera TOML (`core.cameras.rig`), translation in metres.
+* TRACKS.npz: as `skel nrsfm` reads it (``uv`` (C, F, P, 2) px, ``visible`` (C, F, P)).
+* MATCHED.npz (`skel match`): ``uv`` and ``visible`` re-ordered so that point g is column g in
+  every camera, plus ``index`` (C, G) (the input track of each camera, -1 for none),
+  ``score_px`` (G,) and ``frames`` (G,).
+* POINTS.npz (`skel triangulate`): ``xyz`` (F, P, 3) mm in the lab frame, ``reprojection_px``
+  (F, P), ``n_cameras`` (F, P); NaN where fewer than two cameras saw a point.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+
+import cv2
+import numpy as np
+
+from ..cameras.calibrate import Calibration, calibrate_rig, detect, parse_board
+from ..cameras.match import Matching, match_tracks, reorder
+from ..cameras.rig import read_rig, write_rig
+from ..cameras.triangulate import Triangulation, check_tracks_for_rig, triangulate
+from ..errors import SkelError
+from ..geometry import fit_rigid
+from ..io.atomic import atomic_path
+from ..nrsfm.homogeneous import HomogeneousResult, homogeneous_factorization
+from ..types import Tracks
+
+IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg", ".bmp", ".tif", ".tiff")
+
+
+def read_frames(source) -> list[np.ndarray]:
+    """Grey frames of one camera: a folder of images (sorted by name) or a video file."""
+    source = Path(source)
+    if source.is_dir():
+        files = sorted(p for p in source.iterdir() if p.suffix.lower() in IMAGE_SUFFIXES)
+        if not files:
+            raise SkelError(f"no images ({', '.join(IMAGE_SUFFIXES)}) in the folder",
+                            source=source)
+        frames = []
+        for p in files:
+            img = cv2.imread(str(p), cv2.IMREAD_GRAYSCALE)
+            if img is None:
+                raise SkelError("not a readable image", source=p)
+            frames.append(img)
+        return frames
+    if not source.is_file():
+        raise SkelError("no such file or folder", source=source)
+    video = cv2.VideoCapture(str(source))
+    frames = []
+    try:
+        while True:
+            ok, img = video.read()
+            if not ok:
+                break
+            frames.append(cv2.cvtColor(img, cv2.COLOR_BGR2GRAY))
+    finally:
+        video.release()
+    if not frames:
+        raise SkelError("not a readable video (no frames decoded)", source=source)
+    return frames
+
+
+def calibrate_sources(sources, board_spec: str, *, origin_frame: int | None = None,
+                      refine_intrinsics: bool = True, progress=None) -> Calibration:
+    """Calibrate a rig from one image folder or video per camera (frame f of each taken at the
+    same instant) showing the board ``board_spec`` (see `core.cameras.calibrate.parse_board`)."""
+    board = parse_board(board_spec)
+    if len(sources) < 1:
+        raise SkelError("expected at least one camera's images or video", field="sources")
+    detections, sizes, names = [], [], []
+    counts = []
+    for i, src in enumerate(sources):
+        frames = read_frames(src)
+        counts.append(len(frames))
+        sizes.append((frames[0].shape[1], frames[0].shape[0]))
+        names.append(Path(src).stem or f"cam_{i + 1}")
+        found = []
+        for f, img in enumerate(frames):
+            found.append(detect(img, board))
+            if progress:
+                progress(i, f + 1, len(frames))
+        if not any(d is not None for d in found):
+            raise SkelError(f"the board {board_spec} was not found in any of the "
+                            f"{len(frames)} frames", source=src)
+        detections.append(found)
+    if len(set(counts)) > 1:
+        raise SkelError(f"the cameras have different numbers of frames ({counts}); frames "
+                        f"must be taken at the same instants", field="sources")
+    if len(set(names)) < len(names):
+        names = [f"cam_{i + 1}" for i in range(len(names))]
+    return calibrate_rig(detections, board, sizes, names=names, origin_frame=origin_frame,
+                         refine_intrinsics=refine_intrinsics)
+
+
+def write_calibration(path, calibration: Calibration, *, board_spec: str = "",
+                      overwrite: bool = False) -> None:
+    """rig.toml with the reprojection RMS (px) in ``[metadata] error``."""
+    write_rig(path, calibration.cameras, overwrite=overwrite,
+              metadata={"adjusted": True, "error": calibration.rms_px, "board": board_spec,
+                        "lab_frame": calibration.lab_frame})
+
+
+def _tracks_for_rig(tracks: Tracks, cameras, source=None):
+    uv, vis = check_tracks_for_rig(cameras, tracks.uv, tracks.visible, source=source)
+    return uv, vis
+
+
+def match(tracks: Tracks, cameras, *, threshold_px: float = 3.0, source=None):
+    """``(uv, visible, Matching)``: the tracks re-ordered so that features correspond."""
+    uv, vis = _tracks_for_rig(tracks, cameras, source)
+    m = match_tracks(cameras, uv, vis, threshold_px=threshold_px)
+    uv_m, vis_m = reorder(uv, vis, m.index)
+    return uv_m, vis_m, m
+
+
+def _save(path, arrays, overwrite):
+    path = Path(path)
+    if path.suffix.lower() != ".npz":
+        raise SkelError(f"unsupported suffix {path.suffix or '(none)'!r}, expected .npz",
+                        source=path)
+    with atomic_path(path, overwrite=overwrite) as tmp:
+        with open(tmp, "wb") as f:
+            np.savez(f, **arrays)
+
+
+def write_matched(path, uv, visible, matching: Matching, *, overwrite: bool = False) -> None:
+    """MATCHED.npz (module notes); `skel nrsfm` and `skel triangulate` read it as tracks."""
+    _save(path, {"uv": uv, "visible": visible, "index": matching.index,
+                 "score_px": matching.score_px, "frames": matching.frames}, overwrite)
+
+
+def write_points(path, result: Triangulation, *, overwrite: bool = False) -> None:
+    """POINTS.npz (module notes)."""
+    _save(path, {"xyz": result.xyz, "reprojection_px": result.reprojection_px,
+                 "n_cameras": result.n_cameras}, overwrite)
+
+
+def load_rig(path):
+    return read_rig(path)
+
+
+@dataclass(frozen=True)
+class CalibratedResult:
+    """The calibrated pipeline's parts: the matching, the triangulation (of the matched points)
+    and the homogeneous factorisation (None when too few points were triangulated)."""
+
+    matching: Matching
+    triangulation: Triangulation
+    shapes: HomogeneousResult | None
+
+
+def calibrated_pipeline(cameras, uv, visible, *, k: int, matched: bool = False,
+                        threshold_px: float = 3.0) -> CalibratedResult:
+    """Tracks of a calibrated rig -> (correspondence unless ``matched``) -> triangulation ->
+    homogeneous factorisation with ``k`` basis shapes; shapes with absolute pose in the lab
+    frame (``T_world_object`` is lab <- object, the object frame being the lab frame at
+    frame 0)."""
+    uv, vis = check_tracks_for_rig(cameras, uv, visible)
+    if matched:
+        idx = np.tile(np.arange(uv.shape[2]), (len(cameras), 1))
+        m = Matching(idx, np.zeros(uv.shape[2]), np.zeros(uv.shape[2], int))
+    else:
+        m = match_tracks(cameras, uv, vis, threshold_px=threshold_px)
+        uv, vis = reorder(uv, vis, m.index)
+    tri = triangulate(cameras, uv, vis)
+    seen = np.isfinite(tri.xyz[..., 0])
+    shapes = homogeneous_factorization(np.where(seen[..., None], tri.xyz, 0.0), k=k, mask=seen,
+                                       too_few="nan")
+    return CalibratedResult(m, tri, shapes)
+
+
+def rigid_reconstruction(xyz) -> np.ndarray:
+    """Spoor & Veldpaus rigid baseline: the shape of the frame with the most triangulated points
+    fitted (`core.geometry.fit_rigid`) to every frame; points missing in that frame stay NaN."""
+    seen = np.isfinite(xyz[..., 0])
+    ref = xyz[int(np.argmax(seen.sum(axis=1)))]
+    T, _ = fit_rigid(ref, xyz)
+    return np.einsum("fij,pj->fpi", T[:, :3, :3], ref) + T[:, None, :3, 3]
+
+
+__all__ = ["read_frames", "calibrate_sources", "write_calibration", "match", "write_matched",
+           "write_points", "load_rig", "calibrated_pipeline", "CalibratedResult",
+           "rigid_reconstruction", "triangulate"]
