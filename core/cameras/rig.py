@@ -115,7 +115,7 @@ class Camera:
         """Pixels (..., 2) of world points (..., 3) mm, with distortion (cv2.projectPoints)."""
         self._pinhole()
         points = np.asarray(points, dtype=float)
-        flat = points.reshape(-1, 3)
+        flat = np.ascontiguousarray(points.reshape(-1, 3))
         uv, _ = cv2.projectPoints(flat, self.rotation, self.translation, self.matrix,
                                   self.distortions)
         return uv.reshape(points.shape[:-1] + (2,))
