@@ -1,0 +1,115 @@
+"""skel calibrate / match / triangulate end to end, and their one-line errors."""
+
+from __future__ import annotations
+
+import cv2
+import numpy as np
+import pytest
+
+from core.cameras.rig import read_rig, write_rig
+from core.cli import main
+from core.geometry import rotation_angle_deg
+from core.synth.cameras import BoardSpec, board_images, board_poses, rig, shoe_tracks
+
+BOARD = "checkerboard:9x6:60"
+
+
+def _one_line_error(capsys, needle):
+    # progress lines (ending in \r or \n) may come first; the error is one line of its own
+    lines = capsys.readouterr().err.strip().splitlines()
+    err = lines[-1]
+    assert err.startswith("skel: error:") and needle in err, lines
+    assert not any(line.startswith("skel: error:") for line in lines[:-1])
+
+
+def test_calibrate_image_folders_writes_a_rig_in_the_board_frame(tmp_path, capsys):
+    cameras = rig(2, seed=7, size=(640, 480), focal_px=720)
+    images = board_images(cameras, board_poses(8, seed=7), BoardSpec(9, 6, 60.0), supersample=2)
+    folders = []
+    for c, row in enumerate(images):
+        folder = tmp_path / f"cam{c + 1}"
+        folder.mkdir()
+        for f, img in enumerate(row):
+            cv2.imwrite(str(folder / f"{f:03d}.png"), img)
+        folders.append(str(folder))
+    out = tmp_path / "rig.toml"
+    assert main(["calibrate", *folders, "--board", BOARD, "--origin-frame", "0",
+                 "--out", str(out)]) == 0
+    assert "reprojection RMS" in capsys.readouterr().out
+    found = read_rig(out)
+    assert [c.name for c in found] == ["cam1", "cam2"]
+    for truth, cam in zip(cameras, found):
+        # 8 views with distortion: looser than the 12-view distortion-free test
+        assert np.linalg.norm(truth.center - cam.center) < 10.0
+        assert rotation_angle_deg(truth.R, cam.R) < 0.5
+    assert main(["calibrate", *folders, "--board", BOARD, "--out", str(out)]) == 2
+    _one_line_error(capsys, "exists already")
+
+
+def test_bad_board_spec_is_one_line(tmp_path, capsys):
+    assert main(["calibrate", str(tmp_path), "--board", "checkerboard:9x6",
+                 "--out", str(tmp_path / "r.toml")]) == 2
+    _one_line_error(capsys, "--board")
+
+
+def test_images_without_a_board_are_one_line(tmp_path, capsys):
+    folder = tmp_path / "cam1"
+    folder.mkdir()
+    for f in range(3):
+        cv2.imwrite(str(folder / f"{f}.png"), np.full((120, 160), 128, np.uint8))
+    assert main(["calibrate", str(folder), "--board", BOARD,
+                 "--out", str(tmp_path / "r.toml")]) == 2
+    _one_line_error(capsys, "was not found in any of the 3 frames")
+
+
+@pytest.fixture()
+def rig_and_tracks(tmp_path):
+    cameras = rig(3, seed=2)
+    write_rig(tmp_path / "rig.toml", cameras)
+    rt = shoe_tracks(cameras, frames=80, points=30, seed=4)
+    np.savez(tmp_path / "tracks.npz", uv=rt.uv, visible=rt.visible)
+    return tmp_path, rt
+
+
+def test_triangulate_with_match_recovers_the_lab_points(rig_and_tracks, capsys):
+    d, rt = rig_and_tracks
+    assert main(["triangulate", str(d / "tracks.npz"), "--rig", str(d / "rig.toml"), "--match",
+                 "--out", str(d / "points.npz")]) == 0
+    with np.load(d / "points.npz", allow_pickle=False) as f:
+        xyz, err, n = f["xyz"], f["reprojection_px"], f["n_cameras"]
+    assert xyz.shape[0] == 80 and xyz.shape[2] == 3 and err.shape == n.shape == xyz.shape[:2]
+    assert np.isnan(xyz[n < 2]).all() and np.nanmax(err) < 1e-3
+    # each triangulated point is one of the true points (the TOML keeps 1e-12 m)
+    ok = np.isfinite(xyz[..., 0])
+    nearest = np.min(np.linalg.norm(xyz[:, :, None] - rt.xyz[:, None], axis=-1), axis=2)
+    assert nearest[ok].max() < 1e-3
+
+
+def test_match_writes_corresponding_tracks(rig_and_tracks, capsys):
+    d, rt = rig_and_tracks
+    assert main(["match", str(d / "tracks.npz"), "--rig", str(d / "rig.toml"),
+                 "--out", str(d / "matched.npz")]) == 0
+    with np.load(d / "matched.npz", allow_pickle=False) as f:
+        index, uv = f["index"], f["uv"]
+    assert uv.shape[2] == index.shape[1] and index.shape[0] == 3
+    for g in range(index.shape[1]):
+        truth = {rt.order[c, index[c, g]] for c in range(3) if index[c, g] >= 0}
+        assert len(truth) == 1
+
+
+def test_tracks_with_another_camera_count_are_one_line(rig_and_tracks, capsys):
+    d, rt = rig_and_tracks
+    np.savez(d / "two.npz", uv=rt.uv[:2], visible=rt.visible[:2])
+    assert main(["triangulate", str(d / "two.npz"), "--rig", str(d / "rig.toml"),
+                 "--out", str(d / "p.npz")]) == 2
+    _one_line_error(capsys, "the tracks have 2 cameras but the rig has 3")
+
+
+def test_rig_missing_a_field_is_one_line(rig_and_tracks, capsys):
+    d, _ = rig_and_tracks
+    text = (d / "rig.toml").read_text()
+    lines = [line for line in text.splitlines() if not line.startswith("matrix")]
+    (d / "bad.toml").write_text("\n".join(lines))
+    assert main(["triangulate", str(d / "tracks.npz"), "--rig", str(d / "bad.toml"),
+                 "--out", str(d / "p.npz")]) == 2
+    _one_line_error(capsys, "missing matrix")
