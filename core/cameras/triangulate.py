@@ -67,7 +67,7 @@ def _camera_arrays(cameras):
     return R, t, f
 
 
-def triangulate(cameras, uv, visible=None, *, iterations: int = 10) -> Triangulation:
+def triangulate(cameras, uv, visible=None, *, iterations: int = 5) -> Triangulation:
     """Triangulate tracks ``uv`` (C, F, P, 2) pixels of a calibrated rig.
 
     Parameters
@@ -78,7 +78,8 @@ def triangulate(cameras, uv, visible=None, *, iterations: int = 10) -> Triangula
         Pixels, NaN (or ``visible`` False) where not seen.
     visible : ndarray of shape (C, F, P), bool, optional
     iterations : int
-        Gauss-Newton steps of the refinement (it stops early when the steps are < 1e-9 mm).
+        Gauss-Newton steps of the refinement (it stops early when every step is < 1e-7 mm; the DLT
+        start is close, so a few quadratic steps suffice).
 
     Returns
     -------
@@ -107,27 +108,28 @@ def triangulate(cameras, uv, visible=None, *, iterations: int = 10) -> Triangula
     X = np.full((x.shape[1], 3), np.nan)
     X[ok] = _solve(A[ok], rhs[ok])
 
+    xo, wo, Xo = x[:, ok], w[:, ok], X[ok]
+    J = np.empty((len(Xo), 2 * n_cam, 3))
+    r = np.empty((len(Xo), 2 * n_cam))
     for _ in range(iterations):
-        H = np.zeros((ok.sum(), 3, 3))
-        g = np.zeros((ok.sum(), 3))
-        Xo = X[ok]
         for c in range(n_cam):
             pc = Xo @ R[c].T + t[c]
             z = pc[:, 2]
             z = np.where(np.abs(z) < 1e-9, 1e-9, z)
-            r = (pc[:, :2] / z[:, None] - x[c, ok]) * f[c]            # (N, 2) px
-            J = np.zeros((len(Xo), 2, 3))
-            J[:, 0] = (R[c, 0] - (pc[:, 0] / z)[:, None] * R[c, 2]) / z[:, None] * f[c, 0]
-            J[:, 1] = (R[c, 1] - (pc[:, 1] / z)[:, None] * R[c, 2]) / z[:, None] * f[c, 1]
-            wc = w[c, ok]
-            H += wc[:, None, None] * np.einsum("nki,nkj->nij", J, J)
-            g += wc[:, None] * np.einsum("nki,nk->ni", J, r)
+            for k in range(2):
+                u = pc[:, k] / z
+                r[:, 2 * c + k] = (u - xo[c, :, k]) * f[c, k] * wo[c]      # px (0 if unseen)
+                J[:, 2 * c + k] = (R[c, k] - u[:, None] * R[c, 2]) \
+                    * (f[c, k] * wo[c] / z)[:, None]
+        Jt = J.transpose(0, 2, 1)
+        H = Jt @ J
+        g = (Jt @ r[..., None])[..., 0]
         H += 1e-9 * np.trace(H, axis1=1, axis2=2)[:, None, None] / 3 * np.eye(3)
         step = _solve(H, -g)
-        X[ok] = Xo + step
-        if not np.all(np.abs(step) < 1e-9):
-            continue
-        break
+        Xo = Xo + step
+        if np.all(np.abs(step) < 1e-7):
+            break
+    X[ok] = Xo
 
     xyz = X.reshape(n_frames, n_points, 3)
     err2 = np.zeros(n_frames * n_points)
@@ -142,12 +144,15 @@ def triangulate(cameras, uv, visible=None, *, iterations: int = 10) -> Triangula
 
 
 def _solve(A, b):
-    """Batched 3 x 3 solves; a singular system (all rays parallel) gives NaN."""
-    out = np.full(b.shape, np.nan)
-    good = np.abs(np.linalg.det(A)) > 1e-300
-    if good.any():
-        out[good] = np.linalg.solve(A[good], b[good][..., None])[..., 0]
-    return out
+    """Batched 3 x 3 solves by Cramer's rule (much faster than np.linalg.solve on (N, 3, 3));
+    a singular system (all rays parallel) gives NaN."""
+    c0, c1, c2 = A[:, :, 0], A[:, :, 1], A[:, :, 2]
+    det = np.einsum("ni,ni->n", c0, np.cross(c1, c2))
+    with np.errstate(divide="ignore", invalid="ignore"):
+        out = np.stack([np.einsum("ni,ni->n", b, np.cross(c1, c2)),
+                        np.einsum("ni,ni->n", c0, np.cross(b, c2)),
+                        np.einsum("ni,ni->n", c0, np.cross(c1, b))], axis=1) / det[:, None]
+    return np.where(np.isfinite(out).all(axis=1, keepdims=True), out, np.nan)
 
 
 __all__ = ["triangulate", "Triangulation", "check_tracks_for_rig"]
