@@ -67,7 +67,7 @@ def _camera_arrays(cameras):
     return R, t, f
 
 
-def triangulate(cameras, uv, visible=None, *, iterations: int = 5) -> Triangulation:
+def triangulate(cameras, uv, visible=None, *, iterations: int = 2) -> Triangulation:
     """Triangulate tracks ``uv`` (C, F, P, 2) pixels of a calibrated rig.
 
     Parameters
@@ -95,16 +95,15 @@ def triangulate(cameras, uv, visible=None, *, iterations: int = 5) -> Triangulat
     ok = n_seen >= 2
 
     # DLT rows a X + b = 0 with X the 3 coordinates: (x R_3 - R_1) X + (x t_3 - t_1)
-    A = np.zeros((x.shape[1], 3, 3))
-    rhs = np.zeros((x.shape[1], 3))
+    a = np.empty((x.shape[1], 2 * n_cam, 3))
+    b = np.empty((x.shape[1], 2 * n_cam))
     for c in range(n_cam):
         for k in range(2):
-            a = x[c, :, k, None] * R[c, 2] - R[c, k]                  # (N, 3)
-            b = x[c, :, k] * t[c, 2] - t[c, k]                         # (N,)
-            a = a * (w[c] * f[c, k])[:, None]     # pixel-like weight: cameras count alike
-            b = b * w[c] * f[c, k]
-            A += a[:, :, None] * a[:, None, :]
-            rhs -= a * b[:, None]
+            scale = w[c] * f[c, k]          # pixel-like weight, so that cameras count alike
+            a[:, 2 * c + k] = (x[c, :, k, None] * R[c, 2] - R[c, k]) * scale[:, None]
+            b[:, 2 * c + k] = (x[c, :, k] * t[c, 2] - t[c, k]) * scale
+    A, rhs = _normal_equations(a, b)
+    rhs = -rhs
     X = np.full((x.shape[1], 3), np.nan)
     X[ok] = _solve(A[ok], rhs[ok])
 
@@ -121,9 +120,7 @@ def triangulate(cameras, uv, visible=None, *, iterations: int = 5) -> Triangulat
                 r[:, 2 * c + k] = (u - xo[c, :, k]) * f[c, k] * wo[c]      # px (0 if unseen)
                 J[:, 2 * c + k] = (R[c, k] - u[:, None] * R[c, 2]) \
                     * (f[c, k] * wo[c] / z)[:, None]
-        Jt = J.transpose(0, 2, 1)
-        H = Jt @ J
-        g = (Jt @ r[..., None])[..., 0]
+        H, g = _normal_equations(J, r)
         H += 1e-9 * np.trace(H, axis1=1, axis2=2)[:, None, None] / 3 * np.eye(3)
         step = _solve(H, -g)
         Xo = Xo + step
@@ -141,6 +138,17 @@ def triangulate(cameras, uv, visible=None, *, iterations: int = 5) -> Triangulat
     err = np.where(ok, np.sqrt(err2 / np.maximum(n_seen, 1)), np.nan)
     return Triangulation(xyz, err.reshape(n_frames, n_points),
                          n_seen.reshape(n_frames, n_points).astype(int))
+
+
+def _normal_equations(J, r):
+    """``(J^T J, J^T r)`` per point for J (N, M, 3), r (N, M), by the six distinct sums (a
+    batched matmul of such small matrices is several times slower)."""
+    H = np.empty((len(J), 3, 3))
+    for i in range(3):
+        for j in range(i, 3):
+            H[:, i, j] = H[:, j, i] = np.einsum("nm,nm->n", J[:, :, i], J[:, :, j])
+    g = np.stack([np.einsum("nm,nm->n", J[:, :, i], r) for i in range(3)], axis=1)
+    return H, g
 
 
 def _solve(A, b):
