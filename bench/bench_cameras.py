@@ -103,22 +103,28 @@ def table4(cameras):
         truth = rt.xyz[:, rt.order[first, m.index[first, np.arange(m.index.shape[1])]]]
         e = np.linalg.norm(res.shapes.points - truth, axis=-1)
         tri_xyz, tri_truth = res.triangulation.xyz, truth
+        seen = np.isfinite(tri_xyz[..., 0])
         rows.append({"model": f"K = {k}", "skel_mm": float(np.sqrt(np.nanmean(e ** 2))),
+                     "skel_seen_mm": float(np.sqrt(np.mean(e[seen] ** 2))),
                      "paper_mm": PAPER_TABLE4[k], "fit_rms_mm": res.shapes.rms_mm,
                      "n_fev": res.shapes.n_fev, "converged": bool(res.shapes.success),
                      "seconds": time.perf_counter() - start})
     rigid = np.linalg.norm(rigid_reconstruction(tri_xyz) - tri_truth, axis=-1)
     rows.insert(0, {"model": "rigid (S&V)", "skel_mm": float(np.sqrt(np.nanmean(rigid ** 2))),
+                    "skel_seen_mm": float(np.sqrt(np.nanmean(rigid[seen] ** 2))),
                     "paper_mm": PAPER_TABLE4["rigid"], "fit_rms_mm": float("nan"),
                     "n_fev": 0, "converged": True, "seconds": 0.0})
     tri = np.linalg.norm(tri_xyz - tri_truth, axis=-1)
     rows.append({"model": "triangulated", "skel_mm": float(np.sqrt(np.nanmean(tri ** 2))),
+                 "skel_seen_mm": float(np.sqrt(np.nanmean(tri ** 2))),
                  "paper_mm": float("nan"), "fit_rms_mm": float("nan"), "n_fev": 0,
                  "converged": True, "seconds": 0.0})
     report("cameras_table4", f"Table 4 on projected tracks (calibrated rig, {len(cameras)} "
            f"cameras, {TABLE4['frames']} frames x {TABLE4['points']} points, "
            f"{TABLE4['noise_px']} px noise, {TABLE4['missing']:.0%} missing, matched "
-           "automatically); error vs the true lab points, all frames incl. occluded points",
+           "automatically); error vs the true lab points: skel_mm over every matched point "
+           "in every frame (occluded ones filled by the model), skel_seen_mm where "
+           "triangulated",
            rows)
 
 
