@@ -49,56 +49,6 @@ def _correct(args) -> int:
     return 0
 
 
-def _nrsfm(args) -> int:
-    from .pipeline.nrsfm import candidate_ks, parse_basis, read_tracks, reconstruct, write_shapes
-
-    k = parse_basis(args.basis)
-    if args.max_basis < 1:
-        raise SkelError(f"expected at least 1, got {args.max_basis}", field="--max-basis")
-    if args.out.exists() and not args.overwrite:   # before the work, not after it
-        raise SkelError("exists already; pass --overwrite to replace it", source=args.out)
-    tracks = read_tracks(args.tracks)
-
-    def progress(done, total):
-        print(f"\rchoosing K: fit {done}/{total}", end="" if done < total else "\n",
-              file=sys.stderr, flush=True)
-
-    ks = candidate_ks(args.method, tracks, args.max_basis)
-    result, curve = reconstruct(tracks, basis=k, method=args.method, ks=ks, progress=progress)
-    write_shapes(args.out, result, curve, overwrite=args.overwrite)
-    n_cam, n_frames, n_points = tracks.n_cameras, tracks.n_frames, tracks.n_points
-    chosen = f" (chosen by held-out prediction from K = {curve.ks.min()}..{curve.ks.max()})" \
-        if curve is not None else ""
-    print(f"wrote {args.out}: {n_frames} frames x {n_points} points, {n_cam} camera(s), "
-          f"K = {result.shapes.k}{chosen}, {args.method}, residual {result.residual_px:.3g} px")
-    return 0
-
-
-def _mri(args) -> int:
-    from .io import read_volume
-    from .pipeline.mri import STRUCTURES, segment_knee, write_outputs
-
-    if args.out.exists() and not args.overwrite:   # before the work, not after it
-        raise SkelError("exists already; pass --overwrite to replace it", source=args.out)
-    if args.markers is not None and args.markers < 1:
-        raise SkelError(f"expected at least 1 marker, got {args.markers}", field="--markers")
-    subject = read_volume(args.subject)
-    template = read_volume(args.template_scan)
-    labels = read_volume(args.template_labels)
-
-    def progress(step, done, total):
-        print(f"\rmri: [{done}/{total}] {step:<22}", end="" if done < total else "\n",
-              file=sys.stderr, flush=True)
-
-    result = segment_knee(subject, template, labels, markers=args.markers,
-                          mirror_template=args.mirror_template, progress=progress)
-    write_outputs(args.out, result, overwrite=args.overwrite)
-    found = [name for name in STRUCTURES.values() if name in result.meshes]
-    print(f"wrote {args.out}: labels.nii.gz, {len(found)} structures ({', '.join(found)}), "
-          f"{len(result.markers_mm)} markers")
-    return 0
-
-
 def _calibrate(args) -> int:
     from .pipeline.cameras import calibrate_sources, write_calibration
 
@@ -156,6 +106,56 @@ def _triangulate(args) -> int:
     print(f"wrote {args.out}: {result.xyz.shape[0]} frames x {result.xyz.shape[1]} points, "
           f"{ok.mean():.0%} triangulated, median reprojection "
           f"{np.median(result.reprojection_px[ok]) if ok.any() else float('nan'):.3g} px")
+    return 0
+
+
+def _nrsfm(args) -> int:
+    from .pipeline.nrsfm import candidate_ks, parse_basis, read_tracks, reconstruct, write_shapes
+
+    k = parse_basis(args.basis)
+    if args.max_basis < 1:
+        raise SkelError(f"expected at least 1, got {args.max_basis}", field="--max-basis")
+    if args.out.exists() and not args.overwrite:   # before the work, not after it
+        raise SkelError("exists already; pass --overwrite to replace it", source=args.out)
+    tracks = read_tracks(args.tracks)
+
+    def progress(done, total):
+        print(f"\rchoosing K: fit {done}/{total}", end="" if done < total else "\n",
+              file=sys.stderr, flush=True)
+
+    ks = candidate_ks(args.method, tracks, args.max_basis)
+    result, curve = reconstruct(tracks, basis=k, method=args.method, ks=ks, progress=progress)
+    write_shapes(args.out, result, curve, overwrite=args.overwrite)
+    n_cam, n_frames, n_points = tracks.n_cameras, tracks.n_frames, tracks.n_points
+    chosen = f" (chosen by held-out prediction from K = {curve.ks.min()}..{curve.ks.max()})" \
+        if curve is not None else ""
+    print(f"wrote {args.out}: {n_frames} frames x {n_points} points, {n_cam} camera(s), "
+          f"K = {result.shapes.k}{chosen}, {args.method}, residual {result.residual_px:.3g} px")
+    return 0
+
+
+def _mri(args) -> int:
+    from .io import read_volume
+    from .pipeline.mri import STRUCTURES, segment_knee, write_outputs
+
+    if args.out.exists() and not args.overwrite:   # before the work, not after it
+        raise SkelError("exists already; pass --overwrite to replace it", source=args.out)
+    if args.markers is not None and args.markers < 1:
+        raise SkelError(f"expected at least 1 marker, got {args.markers}", field="--markers")
+    subject = read_volume(args.subject)
+    template = read_volume(args.template_scan)
+    labels = read_volume(args.template_labels)
+
+    def progress(step, done, total):
+        print(f"\rmri: [{done}/{total}] {step:<22}", end="" if done < total else "\n",
+              file=sys.stderr, flush=True)
+
+    result = segment_knee(subject, template, labels, markers=args.markers,
+                          mirror_template=args.mirror_template, progress=progress)
+    write_outputs(args.out, result, overwrite=args.overwrite)
+    found = [name for name in STRUCTURES.values() if name in result.meshes]
+    print(f"wrote {args.out}: labels.nii.gz, {len(found)} structures ({', '.join(found)}), "
+          f"{len(result.markers_mm)} markers")
     return 0
 
 
