@@ -49,3 +49,18 @@ def test_a_track_with_no_partner_is_left_out(cameras):
     m = match_tracks(cameras[:2], uv, vis)
     assert 0 not in m.index[1]
     assert m.index.shape[1] == 29
+
+
+def test_patch_ncc_prefers_the_same_texture():
+    from core.cameras.match import patch_ncc_cost
+
+    rng = np.random.default_rng(5)
+    texture = (rng.random((120, 160)) * 255).astype(np.uint8)
+    shifted = np.roll(texture, (3, 7), axis=(0, 1))       # camera 1 sees it moved by (7, 3) px
+    points = rng.uniform(20, 100, (1, 6, 2))
+    uv = np.stack([points, points + [7.0, 3.0]])           # (C=2, F=1, P=6, 2)
+    cost = patch_ncc_cost([[texture], [shifted]], uv, half=5, frames=[0], weight_px=2.0)(0, 1)
+    assert cost.shape == (6, 6)
+    assert np.allclose(np.diag(cost), 0.0, atol=1e-9)      # identical patches: NCC = 1
+    off = cost[~np.eye(6, dtype=bool)]
+    assert off.min() > 1.0                                  # unrelated noise: NCC near 0
