@@ -232,7 +232,8 @@ def build_chain_study(scene: bpy.types.Scene, study, *, name: str | None = None,
         raise
 
     if n > 1:
-        scene.render.fps, scene.render.fps_base = fps_from_rate(1.0 / float(np.median(np.diff(time))))
+        rate_hz = 1.0 / float(np.median(np.diff(time)))
+        scene.render.fps, scene.render.fps_base = fps_from_rate(rate_hz)
     scene.frame_end = frame_start + max(n - 1, 0)
     scene.frame_set(frame_start)
     return ChainSummary(collection.name, tuple(study.segments), methods, method, n,

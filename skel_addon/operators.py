@@ -242,6 +242,133 @@ class SKEL_OT_knee_flexion_sample(bpy.types.Operator):
         return {'RUNNING_MODAL'}
 
 
+class _Cancelled(Exception):
+    """Raised inside the MRI pipeline's progress callback when the user pressed Esc."""
+
+
+class SKEL_OT_run_mri(bpy.types.Operator):
+    """Segment the knee scan with the labelled template (core's MRI pipeline), write its
+    outputs to the output folder and import the bone and cartilage meshes; with the UI it runs
+    in the background with progress and stops on Esc"""
+
+    bl_idname = "skel.run_mri"
+    bl_label = "Segment Knee MRI"
+    bl_options = {'REGISTER', 'UNDO'}
+
+    _timer = None
+    _thread = None
+    _state = None
+
+    @staticmethod
+    def _inputs(context):
+        settings = context.scene.skel
+        names = (("mri_subject", "a scan"), ("mri_template_scan", "a template scan"),
+                 ("mri_template_labels", "template labels"), ("mri_out", "an output folder"))
+        missing = [what for prop, what in names if not getattr(settings, prop).strip()]
+        if missing:
+            return None, f"Choose {', '.join(missing)} in the MRI section"
+        paths = {prop: Path(bpy.path.abspath(getattr(settings, prop))) for prop, _ in names}
+        return paths, None
+
+    @staticmethod
+    def _work(paths, mirror, state):
+        """The whole pipeline (core only, no bpy): in a thread from the UI, inline headless."""
+        from ..core.errors import SkelError
+        from ..core.io import read_volume
+        from ..core.pipeline.mri import segment_knee, write_outputs
+
+        def progress(step, done, total):
+            state["step"], state["done"], state["total"] = step, done, total
+            if state.get("cancel"):
+                raise _Cancelled()
+
+        try:
+            out = paths["mri_out"]
+            if out.exists():
+                raise SkelError("exists already; choose a new output folder", source=out)
+            volumes = [read_volume(paths[p]) for p in
+                       ("mri_subject", "mri_template_scan", "mri_template_labels")]
+            result = segment_knee(*volumes, mirror_template=mirror, progress=progress)
+            write_outputs(out, result)
+            state["result"] = result
+        except _Cancelled:
+            state["cancelled"] = True
+        except (SkelError, OSError) as exc:
+            state["error"] = _one_line(exc)
+
+    def _import(self, context, paths, result):
+        from .chains import ESTIMATE_RGBA, _mesh_object
+
+        collection = bpy.data.collections.new(f"MRI {paths['mri_subject'].stem}")
+        for name, mesh in result.meshes.items():
+            obj = _mesh_object(name, mesh, collection, None, ESTIMATE_RGBA)
+            obj["skel_source"] = str(paths["mri_out"] / f"{name}.ply")
+        context.scene.collection.children.link(collection)
+        thickness = ", ".join(f"{name} {summary['mean_mm']:.2f} mm"
+                              for name, summary in result.thickness.items())
+        text = (f"Segmented {paths['mri_subject'].name}: {len(result.meshes)} meshes in "
+                f"'{collection.name}', outputs in {paths['mri_out']}; mean cartilage "
+                f"thickness {thickness}")
+        context.scene.skel.status = text
+        self.report({'INFO'}, text)
+        return {'FINISHED'}
+
+    def _ended(self, context, paths, state):
+        if state.get("error"):
+            context.scene.skel.status = state["error"]
+            self.report({'ERROR'}, state["error"])
+            return {'CANCELLED'}
+        if state.get("cancelled"):
+            context.scene.skel.status = "MRI segmentation cancelled; nothing was written"
+            self.report({'WARNING'}, "MRI segmentation cancelled; nothing was written")
+            return {'CANCELLED'}
+        return self._import(context, paths, state["result"])
+
+    def execute(self, context):
+        paths, problem = self._inputs(context)
+        if problem:
+            self.report({'ERROR'}, problem)
+            return {'CANCELLED'}
+        state = {}
+        self._work(paths, context.scene.skel.mri_mirror, state)
+        return self._ended(context, paths, state)
+
+    def invoke(self, context, event):
+        import threading
+
+        paths, problem = self._inputs(context)
+        if problem:
+            self.report({'ERROR'}, problem)
+            return {'CANCELLED'}
+        self._paths, self._state = paths, {"step": "reading the scans", "done": 0, "total": 6}
+        self._thread = threading.Thread(target=self._work, daemon=True,
+                                        args=(paths, context.scene.skel.mri_mirror, self._state))
+        self._thread.start()
+        wm = context.window_manager
+        self._timer = wm.event_timer_add(0.2, window=context.window)
+        wm.progress_begin(0, 100)
+        wm.modal_handler_add(self)
+        return {'RUNNING_MODAL'}
+
+    def modal(self, context, event):
+        if event.type == 'ESC':
+            self._state["cancel"] = True      # the pipeline stops at its next step
+        if event.type != 'TIMER':
+            return {'RUNNING_MODAL'} if event.type == 'ESC' else {'PASS_THROUGH'}
+        state = self._state
+        if self._thread.is_alive():
+            context.window_manager.progress_update(int(100 * state["done"] / state["total"]))
+            stopping = ", stopping" if state.get("cancel") else ", Esc to cancel"
+            text = f"Skel MRI: {state['step']} ({state['done']}/{state['total']}){stopping}"
+            context.workspace.status_text_set(text)
+            context.scene.skel.status = text
+            return {'RUNNING_MODAL'}
+        context.window_manager.event_timer_remove(self._timer)
+        context.window_manager.progress_end()
+        context.workspace.status_text_set(None)
+        return self._ended(context, self._paths, state)
+
+
 class SKEL_OT_set_method(bpy.types.Operator):
     """Show the bone poses of another correction method on every chain (swaps the keyed
     Actions; nothing is rebuilt)"""
@@ -384,6 +511,6 @@ def menu_import(self, context):
     self.layout.operator(SKEL_OT_import_shapes.bl_idname, text="Skel Shapes (SHAPES.npz)")
 
 
-CLASSES = (SKEL_OT_import_markers, SKEL_OT_import_meshes, SKEL_OT_import_chains,
+CLASSES = (SKEL_OT_import_markers, SKEL_OT_import_meshes, SKEL_OT_run_mri, SKEL_OT_import_chains,
            SKEL_OT_knee_flexion_sample, SKEL_OT_set_method, SKEL_OT_import_shapes,
            SKEL_OT_render_video)

@@ -5,12 +5,8 @@ from __future__ import annotations
 import bpy
 
 from .operators import (SKEL_OT_import_chains, SKEL_OT_import_markers, SKEL_OT_import_meshes,
-                        SKEL_OT_import_shapes, SKEL_OT_knee_flexion_sample, SKEL_OT_render_video)
-
-
-def _coming(layout, text: str) -> None:
-    # A label, not a disabled button: nothing here pretends to work before it does.
-    layout.label(text=text, icon='INFO')
+                        SKEL_OT_import_shapes, SKEL_OT_knee_flexion_sample, SKEL_OT_render_video,
+                        SKEL_OT_run_mri)
 
 
 def _section(layout, idname: str, label: str, *, closed: bool = True):
@@ -33,7 +29,10 @@ class SKEL_PT_main(bpy.types.Panel):
 
         if body := _section(layout, "skel_mri", "MRI"):
             body.operator(SKEL_OT_import_meshes.bl_idname, icon='IMPORT')
-            _coming(body, "MRI pipeline on a scan: use `skel mri`")
+            for prop in ("mri_subject", "mri_template_scan", "mri_template_labels", "mri_out",
+                         "mri_mirror"):
+                body.prop(settings, prop)
+            body.operator(SKEL_OT_run_mri.bl_idname, icon='PLAY')
 
         if body := _section(layout, "skel_markers", "Markers", closed=False):
             body.prop(settings, "up_axis")

@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 import bpy
-from bpy.props import EnumProperty, FloatProperty, StringProperty
+from bpy.props import BoolProperty, EnumProperty, FloatProperty, StringProperty
 
 METHOD_ITEMS = (
     ('rigid', "Rigid", "Spoor & Veldpaus least squares rigid fit of the cluster"),
@@ -96,6 +96,32 @@ class SkelSettings(bpy.types.PropertyGroup):
         default='workbench',
     )
     status: StringProperty(name="Status", description="What Skel did last")
+    mri_subject: StringProperty(
+        name="Scan",
+        description="The subject's knee MRI: a DICOM folder, a NIfTI file or a Skel Volume NPZ",
+        subtype='FILE_PATH',
+    )
+    mri_template_scan: StringProperty(
+        name="Template Scan",
+        description="The labelled template's scan (DICOM folder, NIfTI or NPZ)",
+        subtype='FILE_PATH',
+    )
+    mri_template_labels: StringProperty(
+        name="Template Labels",
+        description="The template's labels on its grid, OAI codes 1-6 (NIfTI or NPZ)",
+        subtype='FILE_PATH',
+    )
+    mri_out: StringProperty(
+        name="Output Folder",
+        description="Folder for labels.nii.gz, meshes, thickness.csv, markers.csv and "
+                    "registration.json; it must not exist yet",
+        subtype='DIR_PATH',
+    )
+    mri_mirror: BoolProperty(
+        name="Mirror Template",
+        description="The template is the other knee (left for right): mirror it first",
+        default=False,
+    )
 
 
 CLASSES = (SkelSettings,)

@@ -23,7 +23,6 @@ from dataclasses import dataclass
 import numpy as np
 
 from ..errors import SkelError
-from .rig import Camera
 
 
 @dataclass(frozen=True)

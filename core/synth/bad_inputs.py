@@ -91,6 +91,10 @@ def _mri(folder: Path, subject: Path, template: Path | None = None,
             str(labels), "--out", str(folder / "mri_out")]
 
 
+def _nrsfm(path: Path, folder: Path) -> list[str]:
+    return ["nrsfm", str(path), "--out", str(folder / "shapes.npz")]
+
+
 def _tracks(path: Path, uv, visible=None) -> Path:
     uv = np.asarray(uv, float)
     arrays = {"uv": uv}
@@ -270,8 +274,8 @@ def nifti_gzip_truncated(folder):
 
 
 def nifti_huge_header(folder):
-    """A header that claims 32,767^3 voxels (70 TB) over a file of a few bytes (or one that would need
-    terabytes of memory): refused before anything is allocated."""
+    """A header that claims 32,767^3 voxels (70 TB) over a file of a few bytes: refused before
+    anything is allocated."""
     import nibabel as nib
 
     path = folder / "huge.nii"
@@ -385,12 +389,12 @@ def _dicom_series(folder: Path, n: int = 4) -> None:
 
 def npz_random_bytes(folder):
     path = _random_bytes(folder / "noise.npz")
-    return BadInput(["nrsfm", str(path), "--out", str(folder / "shapes.npz")], path.name, "not an NPZ")
+    return BadInput(_nrsfm(path, folder), path.name, "not an NPZ")
 
 
 def npz_truncated(folder):
     path = _cut(_tracks(folder / "tracks_cut.npz", _good_uv(200, 50)), 0.5)
-    return BadInput(["nrsfm", str(path), "--out", str(folder / "shapes.npz")], path.name, "not a readable NPZ")
+    return BadInput(_nrsfm(path, folder), path.name, "not a readable NPZ")
 
 
 def npz_pickled_object(folder):
@@ -403,13 +407,13 @@ def npz_pickled_object(folder):
 def npz_gzip_not_zip(folder):
     path = folder / "tracks.npz"
     path.write_bytes(gzip.compress(b"uv,visible\n1,2\n"))
-    return BadInput(["nrsfm", str(path), "--out", str(folder / "shapes.npz")], path.name, "not an NPZ")
+    return BadInput(_nrsfm(path, folder), path.name, "not an NPZ")
 
 
 def tracks_missing_uv(folder):
     path = folder / "no_uv.npz"
     np.savez(path, xy=np.zeros((10, 5, 2)))
-    return BadInput(["nrsfm", str(path), "--out", str(folder / "shapes.npz")], path.name, "uv")
+    return BadInput(_nrsfm(path, folder), path.name, "uv")
 
 
 def tracks_all_occluded(folder):

@@ -157,10 +157,12 @@ def test_panel_draws_every_section_with_its_operators(bpy, addon):
         operators = [e for e in log if e[0] == "operator"]
         assert {e[1] for e in operators} == {
             "skel.import_meshes", "skel.import_markers", "skel.import_chains",
-            "skel.knee_flexion_sample", "skel.import_shapes", "skel.render_video"}
+            "skel.knee_flexion_sample", "skel.import_shapes", "skel.render_video",
+            "skel.run_mri"}
         markers = [e[2] for e in operators if e[1] == "skel.import_markers"]
         assert markers == ["INVOKE_DEFAULT"] + extra
-        assert {"up_axis", "marker_size", "method", "engine", "views"} <= {
+        assert {"up_axis", "marker_size", "method", "engine", "views", "mri_subject",
+                "mri_template_scan", "mri_template_labels", "mri_out", "mri_mirror"} <= {
             e[1] for e in log if e[0] == "prop"}
 
 

@@ -63,7 +63,6 @@ def test_ten_frame_render_writes_an_mp4_that_moves_and_shows_the_bone(bpy, addon
 
 
 def test_render_refuses_to_overwrite(bpy, addon, tiny_chains, tmp_path):
-    from core.errors import SkelError
 
     batch = importlib.import_module(f"{addon.__name__}.skel_addon.batch")
     out = tmp_path / "knee.mp4"
