@@ -20,6 +20,11 @@ from . import __version__
 from .errors import SkelError
 
 
+def _refuse_existing(path: Path, overwrite: bool) -> None:
+    if path.exists() and not overwrite:
+        raise SkelError("exists already; pass --overwrite to replace it", source=path)
+
+
 def _info(args) -> int:
     from .pipeline.info import describe, format_description
 
@@ -52,8 +57,7 @@ def _correct(args) -> int:
 def _calibrate(args) -> int:
     from .pipeline.cameras import calibrate_sources, write_calibration
 
-    if args.out.exists() and not args.overwrite:   # before the work, not after it
-        raise SkelError("exists already; pass --overwrite to replace it", source=args.out)
+    _refuse_existing(args.out, args.overwrite)       # before the work, not after it
 
     def progress(camera, done, total):
         print(f"\rcalibrate: camera {camera + 1}/{len(args.sources)}, frame {done}/{total}",
@@ -74,8 +78,7 @@ def _match(args) -> int:
     from .pipeline.cameras import load_rig, match, write_matched
     from .pipeline.nrsfm import read_tracks
 
-    if args.out.exists() and not args.overwrite:
-        raise SkelError("exists already; pass --overwrite to replace it", source=args.out)
+    _refuse_existing(args.out, args.overwrite)       # before the work, not after it
     cameras = load_rig(args.rig)
     uv, vis, m = match(read_tracks(args.tracks), cameras, threshold_px=args.threshold,
                        source=args.tracks)
@@ -91,8 +94,7 @@ def _triangulate(args) -> int:
     from .pipeline.cameras import load_rig, match, triangulate, write_points
     from .pipeline.nrsfm import read_tracks
 
-    if args.out.exists() and not args.overwrite:
-        raise SkelError("exists already; pass --overwrite to replace it", source=args.out)
+    _refuse_existing(args.out, args.overwrite)       # before the work, not after it
     cameras = load_rig(args.rig)
     tracks = read_tracks(args.tracks)
     if args.match:
@@ -115,8 +117,7 @@ def _nrsfm(args) -> int:
     k = parse_basis(args.basis)
     if args.max_basis < 1:
         raise SkelError(f"expected at least 1, got {args.max_basis}", field="--max-basis")
-    if args.out.exists() and not args.overwrite:   # before the work, not after it
-        raise SkelError("exists already; pass --overwrite to replace it", source=args.out)
+    _refuse_existing(args.out, args.overwrite)       # before the work, not after it
     tracks = read_tracks(args.tracks)
 
     def progress(done, total):
@@ -170,8 +171,7 @@ def _mri(args) -> int:
     from .io import read_volume
     from .pipeline.mri import STRUCTURES, segment_knee, write_outputs
 
-    if args.out.exists() and not args.overwrite:   # before the work, not after it
-        raise SkelError("exists already; pass --overwrite to replace it", source=args.out)
+    _refuse_existing(args.out, args.overwrite)       # before the work, not after it
     if args.markers is not None and args.markers < 1:
         raise SkelError(f"expected at least 1 marker, got {args.markers}", field="--markers")
     subject = read_volume(args.subject)
@@ -211,8 +211,7 @@ def _track(args) -> int:
             raise SkelError(f"expected at least 1, got {rank}", field="--rank")
     outputs = [args.out] + ([args.overlay] if args.overlay is not None else [])
     for out in outputs:   # before the work, not after it
-        if out.exists() and not args.overwrite:
-            raise SkelError("exists already; pass --overwrite to replace it", source=out)
+        _refuse_existing(out, args.overwrite)
     if args.overlay is not None and args.overlay.suffix.lower() != ".mp4":
         raise SkelError(f"expected an .mp4 file, got {args.overlay.suffix or '(none)'!r}",
                         source=args.overlay)

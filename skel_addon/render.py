@@ -174,17 +174,7 @@ def setup_workbench_video(scene: bpy.types.Scene, filepath: str, *, resolution=(
     if scene.world is None:
         scene.world = bpy.data.worlds.new("Skel world")
     scene.world.color = (0.9, 0.9, 0.92)
-    settings = scene.render.image_settings
-    if hasattr(settings, "media_type"):  # Blender 5.0: choose video before the format
-        settings.media_type = 'VIDEO'
-    settings.file_format = 'FFMPEG'
-    ffmpeg = scene.render.ffmpeg
-    ffmpeg.format = 'MPEG4'
-    ffmpeg.codec = 'H264'
-    ffmpeg.constant_rate_factor = 'HIGH'
-    ffmpeg.gopsize = max(1, round(scene.render.fps / scene.render.fps_base))
-    scene.render.filepath = filepath
-    scene.render.use_file_extension = False
+    setup_video_output(scene, filepath)
 
 
 def render_video(scene: bpy.types.Scene, *, frame_start: int, frame_end: int) -> None:

@@ -74,6 +74,19 @@ def write_npz(path: Path, obj, *, overwrite: bool = False) -> None:
             np.savez(f, **arrays)
 
 
+def write_arrays(path, arrays: dict, *, overwrite: bool = False) -> None:
+    """Plain named arrays (the layouts of TRACKS, SHAPES, POINTS files) to an uncompressed
+    ``.npz``, through a temporary file."""
+    path = Path(path)
+    if path.suffix.lower() != ".npz":
+        raise SkelError(f"unsupported suffix {path.suffix or '(none)'!r}, expected .npz",
+                        source=path)
+    with atomic_path(path, overwrite=overwrite) as tmp:
+        # An open file, not a name: np.savez would append ".npz" to other suffixes.
+        with open(tmp, "wb") as f:
+            np.savez(f, **arrays)
+
+
 def load_arrays(path: Path) -> dict[str, np.ndarray]:
     """Every array of an ``.npz`` archive, never unpickling; a damaged or foreign file, or one
     holding object arrays, is a SkelError naming the file."""

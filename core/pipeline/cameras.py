@@ -27,7 +27,7 @@ from ..cameras.rig import read_rig, write_rig
 from ..cameras.triangulate import Triangulation, check_tracks_for_rig, triangulate
 from ..errors import SkelError
 from ..geometry import fit_rigid
-from ..io.atomic import atomic_path
+from ..io.npz import write_arrays
 from ..nrsfm.homogeneous import HomogeneousResult, homogeneous_factorization
 from ..types import Tracks
 
@@ -119,26 +119,17 @@ def match(tracks: Tracks, cameras, *, threshold_px: float = 3.0, source=None):
     return uv_m, vis_m, m
 
 
-def _save(path, arrays, overwrite):
-    path = Path(path)
-    if path.suffix.lower() != ".npz":
-        raise SkelError(f"unsupported suffix {path.suffix or '(none)'!r}, expected .npz",
-                        source=path)
-    with atomic_path(path, overwrite=overwrite) as tmp:
-        with open(tmp, "wb") as f:
-            np.savez(f, **arrays)
-
-
 def write_matched(path, uv, visible, matching: Matching, *, overwrite: bool = False) -> None:
     """MATCHED.npz (module notes); `skel nrsfm` and `skel triangulate` read it as tracks."""
-    _save(path, {"uv": uv, "visible": visible, "index": matching.index,
-                 "score_px": matching.score_px, "frames": matching.frames}, overwrite)
+    write_arrays(path, {"uv": uv, "visible": visible, "index": matching.index,
+                        "score_px": matching.score_px, "frames": matching.frames},
+                 overwrite=overwrite)
 
 
 def write_points(path, result: Triangulation, *, overwrite: bool = False) -> None:
     """POINTS.npz (module notes)."""
-    _save(path, {"xyz": result.xyz, "reprojection_px": result.reprojection_px,
-                 "n_cameras": result.n_cameras}, overwrite)
+    write_arrays(path, {"xyz": result.xyz, "reprojection_px": result.reprojection_px,
+                        "n_cameras": result.n_cameras}, overwrite=overwrite)
 
 
 def load_rig(path):

@@ -1,4 +1,5 @@
-"""Markers stage: a trial in, corrected bone poses (and knee angles) out, as `skel correct` runs it."""
+"""Markers stage: a trial in, corrected bone poses (and knee angles) out, as `skel correct` runs
+it."""
 
 from __future__ import annotations
 

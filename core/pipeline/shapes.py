@@ -7,13 +7,12 @@ A ground-truth file has the layout of SHAPES.npz (``points``, ``basis``, ``coeff
 
 from __future__ import annotations
 
-import zipfile
 from pathlib import Path
 
 import numpy as np
 
 from ..errors import SkelError
-from ..io.atomic import atomic_path
+from ..io.npz import load_arrays, write_arrays
 from ..types import Shapes
 
 
@@ -21,20 +20,13 @@ def read_shapes(path) -> tuple[Shapes, str]:
     """SHAPES.npz -> (Shapes with ``points (F, P, 3)``, ``basis (K, P, 3)``, ``coeffs (F, K)``,
     the method name). Never unpickles."""
     path = Path(path)
-    if not path.is_file():
-        raise SkelError("no such file", source=path)
-    try:
-        with np.load(path, allow_pickle=False) as data:
-            missing = [k for k in ("points", "basis", "coeffs") if k not in data.files]
-            if missing:
-                raise SkelError(f"expected arrays points, basis and coeffs; {missing} missing "
-                                f"(found {sorted(data.files)})", source=path)
-            arrays = {k: np.asarray(data[k]) for k in ("points", "basis", "coeffs")}
-            method = str(data["method"]) if "method" in data.files else ""
-    except SkelError:
-        raise
-    except (OSError, ValueError, zipfile.BadZipFile, EOFError) as exc:
-        raise SkelError(f"not a readable NPZ file ({exc})", source=path) from None
+    data = load_arrays(path)
+    missing = [k for k in ("points", "basis", "coeffs") if k not in data]
+    if missing:
+        raise SkelError(f"expected arrays points, basis and coeffs; {missing} missing "
+                        f"(found {sorted(data)})", source=path)
+    arrays = {k: np.asarray(data[k]) for k in ("points", "basis", "coeffs")}
+    method = str(data["method"]) if "method" in data else ""
     try:
         return Shapes(arrays["points"], arrays["basis"], arrays["coeffs"]), method
     except SkelError as exc:
@@ -44,14 +36,9 @@ def read_shapes(path) -> tuple[Shapes, str]:
 def write_shapes_npz(path, shapes: Shapes, *, method: str, overwrite: bool = False) -> None:
     """``points``, ``basis``, ``coeffs`` in the SHAPES.npz layout (``method="truth"`` for a
     ground truth), through a temporary file."""
-    path = Path(path)
-    if path.suffix.lower() != ".npz":
-        raise SkelError(f"unsupported suffix {path.suffix or '(none)'!r}, expected .npz",
-                        source=path)
-    with atomic_path(path, overwrite=overwrite) as tmp:
-        with open(tmp, "wb") as f:
-            np.savez(f, points=shapes.points, basis=shapes.basis, coeffs=shapes.coeffs,
-                     method=np.array(method), k=np.array(shapes.k))
+    write_arrays(path, {"points": shapes.points, "basis": shapes.basis, "coeffs": shapes.coeffs,
+                        "method": np.array(method), "k": np.array(shapes.k)},
+                 overwrite=overwrite)
 
 
 def align_to(estimate: Shapes, truth: Shapes) -> Shapes:
