@@ -84,8 +84,11 @@ def test_a_run_killed_while_writing_leaves_the_old_output(tmp_path, signame):
     trial, out = tmp_path / "trial.c3d", tmp_path / "poses.csv"
     _big_trial(trial)
     out.write_text("old results\n")
+    # eight segments on the same markers: a CSV of some 3 million numbers takes seconds to
+    # write, so the signal lands inside the write even on a loaded machine
+    segments = [arg for i in range(8) for arg in ("--segment", f"s{i}=A,B,C")]
     proc = subprocess.Popen([sys.executable, "-m", "core.cli", "correct", str(trial),
-                             "--segment", "s=A,B,C", "--out", str(out), "--overwrite"],
+                             *segments, "--out", str(out), "--overwrite"],
                             stderr=subprocess.PIPE, text=True)
     deadline = time.monotonic() + 120
     while not list(tmp_path.glob(".poses.*.tmp.csv")):

@@ -24,7 +24,7 @@ import numpy as np
 
 from ..errors import SkelError
 from ..geometry import invert_transform, make_transform, transform_points
-from ..io.atomic import atomic_path
+from ..io.npz import write_arrays
 from ..mocap.chain import LINKS, SegmentChain, frame_name
 from ..types import Markers, Mesh, Poses
 
@@ -225,9 +225,7 @@ def write_study(path, study: ChainStudy, *, overwrite: bool = False) -> None:
             arrays[f"mesh/{segment}/{i}/vertices"] = mesh.vertices
             arrays[f"mesh/{segment}/{i}/faces"] = mesh.faces
             arrays[f"mesh/{segment}/{i}/name"] = np.array(mesh.name or f"{segment} {i}")
-    with atomic_path(path, overwrite=overwrite) as tmp:
-        with open(tmp, "wb") as f:
-            np.savez(f, **arrays)
+    write_arrays(path, arrays, overwrite=overwrite)
 
 
 def read_study(path) -> ChainStudy:

@@ -12,6 +12,7 @@ import numpy as np
 from ..errors import SkelError
 from ..geometry import quaternion_from_rotation
 from ..io.atomic import atomic_path
+from ..io.npz import write_arrays
 from ..mocap.correct import bone_poses
 from ..types import Markers, Poses
 from .markers import load_markers
@@ -240,9 +241,7 @@ def write_correction(path, result: Correction, *, overwrite: bool = False) -> No
         arrays.update({f"T_world_{n}": p.matrix for n, p in result.poses.items()})
         arrays.update({f"knee_{k}": v for k, v in result.knee.items()})
         arrays.update({f"forced_{k}": v for k, v in result.forced.items()})
-        with atomic_path(path, overwrite=overwrite) as tmp:
-            with open(tmp, "wb") as f:
-                np.savez(f, **arrays)
+        write_arrays(path, arrays, overwrite=overwrite)
         return
     columns, header = [result.time], ["time_s"]
     for name, poses in result.poses.items():

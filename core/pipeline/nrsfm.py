@@ -15,8 +15,7 @@ from typing import Callable
 import numpy as np
 
 from ..errors import SkelError
-from ..io.atomic import atomic_path
-from ..io.npz import load_arrays, read_npz
+from ..io.npz import load_arrays, read_npz, write_arrays
 from ..nrsfm.common import Reconstruction, check_tracks
 from ..nrsfm.select import KCurve, choose_k
 from ..types import Tracks
@@ -117,10 +116,6 @@ def reconstruct(tracks: Tracks, *, basis: int | None, method: str = "bmm", ks=No
 def write_shapes(path, result: Reconstruction, curve: KCurve | None = None, *,
                  overwrite: bool = False) -> None:
     """Write SHAPES.npz (see the module notes) through a temporary file."""
-    path = Path(path)
-    if path.suffix.lower() != ".npz":
-        raise SkelError(f"unsupported suffix {path.suffix or '(none)'!r}, expected .npz",
-                        source=path)
     arrays = {"points": result.points, "rotations": result.rotations,
               "translations": result.translations, "basis": result.shapes.basis,
               "coeffs": result.shapes.coeffs, "residual_px": np.array(result.residual_px),
@@ -129,9 +124,7 @@ def write_shapes(path, result: Reconstruction, curve: KCurve | None = None, *,
     if curve is not None:
         arrays.update({"k_candidates": curve.ks, "k_heldout_px": curve.heldout_px,
                        "k_train_px": curve.train_px})
-    with atomic_path(path, overwrite=overwrite) as tmp:
-        with open(tmp, "wb") as f:
-            np.savez(f, **arrays)
+    write_arrays(path, arrays, overwrite=overwrite)
 
 
 __all__ = ["read_tracks", "candidate_ks", "reconstruct", "write_shapes", "parse_basis", "METHODS",

@@ -23,6 +23,7 @@ import numpy as np
 
 from ..errors import SkelError
 from ..io.atomic import atomic_path
+from ..io.npz import write_arrays
 from ..track.lk import check_points, track_affine
 from ..track.rank import choose_rank, rank_flow
 
@@ -228,15 +229,10 @@ def track(videos, features, *, rank: int | None, kind=None, window: int = 15,
 
 def write_tracks(path, result: TrackResult, *, overwrite: bool = False) -> None:
     """Write TRACKS.npz (see the module notes) through a temporary file."""
-    path = Path(path)
-    if path.suffix.lower() != ".npz":
-        raise SkelError(f"unsupported suffix {path.suffix or '(none)'!r}, expected .npz",
-                        source=path)
     n_frames = result.uv.shape[1]
-    with atomic_path(path, overwrite=overwrite) as tmp:
-        with open(tmp, "wb") as f:
-            np.savez(f, uv=result.uv, visible=result.visible, kind=result.kind.astype(str),
-                     rank=np.array(result.rank), time=np.arange(n_frames) / result.fps)
+    write_arrays(path, {"uv": result.uv, "visible": result.visible,
+                        "kind": result.kind.astype(str), "rank": np.array(result.rank),
+                        "time": np.arange(n_frames) / result.fps}, overwrite=overwrite)
 
 
 def write_overlay(path, videos, result: TrackResult, *, camera: int = 0,
