@@ -29,6 +29,7 @@ from scipy.spatial import cKDTree
 from common import RESULTS, report
 from core.io import read_volume
 from core.mri.surface import mesh_from_mask
+from core.pipeline.figures import contours
 from core.pipeline.mri import CARTILAGE_OF, STRUCTURES, interface, segment_knee, structure_codes
 from core.types import Volume
 
@@ -163,6 +164,7 @@ def real_dess() -> list[dict]:
                                                      progress=stages(case)))
         femoral = result.thickness.get("femoral_cartilage", {})
         name = f"mri_dess_contours{'_mirrored' if mirror else ''}.png"
+        RESULTS.mkdir(exist_ok=True)
         contours(subject, result.labels, RESULTS / name)
         rows.append({"case": case,
                      "femoral_cartilage_mm3": femoral.get("volume_mm3", float("nan")),
@@ -172,54 +174,6 @@ def real_dess() -> list[dict]:
                      "affine_cost": result.registration["affine_cost"], "seconds": seconds,
                      "peak_rss_gb": peak_rss_gb(), "contours": name})
     return rows
-
-
-def contours(volume: Volume, labels: Volume, path: Path, n: int = 4) -> None:
-    """Sagittal slices through the femoral cartilage with every structure's contour."""
-    import matplotlib
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    data, lab = np.asarray(volume.data, float), np.asarray(labels.data)
-    # the sagittal axis: the voxel axis most aligned with world x (left-right)
-    axis = int(np.argmax(np.abs(np.asarray(volume.affine)[0, :3])))
-    hits = np.flatnonzero(np.moveaxis(lab == 2, axis, 0).any(axis=(1, 2)))
-    picks = np.linspace(hits[0], hits[-1], n + 2)[1:-1].astype(int) if hits.size \
-        else np.linspace(0, data.shape[axis] - 1, n + 2)[1:-1].astype(int)
-    fig, axes = plt.subplots(1, n, figsize=(4 * n, 4.4))
-    colours = {1: "tab:blue", 2: "tab:red", 3: "tab:green", 4: "tab:orange", 5: "tab:purple",
-               6: "tab:pink"}
-    # the other two voxel axes shown as anterior to the right and superior up
-    rest = [a for a in range(3) if a != axis]
-    world = np.asarray(volume.affine)[:3, :3]
-    up = max(rest, key=lambda a: abs(world[2, a]))
-    right = next(a for a in rest if a != up)
-
-    def oriented(plane):                    # plane axes: rest[0], rest[1] -> (up, right)
-        plane = plane if rest.index(up) == 0 else plane.T
-        if world[2, up] < 0:
-            plane = plane[::-1]
-        if world[1, right] < 0:
-            plane = plane[:, ::-1]
-        return plane
-
-    for ax, index in zip(axes, picks):
-        ax.imshow(oriented(np.take(data, index, axis=axis)), cmap="gray", origin="lower",
-                  vmax=np.percentile(data, 99.5))
-        for code, colour in colours.items():
-            mask = oriented(np.take(lab, index, axis=axis) == code)
-            if mask.any():
-                ax.contour(mask.astype(float), levels=[0.5], colors=colour, linewidths=0.8)
-        ax.set_title(f"slice {index}")
-        ax.axis("off")
-    handles = [plt.Line2D([], [], color=c, label=STRUCTURES[k]) for k, c in colours.items()]
-    fig.legend(handles=handles, loc="lower center", ncol=6, frameon=False)
-    fig.tight_layout(rect=(0, 0.06, 1, 1))
-    RESULTS.mkdir(exist_ok=True)
-    tmp = path.with_name(f".{path.name}.tmp.png")
-    fig.savefig(tmp, dpi=110)
-    plt.close(fig)
-    tmp.replace(path)
 
 
 def meshing_speed() -> list[dict]:

@@ -2,14 +2,17 @@
 
     .venv/bin/python sample_scenes/demo.py --out out
 
-For each marker scene: make (or find) the marker file, import it with the add-on's operator, save
-a .blend, and render a short Workbench MP4. Then the figures' videos, with the add-on's `skel
-render` code: out/videos/knee_flexion.mp4 (the Table 1 chains of a flexing knee in the tibia's
-frame, anterior and lateral views side by side, Figure 3) and shoe.mp4, torso.mp4, face.mp4
-(reconstructions in blue over their ground truth in red, Figures 5-8), each with its .blend and
-one frame as PNG; their sample data are cached in out/cache. The extension is built and installed exactly as a user
-gets it (build.py zip -> Blender's own installer), into out/.blender_user so the user's own
-Blender set-up is never touched. Running it again rebuilds and overwrites the outputs.
+First the knee MRI: a phantom subject and template (sample_scenes/knee_mri), segmented by the
+add-on's Segment Knee MRI operator, scored against the phantom's labels, with a contours PNG.
+For each marker scene: make (or find) the marker file, import it with the add-on's operator,
+save a .blend, and render a short Workbench MP4. Then the figures' videos, with the add-on's
+`skel render` code: out/videos/knee_flexion.mp4 (the Table 1 chains of a flexing knee in the
+tibia's frame, anterior and lateral views side by side, Figure 3) and shoe.mp4, torso.mp4,
+face.mp4 (reconstructions in blue over their ground truth in red, Figures 5-8), each with its
+.blend and one frame as PNG; their sample data are cached in out/cache. The extension is built
+and installed exactly as a user gets it (build.py zip -> Blender's own installer), into
+out/.blender_user so the user's own Blender set-up is never touched. Running it again rebuilds
+and overwrites the outputs.
 """
 
 from __future__ import annotations
@@ -214,6 +217,70 @@ def check_video(video: Path, still: Path | None = None) -> str:
     return f"{n} frames {w}x{h}, markers cover {100 * min(shown):.2f}-{100 * max(shown):.2f}%"
 
 
+def make_knee_mri(bpy, stages: Stages, out: Path) -> None:
+    """The MRI stage: the phantom subject and template made by the recipe, segmented through
+    the installed add-on's *Segment Knee MRI* operator (core's pipeline), scored against the
+    phantom's own labels, a contours figure and the .blend with the meshes."""
+    import shutil
+
+    import numpy as np
+
+    from core.io import read_volume, write_volume
+    from core.pipeline.figures import contours
+
+    recipe = tomllib.loads((HERE / "knee_mri" / "scene.toml").read_text(encoding="utf-8"))
+    if recipe["generator"] != "core.synth.mri.knee_phantom":
+        raise DemoError(f"knee_mri: unknown generator {recipe['generator']!r}")
+    folder = out / "knee_mri"
+    folder.mkdir(parents=True, exist_ok=True)
+
+    def generate():
+        from core.synth.mri import knee_phantom
+
+        subject = knee_phantom(seed=recipe["subject_seed"], variant="subject",
+                               scale=recipe["scale"])
+        template = knee_phantom(seed=recipe["template_seed"], variant="template",
+                                scale=recipe["scale"])
+        for name, volume in (("subject.nii.gz", subject.volume),
+                             ("truth_labels.nii.gz", subject.labels),
+                             ("template.nii.gz", template.volume),
+                             ("template_labels.nii.gz", template.labels)):
+            write_volume(folder / name, volume, overwrite=True)
+
+    stages.run("knee_mri: generate the phantom subject and template (core.synth.mri)", generate)
+    segmentation = folder / "segmentation"
+    if segmentation.exists():              # the demo's own output of an earlier run
+        shutil.rmtree(segmentation)
+    fresh_scene(bpy)
+    settings = bpy.context.scene.skel
+    settings.mri_subject = str(folder / "subject.nii.gz")
+    settings.mri_template_scan = str(folder / "template.nii.gz")
+    settings.mri_template_labels = str(folder / "template_labels.nii.gz")
+    settings.mri_out = str(segmentation)
+
+    def segment():
+        try:
+            bpy.ops.skel.run_mri()
+        except RuntimeError as exc:       # the operator's error report
+            raise DemoError(str(exc).strip()) from None
+
+    stages.run("knee_mri: segment with skel.run_mri (registration, bones, cartilage)", segment)
+    labels = read_volume(segmentation / "labels.nii.gz")
+    truth = read_volume(folder / "truth_labels.nii.gz")
+    found, true = np.asarray(labels.data), np.asarray(truth.data)
+    dice = {code: 2 * np.sum((found == code) & (true == code))
+            / max(np.sum(found == code) + np.sum(true == code), 1) for code in range(1, 7)}
+    print("  knee_mri: Dice " + ", ".join(f"{code} {d:.3f}" for code, d in dice.items()),
+          flush=True)
+    figure = folder / "contours.png"
+    stages.run("knee_mri: contours over sagittal slices", contours,
+               read_volume(folder / "subject.nii.gz"), labels, figure)
+    blend = folder / "scene.blend"
+    stages.run(f"knee_mri: save {blend.name}", save_blend, bpy, blend)
+    stages.outputs += [segmentation / "labels.nii.gz", segmentation / "thickness.csv",
+                       figure, blend]
+
+
 def make_scene(bpy, render, stages: Stages, name: str, out: Path) -> None:
     recipe = tomllib.loads((HERE / name / "scene.toml").read_text(encoding="utf-8"))
     spec = recipe.get("render", {})
@@ -282,6 +349,7 @@ def main(argv=None) -> int:
         stages.outputs.append(zip_path)
         bpy = stages.run("start Blender (import bpy)", importlib.import_module, "bpy")
         render = stages.run(f"install {zip_path.name}", install_extension, bpy, zip_path)
+        make_knee_mri(bpy, stages, out)
         for name in SCENES:
             make_scene(bpy, render, stages, name, out)
         for name in VIDEOS:
