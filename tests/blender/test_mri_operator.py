@@ -62,3 +62,19 @@ def test_run_mri_on_bad_input_reports_and_leaves_nothing(bpy, scans, tmp_path):
     settings.mri_out = ""
     with pytest.raises(RuntimeError, match="output folder"):
         bpy.ops.skel.run_mri()
+
+
+def test_esc_stops_the_pipeline_at_its_next_step_and_writes_nothing(bpy, addon, scans,
+                                                                   tmp_path):
+    """The modal operator's worker with the cancel flag set (what Esc does): it stops at the
+    first progress step, says so, and leaves no output folder."""
+    import importlib
+
+    operators = importlib.import_module(f"{addon.__name__}.skel_addon.operators")
+    out = tmp_path / "knee"
+    paths = {"mri_subject": scans["subject"], "mri_template_scan": scans["template"],
+             "mri_template_labels": scans["labels"], "mri_out": out}
+    state = {"cancel": True}
+    operators.SKEL_OT_run_mri._work(paths, False, state)
+    assert state.get("cancelled") and "result" not in state and "error" not in state
+    assert state["done"] == 0 and not out.exists()
