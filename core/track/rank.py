@@ -115,11 +115,15 @@ def low_rank_fill(W: np.ndarray, mask: np.ndarray, rank: int, *, iterations: int
     eye = np.eye(rank)
     scale = float(np.mean(W[mask] ** 2)) or 1.0
     previous = np.inf
+    m, n = W.shape
     for _ in range(iterations):
-        G = np.einsum("mn,mi,mj->nij", M, Q, Q)
+        # the normal matrices sum_m M_mn q_m q_m^T (and over n for Q) as one matrix product
+        # of the mask with the outer products (einsum over three operands is far slower)
+        G = (M.T @ (Q[:, :, None] * Q[:, None, :]).reshape(m, -1)).reshape(n, rank, rank)
         G += (ridge * np.trace(G, axis1=1, axis2=2) / rank + 1e-12)[:, None, None] * eye
         B = np.linalg.solve(G, (Q.T @ known).T[..., None])[..., 0].T
-        G = np.einsum("mn,in,jn->mij", M, B, B)
+        Bt = B.T
+        G = (M @ (Bt[:, :, None] * Bt[:, None, :]).reshape(n, -1)).reshape(m, rank, rank)
         G += (ridge * np.trace(G, axis1=1, axis2=2) / rank + 1e-12)[:, None, None] * eye
         Q = np.linalg.solve(G, (known @ B.T)[..., None])[..., 0]
         cost = float(np.sum(M * (Q @ B - W) ** 2)) / max(M.sum(), 1) / scale
