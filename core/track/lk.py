@@ -78,12 +78,13 @@ def patch_grid(half: int) -> np.ndarray:
 
 def sample(image: np.ndarray, x: np.ndarray, A: np.ndarray, grid: np.ndarray) -> np.ndarray:
     """Bilinear samples (P, n) of ``image`` at ``x[p] + A[p] @ grid`` (cv2.remap; outside the
-    image the border is replicated)."""
+    image the border is replicated); (P, n, k) for an image of k channels."""
     if len(x) == 0:
-        return np.zeros((0, len(grid)), np.float32)
-    coords = x[:, None, :] + np.einsum("pij,nj->pni", A, grid)
-    coords = coords.astype(np.float32)
-    return cv2.remap(image, coords[..., 0], coords[..., 1], cv2.INTER_LINEAR,
+        return np.zeros((0, len(grid)) + image.shape[2:], np.float32)
+    # x + A @ offset, component by component (a broadcast matmul of 2 x 2 matrices is slow)
+    cx = x[:, :1] + (A[:, 0, :1] * grid[:, 0] + A[:, 0, 1:] * grid[:, 1])
+    cy = x[:, 1:] + (A[:, 1, :1] * grid[:, 0] + A[:, 1, 1:] * grid[:, 1])
+    return cv2.remap(image, cx.astype(np.float32), cy.astype(np.float32), cv2.INTER_LINEAR,
                      borderMode=cv2.BORDER_REPLICATE).astype(np.float32)
 
 
@@ -125,9 +126,11 @@ def align(image, gx, gy, template, grid, x, A, *, iterations: int = 8):
     A = np.array(A, dtype=float)
     n = grid.shape[0]
     ones = np.ones((len(x), n, 1))
+    # the image and its derivatives as the channels of one image: one remap per iteration
+    stack = cv2.merge([image, gx, gy])
     for _ in range(iterations):
-        patch = sample(image, x, A, grid)
-        Gx, Gy = sample(gx, x, A, grid), sample(gy, x, A, grid)
+        samples = sample(stack, x, A, grid)
+        patch, Gx, Gy = samples[..., 0], samples[..., 1], samples[..., 2]
         # gain and offset by least squares, then one joint step of all eight parameters
         Ic = patch - patch.mean(axis=1, keepdims=True)
         alpha = (Ic * (template - template.mean(axis=1, keepdims=True))).sum(1) \
@@ -138,8 +141,9 @@ def align(image, gx, gy, template, grid, x, A, *, iterations: int = 8):
         J = np.concatenate([np.stack([a * Gx, a * Gy, a * Gx * grid[:, 0], a * Gx * grid[:, 1],
                                       a * Gy * grid[:, 0], a * Gy * grid[:, 1]], axis=-1),
                             patch[..., None], ones], axis=-1)
-        H = np.einsum("pni,pnj->pij", J, J)
-        g = np.einsum("pni,pn->pi", J, r)
+        Jt = np.swapaxes(J, 1, 2)
+        H = Jt @ J
+        g = (Jt @ r[..., None])[..., 0]
         H += 1e-6 * np.trace(H, axis1=1, axis2=2)[:, None, None] * np.eye(8)
         step = -np.linalg.solve(H, g[..., None])[..., 0]
         x += step[:, :2]
