@@ -234,39 +234,62 @@ def _pyramid(frames: np.ndarray, levels: int) -> list:
 def _samples(images, x, A, grid):
     """Samples (C, F, P, n) of images (C, F, h, w) at x (C, F, P, 2) + A (C, F, P, 2, 2) @ grid."""
     C, F, P = x.shape[:3]
-    coords = (x[..., None, :] + np.swapaxes(A @ grid.T, -1, -2)).astype(np.float32)
+    ox, oy = grid[:, 0], grid[:, 1]
     out = np.empty((C, F, P, len(grid)), np.float32)
     for c in range(C):
         for f in range(F):
-            out[c, f] = cv2.remap(images[c, f], coords[c, f, ..., 0], coords[c, f, ..., 1],
+            # x + A @ offset, component by component and a frame at a time (a broadcast
+            # matmul of 2 x 2 matrices is slow, and arrays of every frame leave the cache)
+            xf, Af = x[c, f], A[c, f]
+            cx = xf[:, :1] + (Af[:, 0, :1] * ox + Af[:, 0, 1:] * oy)
+            cy = xf[:, 1:] + (Af[:, 1, :1] * ox + Af[:, 1, 1:] * oy)
+            out[c, f] = cv2.remap(images[c, f], cx.astype(np.float32), cy.astype(np.float32),
                                   cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
     return out
 
 
-def _terms(images, x, A, template, half):
+def _dot(a, b):
+    """Sum over the last axis of a * b (broadcast)."""
+    return np.einsum("...n,...n->...", a, b)
+
+
+def _terms(images, x, A, template, half, *, chunk: int = 16):
     """Per (c, f, p): the 2 x 2 Gauss-Newton matrix H and gradient e of the brightness cost in
     the displacement (level pixels), with gain and offset eliminated, and the correlation of
-    the warped patch with the template."""
+    the warped patch with the template. ``chunk`` frames at a time, so that the intermediate
+    arrays stay in the cache."""
+    parts = [_chunk_terms(images[:, f:f + chunk], x[:, f:f + chunk], A[:, f:f + chunk],
+                          template, half) for f in range(0, x.shape[1], chunk)]
+    return tuple(np.concatenate(part, axis=1) for part in zip(*parts))
+
+
+def _chunk_terms(images, x, A, template, half):
+    """`_terms` of some frames."""
     side = 2 * half + 3
     S = _samples(images, x, A, patch_grid(half + 1)).reshape(x.shape[:3] + (side, side))
     patch = S[..., 1:-1, 1:-1].reshape(x.shape[:3] + (-1,))
-    gd = np.stack([0.5 * (S[..., 1:-1, 2:] - S[..., 1:-1, :-2]).reshape(patch.shape),
-                   0.5 * (S[..., 2:, 1:-1] - S[..., :-2, 1:-1]).reshape(patch.shape)], axis=-2)
-    # image gradient from the patch's: grad_d I(x + A d) = A^T grad_x I
-    g = np.swapaxes(np.linalg.inv(A).astype(np.float32), -1, -2) @ gd          # (..., 2, n)
+    gdx = 0.5 * (S[..., 1:-1, 2:] - S[..., 1:-1, :-2]).reshape(patch.shape)
+    gdy = 0.5 * (S[..., 2:, 1:-1] - S[..., :-2, 1:-1]).reshape(patch.shape)
+    inv = np.linalg.inv(A).astype(np.float32)
     T = template[:, None]                                                      # (C, 1, P, n)
     Tc = T - T.mean(-1, keepdims=True)
     Ic = patch - patch.mean(-1, keepdims=True)
-    icic = np.maximum((Ic * Ic).sum(-1), 1e-6)
-    alpha = (Ic * Tc).sum(-1) / icic
+    icic = np.maximum(_dot(Ic, Ic), 1e-6)
+    ictc = _dot(Ic, Tc)
+    alpha = ictc / icic
     r = alpha[..., None] * Ic - Tc
-    Jd = alpha[..., None, None] * g
-    # project the gain and offset directions [I - mean, 1] out of the displacement Jacobian
-    Jd = Jd - Jd.mean(axis=-1, keepdims=True)
-    Jd = Jd - ((Jd @ Ic[..., None]) / icic[..., None, None]) * Ic[..., None, :]
-    H = Jd @ np.swapaxes(Jd, -1, -2)
-    e = (Jd @ r[..., None])[..., 0]
-    corr = (Ic * Tc).sum(-1) / np.sqrt(icic * np.maximum((Tc * Tc).sum(-1), 1e-6))
+    Jd = []
+    for i in range(2):
+        # image gradient from the patch's: grad_d I(x + A d) = A^T grad_x I
+        j = alpha[..., None] * (inv[..., 0, i, None] * gdx + inv[..., 1, i, None] * gdy)
+        # project the gain and offset directions [I - mean, 1] out of the displacement Jacobian
+        j = j - j.mean(axis=-1, keepdims=True)
+        Jd.append(j - (_dot(j, Ic) / icic)[..., None] * Ic)
+    hxy = _dot(Jd[0], Jd[1])
+    H = np.stack([_dot(Jd[0], Jd[0]), hxy, hxy, _dot(Jd[1], Jd[1])], axis=-1)
+    H = H.reshape(H.shape[:-1] + (2, 2))
+    e = np.stack([_dot(Jd[0], r), _dot(Jd[1], r)], axis=-1)
+    corr = ictc / np.sqrt(icic * np.maximum(_dot(Tc, Tc), 1e-6))
     return H.astype(float), e.astype(float), corr
 
 
