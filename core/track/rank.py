@@ -115,17 +115,21 @@ def low_rank_fill(W: np.ndarray, mask: np.ndarray, rank: int, *, iterations: int
     eye = np.eye(rank)
     scale = float(np.mean(W[mask] ** 2)) or 1.0
     previous = np.inf
-    m, n = W.shape
+    n = W.shape[1]
+    # rows with the same mask share the normal matrix of their row of Q (the x and y rows of a
+    # frame always; the frames where the same features are known): one inverse per pattern
+    patterns, which = np.unique(mask, axis=0, return_inverse=True)
+    Mu = patterns.astype(float)
     for _ in range(iterations):
         # the normal matrices sum_m M_mn q_m q_m^T (and over n for Q) as one matrix product
         # of the mask with the outer products (einsum over three operands is far slower)
-        G = (M.T @ (Q[:, :, None] * Q[:, None, :]).reshape(m, -1)).reshape(n, rank, rank)
+        G = (M.T @ (Q[:, :, None] * Q[:, None, :]).reshape(len(Q), -1)).reshape(n, rank, rank)
         G += (ridge * np.trace(G, axis1=1, axis2=2) / rank + 1e-12)[:, None, None] * eye
         B = np.linalg.solve(G, (Q.T @ known).T[..., None])[..., 0].T
         Bt = B.T
-        G = (M @ (Bt[:, :, None] * Bt[:, None, :]).reshape(n, -1)).reshape(m, rank, rank)
+        G = (Mu @ (Bt[:, :, None] * Bt[:, None, :]).reshape(n, -1)).reshape(-1, rank, rank)
         G += (ridge * np.trace(G, axis1=1, axis2=2) / rank + 1e-12)[:, None, None] * eye
-        Q = np.linalg.solve(G, (known @ B.T)[..., None])[..., 0]
+        Q = np.einsum("mij,mj->mi", np.linalg.inv(G)[which], known @ Bt)
         cost = float(np.sum(M * (Q @ B - W) ** 2)) / max(M.sum(), 1) / scale
         if previous - cost < tol * cost:
             break
