@@ -51,7 +51,6 @@ import cv2
 import numpy as np
 
 from ..errors import SkelError
-from .lk import patch_grid
 
 
 @dataclass(frozen=True)
@@ -235,20 +234,27 @@ def _pyramid(frames: np.ndarray, levels: int) -> list:
     return pyr
 
 
-def _samples(images, x, A, grid):
-    """Samples (C, F, P, n) of images (C, F, h, w) at x (C, F, P, 2) + A (C, F, P, 2, 2) @ grid."""
+def _samples(images, x, A, half):
+    """Samples (C, F, P, n) of images (C, F, h, w) at x (C, F, P, 2) + A (C, F, P, 2, 2) @ d
+    for the offsets d of a (2 half + 1)^2 patch (x fastest, as `core.track.lk.patch_grid`)."""
     C, F, P = x.shape[:3]
-    ox, oy = grid[:, 0], grid[:, 1]
-    out = np.empty((C, F, P, len(grid)), np.float32)
+    # x + A @ d, the grid being separable: a term per row of the patch plus one per column
+    # (a broadcast matmul of 2 x 2 matrices is slow; `_terms` passes a few frames at a time,
+    # so that these arrays stay in the cache)
+    o = np.arange(-half, half + 1, dtype=float)
+    side = len(o)
+    cx = np.empty((C, F, P, side, side), np.float32)
+    cy = np.empty_like(cx)
+    for out, i in ((cx, 0), (cy, 1)):
+        rows = x[..., i, None] + A[..., i, 1, None] * o                          # (C, F, P, side)
+        np.add(rows[..., :, None], (A[..., i, 0, None] * o)[..., None, :], out=out,
+               casting="unsafe")
+    cx, cy = cx.reshape(C, F, P, -1), cy.reshape(C, F, P, -1)
+    out = np.empty((C, F, P, side * side), np.float32)
     for c in range(C):
         for f in range(F):
-            # x + A @ offset, component by component and a frame at a time (a broadcast
-            # matmul of 2 x 2 matrices is slow, and arrays of every frame leave the cache)
-            xf, Af = x[c, f], A[c, f]
-            cx = xf[:, :1] + (Af[:, 0, :1] * ox + Af[:, 0, 1:] * oy)
-            cy = xf[:, 1:] + (Af[:, 1, :1] * ox + Af[:, 1, 1:] * oy)
-            out[c, f] = cv2.remap(images[c, f], cx.astype(np.float32), cy.astype(np.float32),
-                                  cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
+            out[c, f] = cv2.remap(images[c, f], cx[c, f], cy[c, f], cv2.INTER_LINEAR,
+                                  borderMode=cv2.BORDER_REPLICATE)
     return out
 
 
@@ -270,11 +276,10 @@ def _terms(images, x, A, template, half, *, chunk: int = 16):
 def _chunk_terms(images, x, A, template, half):
     """`_terms` of some frames."""
     side = 2 * half + 3
-    S = _samples(images, x, A, patch_grid(half + 1)).reshape(x.shape[:3] + (side, side))
+    S = _samples(images, x, A, half + 1).reshape(x.shape[:3] + (side, side))
     patch = S[..., 1:-1, 1:-1].reshape(x.shape[:3] + (-1,))
     gdx = 0.5 * (S[..., 1:-1, 2:] - S[..., 1:-1, :-2]).reshape(patch.shape)
     gdy = 0.5 * (S[..., 2:, 1:-1] - S[..., :-2, 1:-1]).reshape(patch.shape)
-    inv = np.linalg.inv(A).astype(np.float32)
     T = template[:, None]                                                      # (C, 1, P, n)
     Tc = T - T.mean(-1, keepdims=True)
     Ic = patch - patch.mean(-1, keepdims=True)
@@ -282,19 +287,23 @@ def _chunk_terms(images, x, A, template, half):
     ictc = _dot(Ic, Tc)
     alpha = ictc / icic
     r = alpha[..., None] * Ic - Tc
-    Jd = []
-    for i in range(2):
-        # image gradient from the patch's: grad_d I(x + A d) = A^T grad_x I
-        j = alpha[..., None] * (inv[..., 0, i, None] * gdx + inv[..., 1, i, None] * gdy)
-        # project the gain and offset directions [I - mean, 1] out of the displacement Jacobian
-        j = j - j.mean(axis=-1, keepdims=True)
-        Jd.append(j - (_dot(j, Ic) / icic)[..., None] * Ic)
-    hxy = _dot(Jd[0], Jd[1])
-    H = np.stack([_dot(Jd[0], Jd[0]), hxy, hxy, _dot(Jd[1], Jd[1])], axis=-1)
-    H = H.reshape(H.shape[:-1] + (2, 2))
-    e = np.stack([_dot(Jd[0], r), _dot(Jd[1], r)], axis=-1)
+    # project the gain and offset directions [I - mean, 1] out of the patch's gradients
+    # (linear, so it commutes with the warp and the gain applied below)
+    for gd in (gdx, gdy):
+        gd -= gd.mean(axis=-1, keepdims=True)
+        gd -= (_dot(gd, Ic) / icic)[..., None] * Ic
+    gxy = _dot(gdx, gdy).astype(float)
+    M = np.stack([_dot(gdx, gdx).astype(float), gxy, gxy, _dot(gdy, gdy).astype(float)],
+                 axis=-1).reshape(gxy.shape + (2, 2))
+    m = np.stack([_dot(gdx, r), _dot(gdy, r)], axis=-1).astype(float)
+    # image gradient from the patch's: grad_d I(x + A d) = A^T grad_x I, so the displacement
+    # Jacobian is alpha A^-T (projected patch gradients)
+    inv = np.linalg.inv(A)
+    a = alpha.astype(float)
+    H = (a * a)[..., None, None] * (np.swapaxes(inv, -1, -2) @ M @ inv)
+    e = a[..., None] * (np.swapaxes(inv, -1, -2) @ m[..., None])[..., 0]
     corr = ictc / np.sqrt(icic * np.maximum(_dot(Tc, Tc), 1e-6))
-    return H.astype(float), e.astype(float), corr
+    return H, e, corr
 
 
 def _warps(Q, G):
@@ -462,7 +471,7 @@ def rank_flow(frames, x0, tracks, known, free, *, rank: int, window: int = 11,
     pyr = _pyramid(frames, levels)
     eye = np.broadcast_to(np.eye(2), (C, 1, P, 2, 2))
     templates = [_samples(pyr[level][:, :1], x0[:, None] / 2.0 ** level, eye,
-                          patch_grid(half))[:, 0] for level in range(levels)]
+                          half)[:, 0] for level in range(levels)]
 
     def terms(level, threshold):
         s = 2.0 ** level
