@@ -51,7 +51,6 @@ import cv2
 import numpy as np
 
 from ..errors import SkelError
-from .lk import patch_grid
 
 
 @dataclass(frozen=True)
@@ -115,13 +114,21 @@ def low_rank_fill(W: np.ndarray, mask: np.ndarray, rank: int, *, iterations: int
     eye = np.eye(rank)
     scale = float(np.mean(W[mask] ** 2)) or 1.0
     previous = np.inf
+    n = W.shape[1]
+    # rows with the same mask share the normal matrix of their row of Q (the x and y rows of a
+    # frame always; the frames where the same features are known): one inverse per pattern
+    patterns, which = np.unique(mask, axis=0, return_inverse=True)
+    Mu = patterns.astype(float)
     for _ in range(iterations):
-        G = np.einsum("mn,mi,mj->nij", M, Q, Q)
+        # the normal matrices sum_m M_mn q_m q_m^T (and over n for Q) as one matrix product
+        # of the mask with the outer products (einsum over three operands is far slower)
+        G = (M.T @ (Q[:, :, None] * Q[:, None, :]).reshape(len(Q), -1)).reshape(n, rank, rank)
         G += (ridge * np.trace(G, axis1=1, axis2=2) / rank + 1e-12)[:, None, None] * eye
         B = np.linalg.solve(G, (Q.T @ known).T[..., None])[..., 0].T
-        G = np.einsum("mn,in,jn->mij", M, B, B)
+        Bt = B.T
+        G = (Mu @ (Bt[:, :, None] * Bt[:, None, :]).reshape(n, -1)).reshape(-1, rank, rank)
         G += (ridge * np.trace(G, axis1=1, axis2=2) / rank + 1e-12)[:, None, None] * eye
-        Q = np.linalg.solve(G, (known @ B.T)[..., None])[..., 0]
+        Q = np.einsum("mij,mj->mi", np.linalg.inv(G)[which], known @ Bt)
         cost = float(np.sum(M * (Q @ B - W) ** 2)) / max(M.sum(), 1) / scale
         if previous - cost < tol * cost:
             break
@@ -227,43 +234,76 @@ def _pyramid(frames: np.ndarray, levels: int) -> list:
     return pyr
 
 
-def _samples(images, x, A, grid):
-    """Samples (C, F, P, n) of images (C, F, h, w) at x (C, F, P, 2) + A (C, F, P, 2, 2) @ grid."""
+def _samples(images, x, A, half):
+    """Samples (C, F, P, n) of images (C, F, h, w) at x (C, F, P, 2) + A (C, F, P, 2, 2) @ d
+    for the offsets d of a (2 half + 1)^2 patch (x fastest, as `core.track.lk.patch_grid`)."""
     C, F, P = x.shape[:3]
-    coords = (x[..., None, :] + np.swapaxes(A @ grid.T, -1, -2)).astype(np.float32)
-    out = np.empty((C, F, P, len(grid)), np.float32)
+    # x + A @ d, the grid being separable: a term per row of the patch plus one per column
+    # (a broadcast matmul of 2 x 2 matrices is slow; `_terms` passes a few frames at a time,
+    # so that these arrays stay in the cache)
+    o = np.arange(-half, half + 1, dtype=float)
+    side = len(o)
+    cx = np.empty((C, F, P, side, side), np.float32)
+    cy = np.empty_like(cx)
+    for out, i in ((cx, 0), (cy, 1)):
+        rows = x[..., i, None] + A[..., i, 1, None] * o                          # (C, F, P, side)
+        np.add(rows[..., :, None], (A[..., i, 0, None] * o)[..., None, :], out=out,
+               casting="unsafe")
+    cx, cy = cx.reshape(C, F, P, -1), cy.reshape(C, F, P, -1)
+    out = np.empty((C, F, P, side * side), np.float32)
     for c in range(C):
         for f in range(F):
-            out[c, f] = cv2.remap(images[c, f], coords[c, f, ..., 0], coords[c, f, ..., 1],
-                                  cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
+            out[c, f] = cv2.remap(images[c, f], cx[c, f], cy[c, f], cv2.INTER_LINEAR,
+                                  borderMode=cv2.BORDER_REPLICATE)
     return out
 
 
-def _terms(images, x, A, template, half):
+def _dot(a, b):
+    """Sum over the last axis of a * b (broadcast)."""
+    return np.einsum("...n,...n->...", a, b)
+
+
+def _terms(images, x, A, template, half, *, chunk: int = 16):
     """Per (c, f, p): the 2 x 2 Gauss-Newton matrix H and gradient e of the brightness cost in
     the displacement (level pixels), with gain and offset eliminated, and the correlation of
-    the warped patch with the template."""
+    the warped patch with the template. ``chunk`` frames at a time, so that the intermediate
+    arrays stay in the cache."""
+    parts = [_chunk_terms(images[:, f:f + chunk], x[:, f:f + chunk], A[:, f:f + chunk],
+                          template, half) for f in range(0, x.shape[1], chunk)]
+    return tuple(np.concatenate(part, axis=1) for part in zip(*parts))
+
+
+def _chunk_terms(images, x, A, template, half):
+    """`_terms` of some frames."""
     side = 2 * half + 3
-    S = _samples(images, x, A, patch_grid(half + 1)).reshape(x.shape[:3] + (side, side))
+    S = _samples(images, x, A, half + 1).reshape(x.shape[:3] + (side, side))
     patch = S[..., 1:-1, 1:-1].reshape(x.shape[:3] + (-1,))
-    gd = np.stack([0.5 * (S[..., 1:-1, 2:] - S[..., 1:-1, :-2]).reshape(patch.shape),
-                   0.5 * (S[..., 2:, 1:-1] - S[..., :-2, 1:-1]).reshape(patch.shape)], axis=-2)
-    # image gradient from the patch's: grad_d I(x + A d) = A^T grad_x I
-    g = np.swapaxes(np.linalg.inv(A).astype(np.float32), -1, -2) @ gd          # (..., 2, n)
+    gdx = 0.5 * (S[..., 1:-1, 2:] - S[..., 1:-1, :-2]).reshape(patch.shape)
+    gdy = 0.5 * (S[..., 2:, 1:-1] - S[..., :-2, 1:-1]).reshape(patch.shape)
     T = template[:, None]                                                      # (C, 1, P, n)
     Tc = T - T.mean(-1, keepdims=True)
     Ic = patch - patch.mean(-1, keepdims=True)
-    icic = np.maximum((Ic * Ic).sum(-1), 1e-6)
-    alpha = (Ic * Tc).sum(-1) / icic
+    icic = np.maximum(_dot(Ic, Ic), 1e-6)
+    ictc = _dot(Ic, Tc)
+    alpha = ictc / icic
     r = alpha[..., None] * Ic - Tc
-    Jd = alpha[..., None, None] * g
-    # project the gain and offset directions [I - mean, 1] out of the displacement Jacobian
-    Jd = Jd - Jd.mean(axis=-1, keepdims=True)
-    Jd = Jd - ((Jd @ Ic[..., None]) / icic[..., None, None]) * Ic[..., None, :]
-    H = Jd @ np.swapaxes(Jd, -1, -2)
-    e = (Jd @ r[..., None])[..., 0]
-    corr = (Ic * Tc).sum(-1) / np.sqrt(icic * np.maximum((Tc * Tc).sum(-1), 1e-6))
-    return H.astype(float), e.astype(float), corr
+    # project the gain and offset directions [I - mean, 1] out of the patch's gradients
+    # (linear, so it commutes with the warp and the gain applied below)
+    for gd in (gdx, gdy):
+        gd -= gd.mean(axis=-1, keepdims=True)
+        gd -= (_dot(gd, Ic) / icic)[..., None] * Ic
+    gxy = _dot(gdx, gdy).astype(float)
+    M = np.stack([_dot(gdx, gdx).astype(float), gxy, gxy, _dot(gdy, gdy).astype(float)],
+                 axis=-1).reshape(gxy.shape + (2, 2))
+    m = np.stack([_dot(gdx, r), _dot(gdy, r)], axis=-1).astype(float)
+    # image gradient from the patch's: grad_d I(x + A d) = A^T grad_x I, so the displacement
+    # Jacobian is alpha A^-T (projected patch gradients)
+    inv = np.linalg.inv(A)
+    a = alpha.astype(float)
+    H = (a * a)[..., None, None] * (np.swapaxes(inv, -1, -2) @ M @ inv)
+    e = a[..., None] * (np.swapaxes(inv, -1, -2) @ m[..., None])[..., 0]
+    corr = ictc / np.sqrt(icic * np.maximum(_dot(Tc, Tc), 1e-6))
+    return H, e, corr
 
 
 def _warps(Q, G):
@@ -431,7 +471,7 @@ def rank_flow(frames, x0, tracks, known, free, *, rank: int, window: int = 11,
     pyr = _pyramid(frames, levels)
     eye = np.broadcast_to(np.eye(2), (C, 1, P, 2, 2))
     templates = [_samples(pyr[level][:, :1], x0[:, None] / 2.0 ** level, eye,
-                          patch_grid(half))[:, 0] for level in range(levels)]
+                          half)[:, 0] for level in range(levels)]
 
     def terms(level, threshold):
         s = 2.0 ** level
