@@ -92,6 +92,18 @@ _MATERIALS = {ESTIMATE_RGBA: "Skel estimate", CARTILAGE_RGBA: "Skel estimate car
               TRUTH_RGBA: "Skel truth"}
 
 
+def _keyed_empty(name: str, collection, parent, display: str, segment: str):
+    """An empty of a segment's chain, posed by quaternion keys."""
+    obj = bpy.data.objects.new(name, None)
+    collection.objects.link(obj)
+    obj.parent = parent
+    obj.empty_display_type = display
+    obj.empty_display_size = LINK_DISPLAY_SIZE_M
+    obj.rotation_mode = 'QUATERNION'
+    obj["skel_segment"] = segment
+    return obj
+
+
 def _mesh_object(name: str, mesh, collection, parent, color) -> bpy.types.Object:
     data = bpy.data.meshes.new(name)
     vertices = np.asarray(mesh.vertices, dtype=np.float64) / MM_PER_M
@@ -160,14 +172,9 @@ def build_chain_study(scene: bpy.types.Scene, study, *, name: str | None = None,
             # From the lab inwards: the last link of Table 1 hangs from the root.
             for k in reversed(range(len(chain0.links))):
                 link_name, _ = chain0.links[k]
-                obj = bpy.data.objects.new(link_object_name(segment, link_name), None)
+                obj = _keyed_empty(link_object_name(segment, link_name), collection, parent,
+                                   'ARROWS', segment)
                 objects.append(obj)
-                collection.objects.link(obj)
-                obj.parent = parent
-                obj.empty_display_type = 'ARROWS'
-                obj.empty_display_size = LINK_DISPLAY_SIZE_M
-                obj.rotation_mode = 'QUATERNION'
-                obj["skel_segment"] = segment
                 obj["skel_link"] = k
                 obj["skel_link_name"] = link_name
                 obj["skel_actions"] = {}
@@ -195,14 +202,9 @@ def build_chain_study(scene: bpy.types.Scene, study, *, name: str | None = None,
                 objects.append(obj)
                 meshes.append(obj.data)
             if with_truth and segment in study.truth:
-                truth = bpy.data.objects.new(f"{segment}: truth", None)
+                truth = _keyed_empty(f"{segment}: truth", collection, root, 'PLAIN_AXES',
+                                     segment)
                 objects.append(truth)
-                collection.objects.link(truth)
-                truth.parent = root
-                truth.empty_display_type = 'PLAIN_AXES'
-                truth.empty_display_size = LINK_DISPLAY_SIZE_M
-                truth.rotation_mode = 'QUATERNION'
-                truth["skel_segment"] = segment
                 truth["skel_truth"] = True
                 _key_poses(truth_keyer.new_fcurve_fn(truth), frames, study.truth[segment],
                            constant=False, group=truth.name, interpolation=interpolation)
