@@ -157,14 +157,15 @@ def _addon_package():
 
 
 def _render(args) -> int:
-    # bpy only here: users of core alone need not have Blender.
-    try:
-        import bpy
-    except ImportError as exc:
-        raise SkelError(f"needs Blender's Python module: pip install bpy (the version of your "
-                        f"Blender, for Python 3.11), or run blender -b -P skel_addon/batch.py "
-                        f"-- ... ({exc})", field="render") from None
-    return _addon_package().run(args, bpy)
+    # core never imports bpy: the add-on's batch module does; here only a clear error when the
+    # module is missing (users of core alone need not have Blender).
+    import importlib.util
+
+    if importlib.util.find_spec("bpy") is None:
+        raise SkelError("needs Blender's Python module: pip install bpy (the version of your "
+                        "Blender, for Python 3.11), or run blender -b -P skel_addon/batch.py "
+                        "-- ...", field="render")
+    return _addon_package().run(args)
 
 
 def _mri(args) -> int:

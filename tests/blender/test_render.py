@@ -99,3 +99,14 @@ def test_render_operator_writes_the_video_of_the_scene(bpy, tiny_chains, tmp_pat
     assert bpy.ops.skel.render_video(filepath=str(out)) == {'FINISHED'}
     frames = read_frames(out)
     assert len(frames) == 3 and blue_fraction(frames[1]) > 0.02
+
+
+def test_skel_render_from_the_command_line(bpy, addon, tiny_chains, tmp_path, capsys):
+    """`skel render` (core.cli, which never imports bpy itself) drives the add-on's batch
+    renderer and writes the video and its .blend."""
+    from core.cli import main
+
+    out = tmp_path / "cli.mp4"
+    assert main(["render", str(tiny_chains), "--out", str(out), "--frames", "1-3",
+                 "--size", "160x120"]) == 0
+    assert read_frames(out).shape[0] == 3 and out.with_suffix(".blend").is_file()
