@@ -30,6 +30,7 @@ from ..geometry import fit_rigid
 from ..io.npz import write_arrays
 from ..nrsfm.homogeneous import HomogeneousResult, homogeneous_factorization
 from ..types import Tracks
+from .track import read_video
 
 IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg", ".bmp", ".tif", ".tiff")
 
@@ -51,19 +52,8 @@ def read_frames(source) -> list[np.ndarray]:
         return frames
     if not source.is_file():
         raise SkelError("no such file or folder", source=source)
-    video = cv2.VideoCapture(str(source))
-    frames = []
-    try:
-        while True:
-            ok, img = video.read()
-            if not ok:
-                break
-            frames.append(cv2.cvtColor(img, cv2.COLOR_BGR2GRAY))
-    finally:
-        video.release()
-    if not frames:
-        raise SkelError("not a readable video (no frames decoded)", source=source)
-    return frames
+    frames, _ = read_video(source)      # the tracking stage's reader: truncation checked too
+    return list(frames)
 
 
 def calibrate_sources(sources, board_spec: str, *, origin_frame: int | None = None,
