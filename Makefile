@@ -32,7 +32,7 @@ test: $(STAMP)
 	$(PY) -m pytest $(PYTEST_ARGS)
 
 demo: $(STAMP)
-	$(PY) sample_scenes/demo.py --out $(OUT)
+	$(VENV)/bin/skel demo --out $(OUT)
 
 bench: $(STAMP)
 	$(PY) bench/run_all.py

@@ -30,37 +30,18 @@ from common import RESULTS, report
 from core.io import read_volume
 from core.mri.surface import mesh_from_mask
 from core.pipeline.figures import contours
-from core.pipeline.mri import CARTILAGE_OF, STRUCTURES, interface, segment_knee, structure_codes
+from core.pipeline.mri import CARTILAGE_OF, STRUCTURES, segment_knee
+from core.pipeline.study import mri as study_mri
 from core.types import Volume
 
 DATA = Path(os.environ.get("SKEL_DATA", Path(__file__).resolve().parents[2] / "shared" / "data"))
 OAI = DATA / "knee_labels_oai"
 TARGETS = {"bone Dice": 0.97, "cartilage Dice": 0.85, "thickness error mm": 0.2}
-PYKNEER = {"volume_mm3": 8716.0, "mean_mm": 1.93}
+PYKNEER = study_mri.PYKNEER
 
 
 def oai_labels(name: str) -> Volume:
-    """An OAI label map, lesion codes (7-9, inside bones) given to the nearest structure."""
-    return structure_codes(read_volume(OAI / f"{name}_labels.nii.gz"))
-
-
-def dice(a: np.ndarray, b: np.ndarray) -> float:
-    total = np.count_nonzero(a) + np.count_nonzero(b)
-    return 2.0 * np.count_nonzero(a & b) / total if total else float("nan")
-
-
-def surface_distance(a, b) -> float:
-    """Mean symmetric vertex-to-nearest-vertex distance between two meshes, mm."""
-    ab, _ = cKDTree(b.vertices).query(a.vertices)
-    ba, _ = cKDTree(a.vertices).query(b.vertices)
-    return float((ab.sum() + ba.sum()) / (len(ab) + len(ba)))
-
-
-def true_thickness(labels: Volume, bone: int, cartilage: int) -> float:
-    data = np.asarray(labels.data)
-    mesh = mesh_from_mask(data == bone, labels.affine)
-    _, _, thickness = interface(mesh, data == cartilage, labels)
-    return float(thickness.mean())
+    return study_mri.oai_labels(DATA, name)
 
 
 def peak_rss_gb() -> float:
@@ -68,28 +49,9 @@ def peak_rss_gb() -> float:
 
 
 def score(case: str, result, truth: Volume, seconds: float) -> list[dict]:
-    estimate = np.asarray(result.labels.data)
-    expected = np.asarray(truth.data)
-    rows = []
-    for code, name in STRUCTURES.items():
-        row = {"case": case, "structure": name,
-               "dice": dice(estimate == code, expected == code)}
-        if code in CARTILAGE_OF and name in result.meshes:
-            row["surface_mm"] = surface_distance(result.meshes[name],
-                                                 mesh_from_mask(expected == code, truth.affine))
-        else:
-            row["surface_mm"] = float("nan")
-        if code in CARTILAGE_OF.values() and name in result.thickness:
-            bone = next(b for b, c in CARTILAGE_OF.items() if c == code)
-            row["thickness_mm"] = result.thickness[name]["mean_mm"]
-            row["thickness_error_mm"] = abs(row["thickness_mm"]
-                                            - true_thickness(truth, bone, code))
-        else:
-            row["thickness_mm"] = row["thickness_error_mm"] = float("nan")
-        row["seconds"] = seconds
-        row["peak_rss_gb"] = peak_rss_gb()
-        rows.append(row)
-    return rows
+    rows = study_mri.score(result.labels, result.meshes, result.thickness, truth)
+    return [{"case": case, **{k: v for k, v in row.items() if k != "true_thickness_mm"},
+             "seconds": seconds, "peak_rss_gb": peak_rss_gb()} for row in rows]
 
 
 #: Seconds per pipeline step of every case run, filled by `stages`.

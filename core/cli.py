@@ -168,6 +168,17 @@ def _render(args) -> int:
     return _addon_package().run(args)
 
 
+def _demo(args) -> int:
+    # The demo drives Blender and the sample scenes of a checkout: it runs as its own script.
+    import subprocess
+
+    script = Path(__file__).resolve().parents[1] / "sample_scenes" / "demo.py"
+    if not script.is_file():
+        raise SkelError("needs a Skel checkout (installed with pip install -e): "
+                        f"{script} not found", field="demo")
+    return subprocess.run([sys.executable, str(script), "--out", str(args.out)]).returncode
+
+
 def _mri(args) -> int:
     from .io import read_volume
     from .pipeline.mri import STRUCTURES, segment_knee, write_outputs
@@ -334,6 +345,18 @@ def build_parser() -> argparse.ArgumentParser:
     add_render_arguments(render)
     render.set_defaults(func=_render)
 
+    demo = commands.add_parser(
+        "demo", help="the whole study on the sample scenes and real data, with a report",
+        description="Run every stage on the sample scenes and on the real data in "
+                    "../shared/data (or SKEL_DATA): MRI -> meshes, markers -> corrected bone "
+                    "motion and knee angles, video -> tracks -> 3D shapes, Blender videos; "
+                    "write OUT/report.html and OUT/report.md with the paper's Tables 2-4. "
+                    "Stages that are up to date in OUT are reused. Needs a Skel checkout and "
+                    "the bpy module.")
+    demo.add_argument("--out", type=Path, default=Path("out"), metavar="DIR",
+                      help="output folder (default: out)")
+    demo.set_defaults(func=_demo)
+
     nrsfm = commands.add_parser(
         "nrsfm", help="non-rigid 3D shapes from image tracks",
         description="Non-rigid structure from motion: the 3D shape of every frame as a "
@@ -394,8 +417,8 @@ def build_parser() -> argparse.ArgumentParser:
                     "knee MRI, by registering a labelled template scan (elastic), region "
                     "growing the bones, and finding each cartilage's outer edge under a "
                     "Gaussian prior from the template. Writes DIR/labels.nii.gz (OAI codes 1-6),"
-                    " a PLY and an STL per structure, thickness.csv, markers.csv (gadolinium "
-                    "skin markers) and registration.json.")
+                    " a PLY and an STL per structure, thickness.csv, thickness_maps.npz, "
+                    "markers.csv (gadolinium skin markers) and registration.json.")
     mri.add_argument("subject", type=Path, metavar="SUBJECT",
                      help="the subject's scan: DICOM folder, NIfTI or a Skel Volume NPZ")
     mri.add_argument("--template-scan", type=Path, required=True, metavar="T",

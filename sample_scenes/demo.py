@@ -1,18 +1,25 @@
-"""The sample scenes end to end, through the installed Blender extension, headless.
+"""The whole study end to end: sample scenes, the real data, Blender videos and the report.
 
-    .venv/bin/python sample_scenes/demo.py --out out
+    .venv/bin/python sample_scenes/demo.py --out out        (or: make demo, skel demo --out out)
 
-First the knee MRI: a phantom subject and template (sample_scenes/knee_mri), segmented by the
-add-on's Segment Knee MRI operator, scored against the phantom's labels, with a contours PNG.
-For each marker scene: make (or find) the marker file, import it with the add-on's operator,
-save a .blend, and render a short Workbench MP4. Then the figures' videos, with the add-on's
-`skel render` code: out/videos/knee_flexion.mp4 (the Table 1 chains of a flexing knee in the
-tibia's frame, anterior and lateral views side by side, Figure 3) and shoe.mp4, torso.mp4,
-face.mp4 (reconstructions in blue over their ground truth in red, Figures 5-8), each with its
-.blend and one frame as PNG; their sample data are cached in out/cache. The extension is built
-and installed exactly as a user gets it (build.py zip -> Blender's own installer), into
-out/.blender_user so the user's own Blender set-up is never touched. Running it again rebuilds
-and overwrites the outputs.
+Stages, in order, each with a progress line or bar:
+- the knee MRI phantom (sample_scenes/knee_mri) segmented by the installed add-on's *Segment
+  Knee MRI* operator, scored against the phantom's labels; the real DESS knee of ../shared/data;
+- Table 3 (20 gait data sets with skin artefact), the real skin artefact with bone pins, knee
+  angles over the gait cycle through the Table 1 chain;
+- Table 2 (the face, two uncalibrated cameras), error against K, Table 4 (the shoe, calibrated
+  cameras), video -> tracks -> 3D shapes;
+- the marker scenes imported by the add-on and rendered; the figures' videos
+  out/videos/{knee_flexion,shoe,torso,face}.mp4, each with its .blend and one frame as PNG;
+- out/report.md and out/report.html (self-contained) with every table and figure and the time of
+  each stage.
+
+A stage whose parameters, inputs and code are unchanged since an earlier run into the same folder
+is reused (`core.pipeline.stages`); the report is always rewritten. The extension is built and
+installed exactly as a user gets it (build.py zip -> Blender's own installer), into
+out/.blender_user so the user's own Blender set-up is never touched, and only when a Blender stage
+has to run. Real data are read from SKEL_DATA or ../shared/data; a section whose data is absent
+says so.
 """
 
 from __future__ import annotations
@@ -40,20 +47,26 @@ class DemoError(Exception):
     """A stage failed; the message is one line for the user."""
 
 
-class Stages:
-    """Progress lines per stage, and their timings for the summary."""
+class Bar:
+    """A progress bar for one stage: ``bar(done, total)``; redrawn in place on a terminal,
+    a line at every quarter otherwise (a log)."""
 
-    def __init__(self):
-        self.timings: list[tuple[str, float]] = []
-        self.outputs: list[Path] = []
-        self.start = time.perf_counter()
+    def __init__(self, title: str):
+        self.title, self.start, self.shown = title, time.perf_counter(), -1
+        self.tty = sys.stdout.isatty()
 
-    def run(self, title: str, fn, *args, **kwargs):
-        print(f"[{time.perf_counter() - self.start:6.1f}s] {title} ...", flush=True)
-        t0 = time.perf_counter()
-        result = fn(*args, **kwargs)
-        self.timings.append((title, time.perf_counter() - t0))
-        return result
+    def __call__(self, done, total) -> None:
+        total = max(int(total), 1)
+        done = min(max(int(done), 0), total)
+        width = 30
+        filled = width * done // total
+        line = (f"  [{'#' * filled}{'.' * (width - filled)}] {done}/{total}  "
+                f"{time.perf_counter() - self.start:5.1f} s")
+        if self.tty:
+            print("\r" + line, end="\n" if done == total else "", flush=True)
+        elif 4 * done // total > self.shown:
+            self.shown = 4 * done // total
+            print(line, flush=True)
 
 
 def data_root() -> Path:
@@ -150,45 +163,6 @@ def render_video(render, scene_obj, video: Path, first: int, last: int) -> None:
         raise DemoError(f"rendering {video.name} failed ({exc}); see {log}") from None
 
 
-def make_figure_video(bpy, stages: Stages, name: str, out: Path) -> None:
-    """One of the figures' videos through the installed add-on's batch renderer."""
-    from types import SimpleNamespace
-
-    batch = importlib.import_module(f"{ADDON}.skel_addon.batch")
-    folder = out / "videos"
-    folder.mkdir(parents=True, exist_ok=True)
-    video = folder / f"{name}.mp4"
-    cache = out / "cache"
-    # The sample data come from the checkout's core (core.synth is not in the extension).
-    from core.pipeline.samples import sample_files
-
-    what = "chains of every correction method (core.pipeline.chains)" if name == "knee_flexion" \
-        else "reconstruct from tracks (core.pipeline.shapes)"
-    source, truth = stages.run(f"{name}: {what}", sample_files, name, cache)
-    args = SimpleNamespace(scene=str(source), out=video, engine="workbench",
-                           views="anterior,lateral", frames=None, size="640x480", method=None,
-                           truth=truth, cache=cache, no_blend=False, overwrite=True)
-    log = video.with_suffix(".log")
-
-    def render():
-        try:
-            with output_to(log):
-                batch.run(args, bpy)
-        except Exception as exc:
-            if type(exc).__name__ != "SkelError":   # the extension's own copy of the class
-                raise
-            raise DemoError(" ".join(str(exc).split())) from None
-
-    try:
-        stages.run(f"{name}: build, save {video.stem}.blend, render {video.name}", render)
-    except RuntimeError as exc:
-        raise DemoError(f"rendering {video.name} failed ({exc}); see {log}") from None
-    report = stages.run(f"{name}: check {video.name}", check_video, video,
-                        video.with_suffix(".png"))
-    print(f"  {video}: {report}", flush=True)
-    stages.outputs += [video, video.with_suffix(".blend"), video.with_suffix(".png")]
-
-
 def check_video(video: Path, still: Path | None = None) -> str:
     """Decode the first and last frames: the video exists and shows something."""
     import cv2
@@ -217,114 +191,193 @@ def check_video(video: Path, still: Path | None = None) -> str:
     return f"{n} frames {w}x{h}, markers cover {100 * min(shown):.2f}-{100 * max(shown):.2f}%"
 
 
-def make_knee_mri(bpy, stages: Stages, out: Path) -> None:
-    """The MRI stage: the phantom subject and template made by the recipe, segmented through
-    the installed add-on's *Segment Knee MRI* operator (core's pipeline), scored against the
-    phantom's own labels, a contours figure and the .blend with the meshes."""
-    import shutil
 
-    import numpy as np
+class Blender:
+    """Blender (the bpy module) with the extension installed, started on first use only: a
+    second run whose Blender stages are all up to date never starts it."""
 
-    from core.io import read_volume, write_volume
-    from core.pipeline.figures import contours
+    def __init__(self, out: Path, say):
+        self.out, self.say = out, say
+        self._bpy = self._render = None
 
+    def start(self):
+        if self._bpy is None:
+            if "bpy" in sys.modules:
+                raise DemoError("bpy was imported before BLENDER_USER_RESOURCES could be set")
+            # Before the first `import bpy`: Blender reads its user folders once, at start-up.
+            os.environ["BLENDER_USER_RESOURCES"] = str(self.out / ".blender_user")
+            self.say("build the extension (linux-x64)")
+            zip_path = build_extension(self.out)
+            self.say("start Blender (import bpy)")
+            bpy = importlib.import_module("bpy")
+            self.say(f"install {zip_path.name}")
+            self._render = install_extension(bpy, zip_path)
+            self._bpy = bpy
+        return self._bpy, self._render
+
+
+def relative(out: Path, *paths: Path) -> list[str]:
+    return [str(Path(p).relative_to(out)) for p in paths]
+
+
+def make_figure_video(blender: Blender, say, name: str, out: Path) -> dict:
+    """One of the figures' videos through the installed add-on's batch renderer."""
+    from types import SimpleNamespace
+
+    bpy, _ = blender.start()
+    batch = importlib.import_module(f"{ADDON}.skel_addon.batch")
+    folder = out / "videos"
+    folder.mkdir(parents=True, exist_ok=True)
+    video = folder / f"{name}.mp4"
+    cache = out / "cache"
+    # The sample data come from the checkout's core (core.synth is not in the extension).
+    from core.pipeline.samples import sample_files
+
+    say("chains of every correction method (core.pipeline.chains)" if name == "knee_flexion"
+        else "reconstruct from tracks (core.pipeline.shapes)")
+    source, truth = sample_files(name, cache, overwrite=True)
+    args = SimpleNamespace(scene=str(source), out=video, engine="workbench",
+                           views="anterior,lateral", frames=None, size="640x480", method=None,
+                           truth=truth, cache=cache, no_blend=False, overwrite=True)
+    log = video.with_suffix(".log")
+    say(f"build, save {video.stem}.blend, render {video.name}")
+    try:
+        with output_to(log):
+            batch.run(args, bpy)
+    except RuntimeError as exc:
+        raise DemoError(f"rendering {video.name} failed ({exc}); see {log}") from None
+    except Exception as exc:
+        if type(exc).__name__ != "SkelError":   # the extension's own copy of the class
+            raise
+        raise DemoError(" ".join(str(exc).split())) from None
+    still = video.with_suffix(".png")
+    report = check_video(video, still)
+    say(f"{video.name}: {report}")
+    outputs = [video, video.with_suffix(".blend"), still, source]
+    return {"outputs": relative(out, *outputs + ([truth] if truth else [])),
+            "still": relative(out, still)[0], "check": report}
+
+
+def knee_mri_recipe() -> dict:
     recipe = tomllib.loads((HERE / "knee_mri" / "scene.toml").read_text(encoding="utf-8"))
     if recipe["generator"] != "core.synth.mri.knee_phantom":
         raise DemoError(f"knee_mri: unknown generator {recipe['generator']!r}")
+    return recipe
+
+
+def make_knee_mri(blender: Blender, say, out: Path) -> dict:
+    """The MRI stage: the phantom subject and template made by the recipe, segmented through
+    the installed add-on's *Segment Knee MRI* operator (core's pipeline), and the .blend with
+    the meshes. The report's section scores it (`core.pipeline.study.mri.phantom`)."""
+    import shutil
+
+    from core.io import write_volume
+    from core.synth.mri import knee_phantom
+
+    recipe = knee_mri_recipe()
     folder = out / "knee_mri"
     folder.mkdir(parents=True, exist_ok=True)
-
-    def generate():
-        from core.synth.mri import knee_phantom
-
-        subject = knee_phantom(seed=recipe["subject_seed"], variant="subject",
-                               scale=recipe["scale"])
-        template = knee_phantom(seed=recipe["template_seed"], variant="template",
-                                scale=recipe["scale"])
-        for name, volume in (("subject.nii.gz", subject.volume),
-                             ("truth_labels.nii.gz", subject.labels),
-                             ("template.nii.gz", template.volume),
-                             ("template_labels.nii.gz", template.labels)):
-            write_volume(folder / name, volume, overwrite=True)
-
-    stages.run("knee_mri: generate the phantom subject and template (core.synth.mri)", generate)
+    say("generate the phantom subject and template (core.synth.mri)")
+    subject = knee_phantom(seed=recipe["subject_seed"], variant="subject", scale=recipe["scale"])
+    template = knee_phantom(seed=recipe["template_seed"], variant="template",
+                            scale=recipe["scale"])
+    for name, volume in (("subject.nii.gz", subject.volume),
+                         ("truth_labels.nii.gz", subject.labels),
+                         ("template.nii.gz", template.volume),
+                         ("template_labels.nii.gz", template.labels)):
+        write_volume(folder / name, volume, overwrite=True)
     segmentation = folder / "segmentation"
     if segmentation.exists():              # the demo's own output of an earlier run
         shutil.rmtree(segmentation)
+    bpy, _ = blender.start()
     fresh_scene(bpy)
     settings = bpy.context.scene.skel
     settings.mri_subject = str(folder / "subject.nii.gz")
     settings.mri_template_scan = str(folder / "template.nii.gz")
     settings.mri_template_labels = str(folder / "template_labels.nii.gz")
     settings.mri_out = str(segmentation)
-
-    def segment():
-        try:
-            bpy.ops.skel.run_mri()
-        except RuntimeError as exc:       # the operator's error report
-            raise DemoError(str(exc).strip()) from None
-
-    stages.run("knee_mri: segment with skel.run_mri (registration, bones, cartilage)", segment)
-    labels = read_volume(segmentation / "labels.nii.gz")
-    truth = read_volume(folder / "truth_labels.nii.gz")
-    found, true = np.asarray(labels.data), np.asarray(truth.data)
-    dice = {code: 2 * np.sum((found == code) & (true == code))
-            / max(np.sum(found == code) + np.sum(true == code), 1) for code in range(1, 7)}
-    print("  knee_mri: Dice " + ", ".join(f"{code} {d:.3f}" for code, d in dice.items()),
-          flush=True)
-    figure = folder / "contours.png"
-    stages.run("knee_mri: contours over sagittal slices", contours,
-               read_volume(folder / "subject.nii.gz"), labels, figure)
+    say("segment with skel.run_mri (registration, bones, cartilage)")
+    try:
+        bpy.ops.skel.run_mri()
+    except RuntimeError as exc:       # the operator's error report
+        raise DemoError(str(exc).strip()) from None
     blend = folder / "scene.blend"
-    stages.run(f"knee_mri: save {blend.name}", save_blend, bpy, blend)
-    stages.outputs += [segmentation / "labels.nii.gz", segmentation / "thickness.csv",
-                       figure, blend]
+    save_blend(bpy, blend)
+    return {"outputs": relative(out, segmentation, blend, folder / "subject.nii.gz",
+                                folder / "truth_labels.nii.gz")}
 
 
-def make_scene(bpy, render, stages: Stages, name: str, out: Path) -> None:
-    recipe = tomllib.loads((HERE / name / "scene.toml").read_text(encoding="utf-8"))
+def scene_recipe(name: str) -> dict:
+    return tomllib.loads((HERE / name / "scene.toml").read_text(encoding="utf-8"))
+
+
+def make_scene(blender: Blender, say, name: str, out: Path) -> dict:
+    """A marker scene: its trial (generated, or the real file), imported with the add-on's
+    operator, a .blend and a short Workbench MP4 with one frame as PNG."""
+    recipe = scene_recipe(name)
     spec = recipe.get("render", {})
     folder = out / name
+    folder.mkdir(parents=True, exist_ok=True)
+    outputs = []
     if "data" in recipe:
         source = data_root() / recipe["data"]
-        if not source.is_file():
-            print(f"  {name}: skipped, {source} not found (set SKEL_DATA)", flush=True)
-            return
     else:
-        folder.mkdir(parents=True, exist_ok=True)
-        source = stages.run(f"{name}: generate trial ({recipe['generator']})",
-                            generate_trial, recipe, folder / "trial.c3d")
-        stages.outputs.append(source)
-    folder.mkdir(parents=True, exist_ok=True)
+        say(f"generate the trial ({recipe['generator']})")
+        source = generate_trial(recipe, folder / "trial.c3d")
+        outputs.append(source)
+    bpy, render = blender.start()
     fresh_scene(bpy)
     scene_obj = bpy.context.scene
-    collection = stages.run(f"{name}: import {source.name} with skel.import_markers",
-                            import_markers, bpy, source, spec.get("marker_size_m", 0.01))
+    say(f"import {source.name} with skel.import_markers")
+    collection = import_markers(bpy, source, spec.get("marker_size_m", 0.01))
     rate = scene_obj.render.fps / scene_obj.render.fps_base
     first = scene_obj.frame_start
     last = min(scene_obj.frame_end, first + round(spec.get("seconds", 2.0) * rate) - 1)
-
     video = folder / "markers.mp4"
-
-    def set_up():
-        render.add_marker_spheres(collection, radius=spec.get("marker_size_m", 0.01))
-        # Framed for the frames of the video (a whole trial may wander far wider).
-        frames = list(range(first, last + 1, max(1, (last - first) // 40))) + [last]
-        points = render.marker_points(scene_obj, collection, frames)
-        render.frame_camera(scene_obj, points, direction=spec.get("view", (0.35, -1.0, 0.3)))
-        scene_obj.frame_set(first)
-        # Before saving: whoever opens the .blend and renders gets this same video.
-        render.setup_workbench_video(scene_obj, str(video))
-
-    stages.run(f"{name}: camera, marker spheres, Workbench settings", set_up)
+    render.add_marker_spheres(collection, radius=spec.get("marker_size_m", 0.01))
+    # Framed for the frames of the video (a whole trial may wander far wider).
+    frames = list(range(first, last + 1, max(1, (last - first) // 40))) + [last]
+    points = render.marker_points(scene_obj, collection, frames)
+    render.frame_camera(scene_obj, points, direction=spec.get("view", (0.35, -1.0, 0.3)))
+    scene_obj.frame_set(first)
+    # Before saving: whoever opens the .blend and renders gets this same video.
+    render.setup_workbench_video(scene_obj, str(video))
     blend = folder / "scene.blend"
-    stages.run(f"{name}: save {blend.name}", save_blend, bpy, blend)
-    stages.outputs.append(blend)
-    stages.run(f"{name}: render frames {first}-{last} ({spec.get('seconds', 2.0):g} s) to MP4",
-               render_video, render, scene_obj, video, first, last)
-    report = stages.run(f"{name}: check {video.name}", check_video, video)
-    print(f"  {video}: {report}", flush=True)
-    stages.outputs.append(video)
+    save_blend(bpy, blend)
+    say(f"render frames {first}-{last} ({spec.get('seconds', 2.0):g} s) to MP4")
+    render_video(render, scene_obj, video, first, last)
+    still = video.with_suffix(".png")
+    report = check_video(video, still)
+    say(f"{video.name}: {report}")
+    return {"outputs": relative(out, *outputs, blend, video, still),
+            "still": relative(out, still)[0], "check": report}
+
+
+def videos_section(out: Path, stills: dict) -> dict:
+    from core.pipeline.study import section
+
+    text = ("One frame (the middle one) of each video the demo rendered headless with the "
+            "add-on's Workbench settings, 640x480: the knee flexing in the tibia's frame, from "
+            "an anterior and a lateral view side by side (the paper's Figure 3); the shoe, torso "
+            "and face reconstructions in blue over their ground truth in red (Figures 5-8); the "
+            "two marker scenes. Each video has its .blend beside it.")
+    figures = [{"path": path, "caption": f"{name}: a frame of `{Path(path).with_suffix('.mp4')}`"}
+               for name, path in stills.items()]
+    return section("videos", "Videos rendered by Blender", text, figures=figures)
+
+
+def preface(out: Path, root: Path) -> str:
+    import platform
+
+    commit = subprocess.run(["git", "-C", str(ROOT), "rev-parse", "--short", "HEAD"],
+                            capture_output=True, text=True).stdout.strip() or "unknown"
+    return (f"Made by `make demo` on {time.strftime('%Y-%m-%d %H:%M %Z')}, Skel at commit "
+            f"`{commit}`, Python {platform.python_version()} on {platform.machine()} with "
+            f"{os.cpu_count()} CPUs; real data from `{root}`"
+            f"{'' if root.is_dir() else ' (not found: the real-data sections say so)'}. "
+            "The paper's numbers are those of Alexander, Bregler and Andriacchi, *Non-rigid "
+            "modelling of body segments for improved skeletal motion estimation* (CMES 2003). "
+            f"Every output is under `{out}`.")
 
 
 def main(argv=None) -> int:
@@ -333,36 +386,95 @@ def main(argv=None) -> int:
     args = parser.parse_args(argv)
     out = args.out.resolve()
     out.mkdir(parents=True, exist_ok=True)
-    stages = Stages()
     try:
         from core.errors import SkelError  # the checkout's core (make venv installs it)
+        from core.pipeline.report import stage_table, write_report
+        from core.pipeline.stages import Stages, code_digest
+        from core.pipeline.study import markers as study_markers
+        from core.pipeline.study import mri as study_mri
+        from core.pipeline.study import video as study_video
     except ImportError as exc:
         print(f"demo.py: error: cannot import Skel's core ({exc}); run `make venv`",
               file=sys.stderr)
         return 2
+    clock = time.perf_counter()
+
+    def say(text: str) -> None:
+        print(f"[{time.perf_counter() - clock:6.1f}s] {text}", flush=True)
+
+    def sub(text: str) -> None:
+        print(f"           {text}", flush=True)
+
+    # A stage is up to date when its parameters, inputs and Skel's code are unchanged.
+    stages = Stages(out, code=code_digest([ROOT / "core", ROOT / "skel_addon", HERE]))
+    blender = Blender(out, sub)
+    root = data_root()
+    sections, stills, produced = [], {}, []
+
+    def study(name, title, fn, inputs=(), **params):
+        bar = Bar(title)
+        result = stages.run(name, title, lambda: fn(out, progress=bar, **params),
+                            params=params, inputs=inputs, announce=say)
+        sections.append(result)
+
     try:
-        if "bpy" in sys.modules:
-            raise DemoError("bpy was imported before BLENDER_USER_RESOURCES could be set")
-        # Before the first `import bpy`: Blender reads its user folders once, at start-up.
-        os.environ["BLENDER_USER_RESOURCES"] = str(out / ".blender_user")
-        zip_path = stages.run("build the extension (linux-x64)", build_extension, out)
-        stages.outputs.append(zip_path)
-        bpy = stages.run("start Blender (import bpy)", importlib.import_module, "bpy")
-        render = stages.run(f"install {zip_path.name}", install_extension, bpy, zip_path)
-        make_knee_mri(bpy, stages, out)
+        produced += stages.run(
+            "knee_mri", "knee MRI phantom: segment with the add-on's Segment Knee MRI",
+            lambda: make_knee_mri(blender, sub, out), params=knee_mri_recipe(),
+            announce=say)["outputs"]
+        study("mri_phantom", "knee MRI phantom: score, contours, thickness maps",
+              study_mri.phantom, inputs=[out / "knee_mri"], folder=out / "knee_mri")
+        study("mri_dess", "real knee MRI (DESS): segment, contours, thickness maps",
+              study_mri.real_dess, inputs=[root / "knee_mri_dess", root / "knee_labels_oai"],
+              data_root=root)
+        study("table3", "Table 3: 20 gait data sets with skin artefact, every method",
+              study_markers.table3)
+        study("sta_pins", "real skin artefact with bone pins (ISB STA): every method",
+              study_markers.sta_pins, inputs=[root / "sta_isb"], data_root=root)
+        study("knee_angles", "knee angles over the gait cycle through the Table 1 chain",
+              study_markers.knee_angles)
+        study("table2", "Table 2: the face from two uncalibrated cameras", study_video.table2)
+        study("k_curves", "error against K: shoe, torso, face and the standard sequences",
+              study_video.k_curves, inputs=[root / "nrsfm"], data_root=root)
+        study("table4", "Table 4: the shoe from calibrated cameras", study_video.table4)
+        study("video", "video -> tracks -> 3D shapes (the shoe)", study_video.video_to_shapes)
         for name in SCENES:
-            make_scene(bpy, render, stages, name, out)
+            recipe = scene_recipe(name)
+            if "data" in recipe and not (root / recipe["data"]).is_file():
+                say(f"{name}: skipped, {root / recipe['data']} not found (set SKEL_DATA)")
+                continue
+            inputs = [root / recipe["data"]] if "data" in recipe else []
+            result = stages.run(name, f"{name}: import with the add-on, render markers.mp4",
+                                lambda: make_scene(blender, sub, name, out), params=recipe,
+                                inputs=inputs, announce=say)
+            stills[name] = result["still"]
+            produced += result["outputs"]
         for name in VIDEOS:
-            make_figure_video(bpy, stages, name, out)
+            result = stages.run(f"video_{name}", f"{name}: build the scene, render {name}.mp4",
+                                lambda: make_figure_video(blender, sub, name, out),
+                                announce=say)
+            stills[name] = result["still"]
+            produced += result["outputs"]
     except (DemoError, SkelError) as exc:
         print(f"demo.py: error: {' '.join(str(exc).split())}", file=sys.stderr)
         return 2
-    total = time.perf_counter() - stages.start
+    sections.append(videos_section(out, {n: stills[n] for n in VIDEOS + SCENES if n in stills}))
+    from core.pipeline.study import section
+
+    sections.append(section("stages", "Time of each stage",
+                            "Wall-clock seconds on this machine. A stage whose parameters, "
+                            "inputs and code had not changed since an earlier run was reused.",
+                            tables=[stage_table(stages.timings)]))
+    md, html = write_report(out, sections, title="Skel: the paper's study on Skel's scenes",
+                            preface=preface(out, root))
+    total = time.perf_counter() - clock
     print("\nstages:")
-    for title, seconds in stages.timings:
-        print(f"  {seconds:7.1f} s  {title}")
-    print(f"  {total:7.1f} s  total\noutputs:")
-    for path in stages.outputs:
+    for title, seconds, reused in stages.timings:
+        print(f"  {seconds:7.1f} s  {'(reused) ' if reused else ''}{title}")
+    print(f"  {total:7.1f} s  this run\noutputs:")
+    for path in produced + [p for s in sections for p in s.get("outputs", [])]:
+        print(f"  {out / path}")
+    for path in (md, html):
         print(f"  {path}  ({path.stat().st_size / 1e6:.2f} MB)")
     return 0
 

@@ -113,8 +113,8 @@ class SkelSettings(bpy.types.PropertyGroup):
     )
     mri_out: StringProperty(
         name="Output Folder",
-        description="Folder for labels.nii.gz, meshes, thickness.csv, markers.csv and "
-                    "registration.json; it must not exist yet",
+        description="Folder for labels.nii.gz, meshes, thickness.csv, thickness_maps.npz, "
+                    "markers.csv and registration.json; it must not exist yet",
         subtype='DIR_PATH',
     )
     mri_mirror: BoolProperty(

@@ -52,7 +52,11 @@ def test_outputs_are_complete_and_never_half_written(tmp_path, result):
     out = tmp_path / "knee"
     files = {p.name for p in write_outputs(out, result)}
     assert {"labels.nii.gz", "femur.ply", "femur.stl", "thickness.csv", "markers.csv",
-            "registration.json"} <= files
+            "registration.json", "thickness_maps.npz"} <= files
+    with np.load(out / "thickness_maps.npz", allow_pickle=False) as maps:
+        for name, (points, mm) in result.thickness_maps.items():
+            np.testing.assert_array_equal(maps[f"{name}_points"], points)
+            np.testing.assert_array_equal(maps[f"{name}_mm"], mm)
     registration = json.loads((out / "registration.json").read_text())
     assert "rigid" in registration and registration["template_mirrored"] is False
     with pytest.raises(SkelError, match="exists already"):
@@ -92,3 +96,33 @@ def test_cli_writes_the_folder_and_refuses_bad_input(tmp_path, scans, capsys):
     bad = ["mri", str(tmp_path / "nothing.nii.gz")] + args[2:-1] + [str(tmp_path / "o2")]
     assert main(bad) == 2
     assert not (tmp_path / "o2").exists()
+
+
+def test_the_report_section_scores_the_written_outputs(tmp_path, scans, result):
+    """The demo's MRI section reads back what write_outputs wrote: its Dice equals the one of
+    the in-memory labels, its thickness the pipeline's summary, and its figures are PNGs."""
+    from core.pipeline.study import mri as study_mri
+
+    subject, _ = scans
+    folder = tmp_path / "knee_mri"
+    folder.mkdir()
+    write_volume(folder / "subject.nii.gz", subject.volume)
+    write_volume(folder / "truth_labels.nii.gz", subject.labels)
+    write_outputs(folder / "segmentation", result)
+    s = study_mri.phantom(tmp_path, folder=folder)
+    json.dumps(s, allow_nan=False)
+    rows = {row[0]: row for row in s["tables"][0]["rows"]}
+    labels, truth = np.asarray(result.labels.data), np.asarray(subject.labels.data)
+    assert rows["femur"][1] == pytest.approx(dice(labels == 1, truth == 1), abs=1e-12)
+    assert rows["femoral cartilage"][3] == pytest.approx(
+        result.thickness["femoral_cartilage"]["mean_mm"], abs=1e-4)   # csv keeps 4 decimals
+    for figure in s["figures"]:
+        assert (tmp_path / figure["path"]).read_bytes().startswith(b"\x89PNG")
+
+
+def test_the_real_knee_section_says_when_its_data_is_absent(tmp_path):
+    from core.pipeline.study import mri as study_mri
+
+    s = study_mri.real_dess(tmp_path, data_root=tmp_path / "nowhere")
+    assert s["text"].startswith("Not run:") and "dicom_echo1" in s["text"]
+    assert s["tables"] == [] and s["figures"] == []

@@ -335,9 +335,10 @@ def _markers(subject: Volume, expected: int | None) -> np.ndarray:
 
 
 def write_outputs(out_dir, result: MriResult, *, overwrite: bool = False) -> list[Path]:
-    """DIR/labels.nii.gz, a PLY and an STL per structure, thickness.csv, markers.csv and
-    registration.json, written into a temporary folder beside DIR and renamed, so DIR is never
-    half-written."""
+    """DIR/labels.nii.gz, a PLY and an STL per structure, thickness.csv, thickness_maps.npz
+    (per cartilage ``<name>_points`` (N, 3) mm on the bone and ``<name>_mm`` (N,) thickness
+    there), markers.csv and registration.json, written into a temporary folder beside DIR and
+    renamed, so DIR is never half-written."""
     from ..io import write_mesh, write_volume
 
     out_dir = Path(out_dir)
@@ -359,6 +360,10 @@ def write_outputs(out_dir, result: MriResult, *, overwrite: bool = False) -> lis
             writer.writerow(["structure"] + keys)
             for name, summary in result.thickness.items():
                 writer.writerow([name] + [f"{summary[k]:.4f}" for k in keys])
+        np.savez(tmp / "thickness_maps.npz", **{
+            f"{name}_{part}": array for name, (points, mm) in result.thickness_maps.items()
+            for part, array in (("points", np.asarray(points, float)),
+                                ("mm", np.asarray(mm, float)))})
         with open(tmp / "markers.csv", "w", newline="") as handle:
             writer = csv.writer(handle)
             writer.writerow(["name", "x_mm", "y_mm", "z_mm"])

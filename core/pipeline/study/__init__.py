@@ -20,6 +20,7 @@ formats them. Figures are PNGs made with matplotlib (Agg), written with `save_fi
 
 from __future__ import annotations
 
+import math
 from pathlib import Path
 
 from ...io.atomic import atomic_path
@@ -46,8 +47,20 @@ def save_figure(fig, path) -> None:
     plt.close(fig)
 
 
+def _plain(value):
+    """NaN and infinities as None (strict JSON), numpy scalars as Python numbers."""
+    if hasattr(value, "item") and not isinstance(value, (list, tuple, dict)):
+        value = value.item()
+    if isinstance(value, float) and not math.isfinite(value):
+        return None
+    return value
+
+
 def section(id: str, title: str, text: str, *, tables=(), figures=(), outputs=()) -> dict:
-    """A section dict (see the module's docstring), checked for the fields the report needs."""
+    """A section dict (see the module's docstring), checked for the fields the report needs;
+    numbers in rows become plain Python numbers, NaN becomes None."""
+    tables = [{**table, "rows": [[_plain(v) for v in row] for row in table["rows"]]}
+              for table in tables]
     for table in tables:
         width = len(table["header"])
         bad = [row for row in table["rows"] if len(row) != width]
