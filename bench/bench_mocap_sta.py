@@ -17,9 +17,10 @@ import numpy as np
 import sta
 from common import report
 from core.errors import SkelError
-from core.geometry import invert_transform, rotation_angle_deg
 from core.mocap.correct import bone_poses
-from core.mocap.kinematics import knee_angles
+# The one definition of these errors (the report's sta_pins section uses it too).
+from core.pipeline.study.markers import KNEE_COMPONENTS, pin_knee_rows
+from core.pipeline.study.markers import pin_errors as motion_errors
 
 METHODS = [("rigid", {}), ("pct", {}), ("pct-mass", {}),
            ("interval", {"form": "harmonic", "order": 2}),
@@ -27,56 +28,17 @@ METHODS = [("rigid", {}), ("pct", {}), ("pct-mass", {}),
            ("factor", {"basis": 1}), ("factor", {"basis": 2})]
 
 
+COMPONENTS = KNEE_COMPONENTS   # the knee's six coordinates (bench_mocap_global uses it)
+
+
 def label(method, options):
     extra = options.get("form") or (f"K={options['basis']}" if "basis" in options else "")
     return f"{method} {extra}".strip()
 
 
-def motion_errors(T_est, T_pin, ref):
-    """Per-frame orientation (deg) and origin (mm) errors of the motion relative to ``ref``."""
-    D_est = T_est @ invert_transform(T_est[ref])
-    D_pin = T_pin @ invert_transform(T_pin[ref])
-    angle = rotation_angle_deg(D_est[:, :3, :3], D_pin[:, :3, :3])
-    origin_est = D_est[:, :3, :3] @ T_pin[ref, :3, 3] + D_est[:, :3, 3]
-    return angle, np.linalg.norm(origin_est - T_pin[:, :3, 3], axis=1)
-
-
-COMPONENTS = ("flexion_deg", "adduction_deg", "internal_rotation_deg", "medial_shift_mm",
-              "anterior_drawer_mm", "distraction_mm")
-
-
 def knee_rows(poses, segments):
-    """Knee angle errors per trial and method: each method's thigh and shank motion carries the
-    pins' anatomical frames from the reference frame, and Grood & Suntay angles of those are
-    compared with the pins' own angles (the reference frame being the later of the two
-    segments' references, so both estimates are anchored there)."""
-    by_trial = {}
-    for seg in segments:
-        by_trial.setdefault(seg.trial, {})[seg.kind] = seg
-    rows = []
-    for trial, pair in by_trial.items():
-        if set(pair) != {"thigh", "shank"}:
-            continue
-        thigh, shank = pair["thigh"], pair["shank"]
-        side = "left" if thigh.name.startswith("L") else "right"
-        ref = max(thigh.reference_frame(), shank.reference_frame())
-        truth = knee_angles(thigh.T_world_anat, shank.T_world_anat, side).as_dict()
-        for name in dict.fromkeys(label(m, o) for m, o in METHODS):
-            T_thigh = poses.get((trial, thigh.name, name))
-            T_shank = poses.get((trial, shank.name, name))
-            if T_thigh is None or T_shank is None:
-                continue
-            anat = [T @ invert_transform(T[ref]) @ seg.T_world_anat[ref]
-                    for T, seg in ((T_thigh, thigh), (T_shank, shank))]
-            est = knee_angles(anat[0], anat[1], side).as_dict()
-            row = {"trial": trial, "method": name}
-            for key in COMPONENTS:
-                d = est[key] - truth[key]
-                d = d[np.isfinite(d)]
-                row[key.rsplit("_", 1)[0] + "_rms"] = float(np.sqrt(np.mean(d ** 2))) \
-                    if d.size else float("nan")
-            rows.append(row)
-    return rows
+    """Knee angle errors per trial and method (`core.pipeline.study.markers.pin_knee_rows`)."""
+    return pin_knee_rows(poses, segments, [label(m, o) for m, o in METHODS])
 
 
 def main() -> None:

@@ -21,9 +21,10 @@ import numpy as np
 
 from common import report
 from core.errors import SkelError
-from core.geometry import invert_transform, rotation_angle_deg, transform_points
 from core.mocap.correct import bone_poses
 from core.mocap.interval import interval_poses
+# The one definition of the Table 3 errors (the report's table3 section uses it too).
+from core.pipeline.study.markers import table3_errors as errors
 from core.synth.markers import artefact_modes, table3_datasets
 
 METHODS = [("rigid", {}), ("pct", {}), ("pct-mass", {}),
@@ -35,17 +36,6 @@ METHODS = [("rigid", {}), ("pct", {}), ("pct-mass", {}),
 def label(method, options):
     extra = options.get("form") or (f"K={options['basis']}" if "basis" in options else "")
     return f"{method} {extra}".strip()
-
-
-def errors(T_est, T_true, clean):
-    D_est = T_est @ invert_transform(T_est[0])
-    D_true = T_true @ invert_transform(T_true[0])
-    angle = rotation_angle_deg(D_est[:, :3, :3], D_true[:, :3, :3])
-    markers = transform_points(D_est, clean[0])
-    marker_rms = np.sqrt(np.nanmean(np.sum((markers - clean) ** 2, axis=-1)))
-    origin = np.linalg.norm(transform_points(D_est, T_true[0, :3, 3][None])[:, 0]
-                            - T_true[:, :3, 3], axis=1)
-    return float(marker_rms), float(np.nanmean(angle)), float(np.nanmean(origin))
 
 
 def main() -> None:
