@@ -206,7 +206,7 @@ def score_trials(trials, methods, progress=None) -> dict:
                     err = (np.nan, np.nan, np.nan)
                 scores.setdefault((segment, name), []).append(err)
             done += 1
-            if progress:
+            if progress is not None:
                 progress(done, total)
     return {key: np.array(value, dtype=float) for key, value in scores.items()}
 
@@ -325,8 +325,8 @@ def table3(out: Path, *, n_datasets: int = 20, seed: int = 0, progress=None) -> 
         "(see `core.mocap.interval`, 'the gauge'). The PCT with mass redistribution and the "
         "interval deformation given the generator's own artefact (the 'oracle' of "
         "bench/bench_mocap_table3.py) are left out of the report for time.")
-    return section("table3", "Table 3: skin-marker correction on 20 simulated gait data sets",
-                   text,
+    return section("table3", f"Table 3: skin-marker correction on {n_datasets} simulated gait "
+                   "data sets", text,
                    tables=[{"caption": caption, "header": header, "rows": rows}],
                    figures=[{"path": relative,
                              "caption": "Marker RMS error (mm, mean over data sets) against the "
@@ -387,7 +387,7 @@ def sta_pins(out: Path, *, data_root, progress=None) -> dict:
             per_segment.setdefault((seg.kind, name), []).append(
                 (float(angle[ok].mean()), float(origin[ok].mean())) if ok.any()
                 else (np.nan, np.nan))
-        if progress:
+        if progress is not None:
             progress(i + 1, len(segments) + 1)
 
     rows, bars = [], {}
@@ -437,7 +437,7 @@ def sta_pins(out: Path, *, data_root, progress=None) -> dict:
             "header": ["method", "trials", "flexion/extension RMS (deg)",
                        "ab/adduction RMS (deg)", "internal/external rotation RMS (deg)"],
             "rows": knee_table})
-    if progress:
+    if progress is not None:
         progress(len(segments) + 1, len(segments) + 1)
 
     fig, ax = plt.subplots(figsize=(7.0, 4.0))
@@ -455,10 +455,11 @@ def sta_pins(out: Path, *, data_root, progress=None) -> dict:
     save_figure(fig, path)
 
     def against_rigid(kind):
-        return ", ".join(f"{r[1]} {r[3]:+.1f} %" for r in rows
+        return ", ".join(f"{r[1]} {r[3]:+.2f} %" for r in rows
                          if r[0] == kind and r[1] != RIGID[0] and r[3] is not None)
 
     better = sorted({f"{r[1]} ({r[0]})" for r in rows if r[3] is not None and r[3] < -1.0})
+    partial = [f"{r[1]} on {r[5]} of {r[6]} {r[0]} segments" for r in rows if r[5] < r[6]]
     text = (
         f"Real skin markers with the bone's true motion from intracortical pins or fluoroscopy: "
         f"the ISB soft tissue artefact samples in {folder} ({', '.join(files)}). Each method "
@@ -470,6 +471,8 @@ def sta_pins(out: Path, *, data_root, progress=None) -> dict:
         f"{against_rigid('shank')}. "
         + (f"Better than rigid by more than 1 %: {', '.join(better)}. " if better else
            "No method beats the rigid fit by more than 1 %. ")
+        + (f"Defined only on some segments (the others raise an error, e.g. principal moments "
+           f"too close to order the axes): {'; '.join(partial)}. " if partial else "")
         + "The polynomial interval form of bench/bench_mocap_sta.py (about 43 s per 1000 "
           "frames) and the PCT with mass redistribution are left out for time.")
     return section("sta_pins", title, text, tables=tables,
@@ -558,7 +561,7 @@ def knee_angles(out: Path, *, seed: int = 0, cycles: int = 3, progress=None) -> 
             estimates[name] = chain_knee_angles(trial, name, method, options)
         except SkelError:
             estimates[name] = None
-        if progress:
+        if progress is not None:
             progress(i + 1, len(methods))
 
     def rms(d):
@@ -619,8 +622,9 @@ def knee_angles(out: Path, *, seed: int = 0, cycles: int = 3, progress=None) -> 
            f"true {peak_truth:.1f} deg). " if rigid[1] is not None else "")
         + (f"The largest flexion error is that of {worst[0]} ({worst[1]:.1f} deg). "
            if worst is not None else "")
-        + "Ab/adduction and rotation are small angles, so a few degrees of artefact there is "
-          "large relative to their range, as in real gait data.")
+        + f"The true ab/adduction spans {np.ptp(truth['adduction_deg']):.1f} deg and the "
+          f"rotation {np.ptp(truth['internal_rotation_deg']):.1f} deg over the cycle, so errors "
+          "of a degree or two there are large against what a clinician reads from the curves.")
     return section("knee_angles", "Knee angles over the gait cycle", text,
                    tables=[{"caption": "Knee angles of a synthetic gait trial through the Table 1 "
                                        "chain: RMS over all frames of the error against the true "
