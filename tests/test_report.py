@@ -33,6 +33,7 @@ def test_numbers_are_formatted_for_reading():
     assert format_number(12.34) == "12.3"
     assert format_number(8716.0) == "8716"
     assert format_number(0.0266) == "0.0266"
+    assert format_number(0.58) == "0.580"
     assert format_number(3) == "3"
     assert format_number(None) == "-" and format_number(float("nan")) == "-"
     assert format_number("rigid") == "rigid"

@@ -36,7 +36,7 @@ def format_number(value) -> str:
     if magnitude >= 1 or magnitude == 0:
         return f"{value:.2f}"
     if magnitude >= 1e-3:
-        return f"{value:.3g}"
+        return f"{value:#.3g}"
     return f"{value:.2e}"
 
 

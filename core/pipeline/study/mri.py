@@ -168,15 +168,18 @@ def phantom(out, *, folder, progress=None) -> dict:
         progress(3, 3)
     bones = [r["dice"] for r in rows if "cartilage" not in r["structure"]]
     cartilage = [r["dice"] for r in rows if "cartilage" in r["structure"]]
+    grid = "x".join(str(n) for n in labels.shape)
+    voxel = " x ".join(f"{v:.2f}" for v in labels.spacing)
     text = (
-        "The knee MRI sample scene (`sample_scenes/knee_mri`: the paper's protocol, 256x160 "
-        "in-plane over 16x12 cm, 1.3 mm slices, fat-suppressed contrast, gadolinium skin "
-        "markers, Rician noise and a bias field) segmented by the Blender add-on's *Segment Knee "
-        "MRI* operator: rigid then elastic registration of a template of another shape, region "
+        "The knee MRI sample scene (`sample_scenes/knee_mri`: the paper's protocol of 256x160 "
+        "in-plane over 16x12 cm and 1.3 mm slices, fat-suppressed contrast, gadolinium skin "
+        f"markers, Rician noise and a bias field; here on a {grid} grid of {voxel} mm voxels) "
+        "segmented by the Blender add-on's *Segment Knee MRI* operator: rigid then elastic registration of a template of another shape, region "
         "growing of each bone from the warped template, marching cubes, and cartilage by the "
         "template's thickness prior plus the image's edges along the bone normals. Scored against "
         f"the phantom's own labels: bone Dice {min(bones):.3f}-{max(bones):.3f}, cartilage Dice "
-        f"{min(cartilage):.3f}-{max(cartilage):.3f} (targets 0.97 and 0.85).")
+        f"{min(cartilage):.3f}-{max(cartilage):.3f} (targets 0.97 and 0.85, set for the full "
+        "protocol resolution, at which bench/bench_mri.py scores the phantom).")
     return section("mri_phantom", "MRI: the protocol phantom, segmented", text,
                    tables=[_score_table(rows, "Segmentation of the protocol phantom against its "
                                               "labels (thickness: mean along the bone normals)")],
