@@ -26,14 +26,13 @@ from core.cameras.calibrate import calibrate_rig, detect, parse_board
 from core.cameras.match import match_quality, match_tracks
 from core.cameras.triangulate import triangulate
 from core.geometry import rotation_angle_deg
-from core.pipeline.cameras import calibrated_pipeline, rigid_reconstruction
+from core.pipeline.study.video import table4_scores
 from core.synth.cameras import BoardSpec, board_images, board_poses, rig, shoe_tracks
 
 N_CAMERAS = 4
 BOARD_POSES = 20
 SHOE = dict(frames=200, points=60, seed=0)
 TABLE4 = dict(frames=60, points=30, seed=0, noise_px=0.5, missing=0.05)
-PAPER_TABLE4 = {"rigid": 2.3, 1: 2.6, 2: 2.3, 3: 2.0, 4: 1.8, 5: 1.7}
 
 
 def calibration():
@@ -92,33 +91,7 @@ def correspondence(cameras):
 
 
 def table4(cameras):
-    rt = shoe_tracks(cameras, **TABLE4)
-    rows = []
-    tri_xyz = None
-    for k in range(1, 6):
-        start = time.perf_counter()
-        res = calibrated_pipeline(cameras, rt.uv, rt.visible, k=k)
-        m = res.matching
-        first = np.argmax(m.index >= 0, axis=0)
-        truth = rt.xyz[:, rt.order[first, m.index[first, np.arange(m.index.shape[1])]]]
-        e = np.linalg.norm(res.shapes.points - truth, axis=-1)
-        tri_xyz, tri_truth = res.triangulation.xyz, truth
-        seen = np.isfinite(tri_xyz[..., 0])
-        rows.append({"model": f"K = {k}", "skel_mm": float(np.sqrt(np.nanmean(e ** 2))),
-                     "skel_seen_mm": float(np.sqrt(np.mean(e[seen] ** 2))),
-                     "paper_mm": PAPER_TABLE4[k], "fit_rms_mm": res.shapes.rms_mm,
-                     "n_fev": res.shapes.n_fev, "converged": bool(res.shapes.success),
-                     "seconds": time.perf_counter() - start})
-    rigid = np.linalg.norm(rigid_reconstruction(tri_xyz) - tri_truth, axis=-1)
-    rows.insert(0, {"model": "rigid (S&V)", "skel_mm": float(np.sqrt(np.nanmean(rigid ** 2))),
-                    "skel_seen_mm": float(np.sqrt(np.nanmean(rigid[seen] ** 2))),
-                    "paper_mm": PAPER_TABLE4["rigid"], "fit_rms_mm": float("nan"),
-                    "n_fev": 0, "converged": True, "seconds": 0.0})
-    tri = np.linalg.norm(tri_xyz - tri_truth, axis=-1)
-    rows.append({"model": "triangulated", "skel_mm": float(np.sqrt(np.nanmean(tri ** 2))),
-                 "skel_seen_mm": float(np.sqrt(np.nanmean(tri ** 2))),
-                 "paper_mm": float("nan"), "fit_rms_mm": float("nan"), "n_fev": 0,
-                 "converged": True, "seconds": 0.0})
+    rows, _ = table4_scores(cameras, **TABLE4)
     report("cameras_table4", f"Table 4 on projected tracks (calibrated rig, {len(cameras)} "
            f"cameras, {TABLE4['frames']} frames x {TABLE4['points']} points, "
            f"{TABLE4['noise_px']} px noise, {TABLE4['missing']:.0%} missing, matched "

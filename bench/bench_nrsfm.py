@@ -16,34 +16,29 @@ synthetic scenes, and speed.
 
 from __future__ import annotations
 
-import os
 import time
-from pathlib import Path
 
 import numpy as np
-from scipy.io import loadmat
 
 from common import best_of, report
 from core.nrsfm.bmm import bmm
 from core.nrsfm.bregler import bregler
 from core.nrsfm.common import low_rank, to_matrix
-from core.nrsfm.metrics import shape_error, stacked_to_points
+from core.nrsfm.metrics import shape_error
 from core.nrsfm.select import choose_k
 from core.pipeline.nrsfm import candidate_ks
+from core.pipeline.study.video import DAI_2012 as SEQUENCES
+from core.pipeline.study.video import load_sequence, scaled_shape_error
 from core.synth.nrsfm import scene
 from core.types import Tracks
 
-DATA = Path(os.environ.get("SKEL_DATA", Path(__file__).resolve().parents[2] / "shared" / "data"))
-SEQUENCES = {"drink": (12, 0.0266), "pickup": (12, 0.1731), "yoga": (10, 0.1150),
-             "stretch": (11, 0.1034)}
 METHODS = {"bregler": lambda uv, vis, k: bregler(uv, vis, k=k),
            "bmm": lambda uv, vis, k: bmm(uv, vis, k=k)}
 
 
 def load(name):
-    data = loadmat(DATA / "nrsfm" / f"{name}.mat")
-    W = data["W"]
-    return np.stack([W[0::2], W[1::2]], axis=-1)[None], stacked_to_points(data["S"])
+    """``(uv (1, F, P, 2), true points (F, P, 3))`` of a sequence of $SKEL_DATA/nrsfm."""
+    return load_sequence(name)
 
 
 def timed(fn):
@@ -116,15 +111,13 @@ def synthetic():
     for name in ("shoe", "torso", "face"):
         for cameras in (1, 2):
             truth = scene(name, cameras=cameras, noise_px=0.5, frames=300, seed=0)
-            true_scale = np.linalg.norm(truth.rotations[0], axis=-1).mean()
             for method, fit in METHODS.items():
                 for k in range(1, 6):
                     result, seconds = timed(lambda: fit(truth.uv, truth.visible, k))
-                    own = np.linalg.norm(result.rotations[0], axis=-1).mean()
                     rows.append({"scene": name, "true_K": truth.k, "cameras": cameras,
                                  "method": method, "K": k,
-                                 "error": shape_error(result.points * own / true_scale,
-                                                      truth.points),
+                                 "error": scaled_shape_error(result, truth.rotations,
+                                                             truth.points),
                                  "residual_px": result.residual_px, "seconds": seconds})
     report("nrsfm_synthetic", "Table 2 trend on the synthetic scenes (0.5 px noise): error "
            "against K, one and two cameras", rows)

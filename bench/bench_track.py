@@ -33,32 +33,24 @@ from pathlib import Path
 import numpy as np
 
 from common import report
-from core.nrsfm.metrics import shape_error
-from core.pipeline.nrsfm import read_tracks, reconstruct
+from core.pipeline.nrsfm import read_tracks
+from core.pipeline.study.video import tracking_rms_px as rms
+from core.pipeline.study.video import video_3d_error
 from core.pipeline.track import read_video, track, write_tracks
 from core.synth.nrsfm import K_TRUE
 from core.synth.video import video, write_video
 from core.track.lk import pyramidal_lk
-from core.types import Tracks
 
 SCENES = (("shoe", 500, 1), ("torso", 300, 1), ("face", 200, 2))
-
-
-def rms(estimate, truth, mask):
-    error = np.linalg.norm(estimate - truth, axis=-1)[mask]
-    return float(np.sqrt(np.mean(error ** 2))) if error.size else float("nan")
 
 
 def error_3d(uv, scene, k):
     """Akhter's error of BMM on every entry of ``uv`` (C, F, P, 2); NaN if the fit fails."""
     try:
-        result, _ = reconstruct(Tracks(uv, np.ones(uv.shape[:3], bool)), basis=k)
+        return video_3d_error(uv, scene, k)
     except (np.linalg.LinAlgError, ValueError) as exc:
         print(f"  nrsfm failed: {exc}", flush=True)
         return float("nan")
-    true_scale = np.linalg.norm(scene.scene.rotations[0], axis=-1).mean()
-    own = np.linalg.norm(result.rotations[0], axis=-1).mean()
-    return shape_error(result.points * own / true_scale, scene.points)
 
 
 def main() -> None:

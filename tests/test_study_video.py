@@ -1,0 +1,149 @@
+"""The study's markerless sections (core.pipeline.study.video) at small sizes, and their scores."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+from scipy.spatial.transform import Rotation
+
+from core.pipeline.study import video as study
+from core.synth.nrsfm import scene
+from core.types import Shapes
+
+PNG = b"\x89PNG\r\n\x1a\n"
+
+
+def check_section(sec, out, id_):
+    """The fields the report needs, JSON round trip, every figure a PNG that exists."""
+    assert sec["id"] == id_
+    assert json.loads(json.dumps(sec, allow_nan=False)) == sec
+    for fig in sec["figures"]:
+        path = out / fig["path"]
+        assert path.read_bytes()[:8] == PNG, fig["path"]
+        assert fig["path"] in sec["outputs"]
+    for rel in sec["outputs"]:
+        assert (out / rel).is_file(), rel
+    for table in sec["tables"]:
+        for row in table["rows"]:
+            assert all(isinstance(c, (str, int, float)) or c is None for c in row)
+
+
+def column(table, name):
+    i = table["header"].index(name)
+    return [row[i] for row in table["rows"]]
+
+
+# -- scores ---------------------------------------------------------------------------------------
+
+def test_an_aligned_copy_of_the_truth_scores_zero():
+    sc = scene("face", frames=10, seed=0)
+    truth = sc.shapes
+    # any rotation, a reflection (the depth flip) and a scale are not errors
+    Q = Rotation.from_euler("xyz", [30, -50, 80], degrees=True).as_matrix() @ np.diag([1, 1, -1])
+    moved = Shapes(truth.points @ Q.T * 3.7, truth.basis @ Q.T * 3.7, truth.coeffs)
+    assert study.percent_of_size(moved, truth) < 1e-9
+
+
+def test_the_percent_error_is_the_rms_distance_over_the_size():
+    # two points 100 mm apart, each moved 1 mm along the line joining them (no alignment
+    # can undo a change of shape): RMS 1 mm over a size of 100 mm is 1 %
+    truth = np.array([[[0.0, 0, 0], [100.0, 0, 0], [50.0, 30, 0], [50.0, -30, 0]]])
+    assert study.object_size_mm(truth) == pytest.approx(100.0)
+    estimate = truth.copy()
+    estimate[0, 0, 0] -= 1.0
+    estimate[0, 1, 0] += 1.0
+    t = Shapes(truth, truth, np.ones((1, 1)))
+    e = Shapes(estimate, estimate, np.ones((1, 1)))
+    # the least-squares scale shrinks the stretched estimate a little: below 1 %, above 0.5 %
+    assert 0.5 < study.percent_of_size(e, t) < 1.0
+
+
+def test_tracking_rms_is_over_the_mask_only():
+    truth = np.zeros((1, 2, 2, 2))
+    estimate = truth.copy()
+    estimate[0, 0, 0] = [3.0, 4.0]
+    estimate[0, 1, 1] = [100.0, 0.0]
+    mask = np.array([[[True, True], [True, False]]])
+    assert study.tracking_rms_px(estimate, truth, mask) == pytest.approx(np.sqrt(25 / 3))
+
+
+def test_the_rigid_factorisation_of_a_rigid_scene_is_exact():
+    sc = scene("shoe", k=1, frames=30, seed=0)           # rigid, noise-free
+    result = study._rigid_factorisation(sc.uv, sc.visible)
+    assert study.percent_of_size(result.shapes, sc.shapes) < 1e-3
+
+
+# -- sections -------------------------------------------------------------------------------------
+
+def test_table2_has_the_papers_column_and_the_non_rigid_model_beats_rigid(tmp_path):
+    calls = []
+    sec = study.table2(tmp_path, frames=40, progress=lambda d, t: calls.append((d, t)))
+    check_section(sec, tmp_path, "table2")
+    assert sec["title"].startswith("Table 2")
+    (table,) = sec["tables"]
+    assert column(table, "paper (% of face size)") == [3.18, 3.28, 2.95, 2.65, 2.46, 2.26]
+    skel = column(table, "Skel error (% of face size)")
+    rigid, k1, true_k = skel[0], skel[1], skel[4]
+    # rigid and K = 1 are the same model (one rigid shape), fitted by two algorithms
+    assert k1 == pytest.approx(rigid, rel=0.05)
+    # the face's modes are 3-20 % of its size; with the true K only noise (0.5 px) is left
+    assert true_k < 0.5 * rigid
+    assert calls[-1][0] == calls[-1][1]
+
+
+def _k_curves(tmp_path, data_root):
+    return study.k_curves(tmp_path, frames=20, data_root=data_root)
+
+
+def test_k_curves_without_the_data_says_so_and_still_draws_the_scenes(tmp_path):
+    sec = _k_curves(tmp_path, tmp_path / "no data here")
+    check_section(sec, tmp_path, "k_curves")
+    assert "not run" in sec["text"] and "not found" in sec["text"]
+    (table,) = sec["tables"]                     # only the synthetic scenes
+    assert len(table["rows"]) == 6
+    for row in table["rows"]:
+        true_k = row[3]
+        errors = row[5:]
+        assert errors[true_k - 1] < errors[0]    # the true K beats rigid in every scene
+
+
+@pytest.mark.data
+def test_k_curves_on_the_standard_sequences_sits_beside_dai(tmp_path, data_dir):
+    sec = _k_curves(tmp_path, data_dir)
+    check_section(sec, tmp_path, "k_curves")
+    sequences = sec["tables"][1]
+    assert column(sequences, "Dai et al. 2012 error") == [0.0266, 0.1731, 0.1150, 0.1034]
+    skel = dict(zip(column(sequences, "sequence"), column(sequences, "Skel BMM error")))
+    # BMM is the same method as Dai et al.: within a factor of 1.5 of each published number
+    for name, (_, dai) in study.DAI_2012.items():
+        assert skel[name] < 1.5 * dai
+
+
+def test_table4_has_the_papers_column_and_the_truth_k_beats_rigid(tmp_path):
+    sec = study.table4(tmp_path, points=20, frames=20)
+    check_section(sec, tmp_path, "table4")
+    assert sec["title"].startswith("Table 4")
+    (table,) = sec["tables"]
+    assert column(table, "paper (mm)") == [2.3, 2.6, 2.3, 2.0, 1.8, 1.7, None]
+    skel = column(table, "Skel RMS, triangulated entries (mm)")
+    # triangulation of 0.5 px noise at ~1.5 m with a 900 px focal length: ~1 mm
+    assert skel[-1] < 2.0
+    # the shoe bends (K = 3): its true model beats one rigid shape
+    assert skel[3] < skel[0]
+    assert "precision" in sec["text"] and "projected" in sec["text"]
+
+
+def test_video_to_shapes_tracks_and_reconstructs_the_shoe(tmp_path):
+    sec = study.video_to_shapes(tmp_path, frames=30)
+    check_section(sec, tmp_path, "video")
+    tracking, recon = sec["tables"]
+    skel_row = tracking["rows"][1]
+    assert skel_row[1] < 1.0                     # reliable features: sub-pixel
+    errors = dict(recon["rows"])
+    # the true 2D positions reconstruct well (noise-free, the true K)
+    assert errors["true 2D positions"] < 0.05
+    assert errors["Skel tracks"] is not None
+    assert {f["path"] for f in sec["figures"]} == {"report/video_overlay.png",
+                                                   "report/video_error.png"}
