@@ -6,11 +6,11 @@ sequences of ../shared/data beside the published results of Dai, Li & He (CVPR 2
 Errors (shared with bench/bench_nrsfm.py, bench/bench_cameras.py and bench/bench_track.py):
 
 * `percent_of_size`: the estimate brought onto the truth (`core.pipeline.shapes.align_to`: one
-  orthogonal alignment for the whole sequence, reflection allowed, then the least-squares
-  scale, both shapes centred per frame), the RMS over every point of every frame of the 3D
-  distance, divided by the object's size (`object_size_mm`: the largest distance between two
-  points of the truth's mean shape), in %. Uncalibrated cameras give shape only up to scale, so
-  the scale is fitted.
+  orthogonal alignment for the whole sequence, reflection allowed, and the least-squares
+  scale, both shapes centred per frame; then the least-squares scale of each frame, which a
+  scaled orthographic camera cannot observe), the RMS over every point of every frame of the
+  3D distance, divided by the object's size (`object_size_mm`: the largest distance between
+  two points of the truth's mean shape), in %.
 * `scaled_shape_error`: Akhter's normalised error (`core.nrsfm.metrics.shape_error`) after
   bringing the estimate to the truth's units by the ratio of the first camera's scales (how the
   benches have always scored the synthetic scenes).
@@ -88,11 +88,20 @@ def object_size_mm(points: np.ndarray) -> float:
 
 def rms_error_mm(estimate, truth) -> float:
     """RMS 3D distance (truth's units, mm) per point per frame of ``estimate`` (`Shapes`) after
-    `core.pipeline.shapes.align_to` onto ``truth`` (`Shapes`): orthogonal alignment + scale."""
+    `core.pipeline.shapes.align_to` onto ``truth`` (`Shapes`: one orthogonal alignment and
+    scale for the sequence), then the least-squares scale of each frame.
+
+    Why per frame: a scaled orthographic camera sees ``s_f R_f X_f``, so the size of each
+    frame's shape trades freely against that frame's camera scale (the factorisations put
+    the depth changes of the weak perspective into the shape's coefficients); only the shape
+    is observable, not its size in each frame."""
     from ..shapes import align_to
 
     aligned = align_to(estimate, truth).points
     centred = truth.points - truth.points.mean(axis=1, keepdims=True)
+    scale = np.sum(aligned * centred, axis=(1, 2)) / np.maximum(
+        np.sum(aligned * aligned, axis=(1, 2)), 1e-300)
+    aligned = aligned * scale[:, None, None]
     return float(np.sqrt(np.mean(np.sum((aligned - centred) ** 2, axis=-1))))
 
 
@@ -258,8 +267,9 @@ def table2(out, *, frames: int = 300, progress=None) -> dict:
         "its rigid start, then refined): a Spoor & Veldpaus fit needs 3D markers in every "
         "frame, which uncalibrated cameras do not give, so this is its analogue here; it is "
         "the same model as K = 1, fitted by another algorithm. Error: each estimate aligned "
-        "onto the true 3D points (one orthogonal alignment for the sequence and the "
-        "least-squares scale, both centred per frame), the RMS over every point and frame of "
+        "onto the true 3D points (one orthogonal alignment for the sequence, both centred per "
+        "frame, and the least-squares scale of each frame, which a scaled orthographic "
+        "camera cannot tell from the shape's size), the RMS over every point and frame of "
         "the 3D distance, as % of the face size (the largest distance between two points of "
         "the true mean shape). The paper's numbers are from a real face video, so only the "
         f"trend compares. Skel's error is lowest at K = {best} ({errors[best]:.2f} %, paper "
@@ -274,7 +284,7 @@ def table2(out, *, frames: int = 300, progress=None) -> dict:
           "projections with 0.5 px noise, where the paper's came from tracking a real video.")
     table = {"caption": "Table 2 recomputed: RMS 3D reconstruction error per point per frame, "
                         "% of face size (synthetic face, two uncalibrated cameras, 0.5 px "
-                        "noise; aligned with orthogonal alignment + scale), beside the "
+                        "noise; one orthogonal alignment, a scale per frame), beside the "
                         "paper's (real face video, % of face size)",
              "header": ["method", "Skel error (% of face size)", "paper (% of face size)"],
              "rows": rows}
@@ -330,22 +340,30 @@ def k_curves(out, *, frames: int = 60, data_root=None, progress=None) -> dict:
 
     scene_table = {
         "caption": f"RMS 3D error per point per frame, % of object size, against K (synthetic "
-                   f"scenes, {frames} frames, {NOISE_PX} px noise; aligned with orthogonal "
-                   "alignment + scale)",
+                   f"scenes, {frames} frames, {NOISE_PX} px noise; one orthogonal alignment, a "
+                   "scale per frame)",
         "header": ["scene", "cameras", "method", "true K", "size (mm)"]
                   + [f"K = {k} (%)" for k in KS],
         "rows": [[name, cameras, SAMPLE_NRSFM[name], K_TRUE[name], _number(sizes[name])]
                  + [_number(e) for e in curves[name, cameras]]
                  for name in SCENES for cameras in (1, 2)]}
-    at_true = [curves[n, c][K_TRUE[n] - 1] < curves[n, c][0] for n in SCENES for c in (1, 2)]
+    misses = [f"{n} with {c} camera{'s' if c > 1 else ''} ({SAMPLE_NRSFM[n]}: "
+              f"{_fmt(curves[n, c][K_TRUE[n] - 1])} % at the true K against "
+              f"{_fmt(curves[n, c][0])} % rigid)"
+              for n in SCENES for c in (1, 2) if not curves[n, c][K_TRUE[n] - 1] < curves[n, c][0]]
     text = (f"Each synthetic scene (`core.synth.nrsfm`, {frames} frames, {NOISE_PX} px noise) "
             "from one camera and from two uncalibrated cameras on a fixed rig, reconstructed "
             "with K = 1..5 by the method Skel's sample reconstructions use for it "
             "(`SAMPLE_NRSFM`: Bregler's factorisation with its joint refinement for the shoe "
             "and torso, BMM for the face); error as in Table 2 (RMS after orthogonal "
-            "alignment and scale, % of the largest distance between two points of the true "
-            f"mean shape). The true K gives a lower error than the rigid K = 1 in "
-            f"{sum(at_true)} of {len(at_true)} cases.")
+            "alignment and a scale per frame, % of the largest distance between two points "
+            "of the true mean shape). "
+            + ("The true K gives a lower error than the rigid K = 1 in every case."
+               if not misses else
+               f"The true K gives a lower error than the rigid K = 1 in "
+               f"{2 * len(SCENES) - len(misses)} of {2 * len(SCENES)} cases; Skel fails on "
+               + "; ".join(misses) + ": the fit reprojects to the noise level but its 3D "
+               "shape is wrong, so more basis shapes make the error worse there."))
     tables = [scene_table]
     if have_sequences:
         rows = []
@@ -572,8 +590,10 @@ def video_to_shapes(out, *, frames: int = 200, progress=None) -> dict:
         + ("Even the true 2D positions give a large error: on this single-camera shoe the "
            "3D error measures the factorisation (BMM), not the tracker. "
            if errors["true 2D positions"] > 0.2 else "")
-        + "The paper shows this chain only as figures (4 and 5), so there is no number to "
-          "compare.")
+        + "The scene covers the same motion whatever the number of frames, so a shorter "
+          "video has larger steps between frames and tracks worse; the paper's video had 500 "
+          "frames. The paper shows this chain only as figures (4 and 5), so there is no "
+          "number to compare.")
     return section(
         "video", "Video to 3D shapes: the shoe, tracked and reconstructed", text,
         tables=[{"caption": "Tracking error, RMS image distance (px) to the true positions "
