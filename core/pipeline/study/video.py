@@ -413,7 +413,8 @@ def table4(out, *, points: int = 30, frames: int = 60, progress=None) -> dict:
              "triangulated points (no model)"}
     table_rows = [[names.get(r["model"], r["model"]), _number(r["skel_seen_mm"]),
                    _number(r["skel_mm"]), _number(r["paper_mm"]),
-                   "yes" if r["converged"] else "no"] for r in rows]
+                   ("yes" if r["converged"] else "no") if r["model"].startswith("K")
+                   else "n/a (no refinement)"] for r in rows]
     errors = {r["model"]: r["skel_mm"] for r in rows}
     seen_mm = {r["model"]: r["skel_seen_mm"] for r in rows}
     ks = [seen_mm[f"K = {k}"] for k in KS]
@@ -434,6 +435,7 @@ def table4(out, *, points: int = 30, frames: int = 60, progress=None) -> dict:
 
     best = min(KS, key=lambda k: seen_mm[f"K = {k}"])
     unconverged = [k for k, r in zip(KS, rows[1:]) if not r["converged"]]
+    bad_fill = [k for k in KS if errors[f"K = {k}"] > 2 * seen_mm[f"K = {k}"]]
     falls = all(seen_mm[f"K = {a}"] > seen_mm[f"K = {a + 1}"] for a in KS[:-1])
     text = (
         f"The synthetic shoe (K = 3, {points} points, {frames} frames) in Skel's 4-camera "
@@ -458,10 +460,12 @@ def table4(out, *, points: int = 30, frames: int = 60, progress=None) -> dict:
                         "Skel misses that trend. ")
         + (f"The homogeneous refinement stopped unconverged (at its evaluation cap) for "
            f"K = {', '.join(map(str, unconverged))}. " if unconverged else "")
-        + "Over every matched point the model's fill of the entries no two cameras saw "
-        f"dominates ({min(errors[f'K = {k}'] for k in KS):.1f}-"
-        f"{max(errors[f'K = {k}'] for k in KS):.1f} mm for K = 1..5): it extrapolates "
-        "badly where a point is rarely seen.")
+        + (f"Over every matched point the model's fill of the entries no two cameras saw "
+           f"dominates for K = {', '.join(map(str, bad_fill))} ("
+           + ", ".join(f"{errors[f'K = {k}']:.1f}" for k in bad_fill)
+           + " mm): it extrapolates badly where a point is rarely seen." if bad_fill else
+           "The model's fill of the entries no two cameras saw stays within twice the "
+           "error where triangulated for every K."))
     table = {"caption": "Table 4 recomputed: RMS 3D reconstruction error per point per frame "
                         "(mm) in the lab frame of a calibrated 4-camera rig (synthetic shoe, "
                         "projected tracks + 0.5 px noise, matched automatically), beside the "
