@@ -250,7 +250,7 @@ def table2(out, *, frames: int = 300, progress=None) -> dict:
     ax.set_xlabel("number of basis shapes K")
     ax.set_ylabel("RMS 3D error (% of face size)")
     ax.set_xticks(KS)
-    ax.legend()
+    ax.legend(fontsize=8)
     ax.set_title("Table 2: face, two uncalibrated cameras")
     save_figure(fig, path)
 
@@ -429,7 +429,7 @@ def table4(out, *, points: int = 30, frames: int = 60, progress=None) -> dict:
     ax.set_xlabel("number of basis shapes K")
     ax.set_ylabel("RMS 3D error (mm)")
     ax.set_xticks(KS)
-    ax.legend()
+    ax.legend(fontsize=8)
     ax.set_title("Table 4: shoe, calibrated cameras")
     save_figure(fig, path)
 
@@ -565,7 +565,7 @@ def video_to_shapes(out, *, frames: int = 200, progress=None) -> dict:
             ax.plot(values, label=f"from {label}")
     ax.set_xlabel("frame")
     ax.set_ylabel("Akhter's normalised 3D error")
-    ax.legend()
+    ax.legend(fontsize=8)
     fig.tight_layout()
     save_figure(fig, curve)
     _tick(progress, 5, total)
