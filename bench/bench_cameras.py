@@ -68,7 +68,8 @@ def triangulation(truth, calibrated):
             res = triangulate(cams, rt.uv, rt.visible)
             ok = res.n_cameras >= 2
             err = np.linalg.norm(res.xyz[ok] - rt.xyz[ok], axis=-1)
-            rows.append({"noise_px": noise, "rig": name, "rms_mm": float(np.sqrt(np.mean(err ** 2))),
+            rows.append({"noise_px": noise, "rig": name,
+                         "rms_mm": float(np.sqrt(np.mean(err ** 2))),
                          "p95_mm": float(np.percentile(err, 95)),
                          "reproj_rms_px": float(np.sqrt(np.mean(res.reprojection_px[ok] ** 2))),
                          "triangulated": float(ok.mean())})
