@@ -176,7 +176,8 @@ def phantom(out, *, folder, progress=None) -> dict:
         f"markers, Rician noise and a bias field; here on a {grid} grid of {voxel} mm voxels) "
         "segmented by the Blender add-on's *Segment Knee MRI* operator: rigid then elastic "
         "registration of a template of another shape, region growing of each bone from the "
-        "warped template, marching cubes, and cartilage by the template's thickness prior plus the image's edges along the bone normals. Scored against "
+        "warped template, marching cubes, and cartilage by the template's thickness prior "
+        "plus the image's edges along the bone normals. Scored against "
         f"the phantom's own labels: bone Dice {min(bones):.3f}-{max(bones):.3f}, cartilage Dice "
         f"{min(cartilage):.3f}-{max(cartilage):.3f} (targets 0.97 and 0.85, set for the full "
         "protocol resolution, at which bench/bench_mri.py scores the phantom).")
