@@ -63,3 +63,11 @@ def test_camera_count_must_match_the_rig(scene):
     cameras, rt = scene
     with pytest.raises(SkelError, match="3 cameras but the rig has 4"):
         triangulate(cameras, rt.uv[:3], rt.visible[:3])
+
+
+def test_no_points_give_empty_results():
+    """Matching may find no feature in common: zero points triangulate to zero points."""
+    cameras = rig(2, seed=5)
+    assert cameras[0].project(np.zeros((3, 0, 3))).shape == (3, 0, 2)
+    result = triangulate(cameras, np.zeros((2, 3, 0, 2)), np.zeros((2, 3, 0), bool))
+    assert result.xyz.shape == (3, 0, 3) and result.n_cameras.shape == (3, 0)

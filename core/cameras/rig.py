@@ -116,6 +116,8 @@ class Camera:
         self._pinhole()
         points = np.asarray(points, dtype=float)
         flat = np.ascontiguousarray(points.reshape(-1, 3))
+        if len(flat) == 0:                  # OpenCV returns None for no points
+            return np.zeros(points.shape[:-1] + (2,))
         uv, _ = cv2.projectPoints(flat, self.rotation, self.translation, self.matrix,
                                   self.distortions)
         return uv.reshape(points.shape[:-1] + (2,))
