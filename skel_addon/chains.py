@@ -26,7 +26,8 @@ from dataclasses import dataclass
 import bpy
 import numpy as np
 
-from .scene import _enum_value, _Keyer, _key_fcurve
+from .scene import (_enum_value, _Keyer, _key_fcurve, channelbag_fcurve_fn,
+                    channelbag_for_slot)
 from .units import MM_PER_M, blender_from_lab, fps_from_rate, poses_to_blender
 
 ESTIMATE_RGBA = (0.10, 0.35, 0.90, 1.0)     # the paper's figures: estimate blue,
@@ -273,15 +274,10 @@ def add_follower(root: bpy.types.Object, obj: bpy.types.Object, poses: dict) -> 
         matrix_mm = np.array(matrix_m, dtype=float)
         matrix_mm[:, :3, 3] *= MM_PER_M
         if layered:
-            from bpy_extras.anim_utils import action_ensure_channelbag_for_slot
-
             action = bpy.data.actions[root["skel_actions"][method]]
             slot = action.slots.new(id_type='OBJECT', name=obj.name)
             obj["skel_slot"] = slot.identifier
-            fcurves = action_ensure_channelbag_for_slot(action, slot).fcurves
-
-            def new_fcurve(path, index, group, fcurves=fcurves):
-                return fcurves.new(path, index=index, group_name=group)
+            new_fcurve = channelbag_fcurve_fn(channelbag_for_slot(action, slot))
         else:
             action = bpy.data.actions.new(f"{root.name} | {method}|{obj.name}")
             action.use_fake_user = True

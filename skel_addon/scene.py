@@ -44,9 +44,43 @@ def _enum_value(struct, prop: str, identifier: str) -> int:
     return struct.bl_rna.properties[prop].enum_items[identifier].value
 
 
+def channelbag_for_slot(action: bpy.types.Action, slot: bpy.types.ActionSlot):
+    """The channelbag holding ``slot``'s F-curves in a slotted Action (4.4+), made if missing:
+    in the first strip of the first layer, as Blender's own keying does.
+
+    5.0 has this as ``bpy_extras.anim_utils.action_ensure_channelbag_for_slot``, used when
+    present; 4.4-4.5 have only a private copy of it, so the same steps are done here."""
+    try:
+        from bpy_extras.anim_utils import action_ensure_channelbag_for_slot
+    except ImportError:   # Blender 4.4-4.5
+        pass
+    else:
+        return action_ensure_channelbag_for_slot(action, slot)
+    layer = action.layers[0] if action.layers else action.layers.new("Layer")
+    strip = layer.strips[0] if layer.strips else layer.strips.new(type='KEYFRAME')
+    return strip.channelbag(slot, ensure=True)
+
+
+def channelbag_fcurve_fn(channelbag):
+    """A function ``(data_path, index, group) -> FCurve`` adding F-curves to a channelbag, in
+    the channel group named ``group`` (made if missing). 5.0's ``fcurves.new`` takes the group's
+    name; 4.4-4.5's does not, so there the curve is put in the group afterwards."""
+    fcurves = channelbag.fcurves
+    if "group_name" in bpy.types.ActionChannelbagFCurves.bl_rna.functions["new"].parameters:
+        return lambda path, index, group: fcurves.new(path, index=index, group_name=group)
+
+    def new(path, index, group):   # Blender 4.4-4.5
+        fcurve = fcurves.new(path, index=index)
+        fcurve.group = next((g for g in channelbag.groups if g.name == group), None) \
+            or channelbag.groups.new(group)
+        return fcurve
+
+    return new
+
+
 class _Keyer:
     """Makes F-curves for objects (or other IDs, e.g. a mesh's shape-key block), hiding the
-    4.4+ slotted / 4.2 legacy Action split.
+    4.4+ slotted / 4.2-4.3 legacy Action split.
 
     ``fake_user`` keeps the Actions in the file even while no ID uses them (the Actions of the
     correction methods that are not shown).
@@ -71,14 +105,11 @@ class _Keyer:
         id_block.animation_data_create()
         if self.layered:
             # Blender 5.0 removed Action.fcurves: curves live in a channelbag per slot.
-            from bpy_extras.anim_utils import action_ensure_channelbag_for_slot
-
             action = self.actions[0]
             slot = action.slots.new(id_type=id_block.id_type, name=id_block.name)
             id_block.animation_data.action = action
             id_block.animation_data.action_slot = slot
-            fcurves = action_ensure_channelbag_for_slot(action, slot).fcurves
-            return lambda path, index, group: fcurves.new(path, index=index, group_name=group)
+            return channelbag_fcurve_fn(channelbag_for_slot(action, slot))
         action = self._new_action(f"{self.name}|{id_block.name}")
         id_block.animation_data.action = action
         return lambda path, index, group: action.fcurves.new(path, index=index,

@@ -52,6 +52,26 @@ def bpy(blender_user):
 
 
 @pytest.fixture(scope="session")
+def fcurves(bpy):
+    """``fcurves(id_block)``: the F-curves animating an ID, wherever this Blender keeps them:
+    the channelbag of its Action slot (slotted Actions, 4.4+; the only place in 5.x), or the
+    legacy ``Action.fcurves`` (4.2-4.3, which have no slots)."""
+    layered = hasattr(bpy.types, "ActionSlot")
+
+    def of(id_block):
+        anim = id_block.animation_data
+        assert anim is not None and anim.action is not None, f"{id_block.name} has no Action"
+        if not layered:
+            return anim.action.fcurves
+        from bpy_extras.anim_utils import action_get_channelbag_for_slot
+
+        assert anim.action_slot is not None, f"{id_block.name} has an Action but no slot"
+        return action_get_channelbag_for_slot(anim.action, anim.action_slot).fcurves
+
+    return of
+
+
+@pytest.fixture(scope="session")
 def extension_zip(tmp_path_factory) -> Path:
     """The linux-x64 zip, built by build.py as a user would (reusing build/wheels)."""
     out = tmp_path_factory.mktemp("dist")

@@ -75,7 +75,7 @@ def test_switching_method_swaps_actions_without_new_objects(bpy, chains_npz):
         bpy.ops.skel.set_method(method="pct")
 
 
-def test_muting_a_link_shows_its_effect(bpy, chains_npz):
+def test_muting_a_link_shows_its_effect(bpy, chains_npz, fcurves):
     path, study = chains_npz
     bpy.ops.skel.import_chains(filepath=str(path))
     scene = bpy.context.scene
@@ -83,10 +83,7 @@ def test_muting_a_link_shows_its_effect(bpy, chains_npz):
     bone = bpy.data.objects["thigh femur"]
     before = np.array(bone.matrix_world)
     link = bpy.data.objects["thigh: MoCap deformed(t) -> MoCap bone(t)"]
-    from bpy_extras.anim_utils import action_get_channelbag_for_slot
-
-    anim = link.animation_data
-    for fcurve in action_get_channelbag_for_slot(anim.action, anim.action_slot).fcurves:
+    for fcurve in fcurves(link):
         fcurve.mute = True
     link.location, link.rotation_quaternion = (0, 0, 0), (1, 0, 0, 0)
     scene.frame_set(scene.frame_current)

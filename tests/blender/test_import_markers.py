@@ -42,13 +42,10 @@ def marker_objects(bpy):
     return {obj["skel_marker"]: obj for obj in bpy.data.objects if "skel_marker" in obj}
 
 
-def key_frames(obj, data_path, index=0):
-    """Frames of the keys on one F-curve of ``obj`` (layered Action of Blender 4.4+)."""
-    from bpy_extras.anim_utils import action_get_channelbag_for_slot
-
-    anim = obj.animation_data
-    fcurve = action_get_channelbag_for_slot(anim.action, anim.action_slot).fcurves.find(
-        data_path, index=index)
+def key_frames(fcurves, obj, data_path, index=0):
+    """Frames of the keys on one F-curve of ``obj`` (``fcurves``: the conftest fixture, which
+    finds them in a slotted Action of 4.4+ or a legacy one of 4.2-4.3)."""
+    fcurve = fcurves(obj).find(data_path, index=index)
     assert fcurve is not None, f"{obj.name} has no {data_path}[{index}] F-curve"
     return np.array([k.co[0] for k in fcurve.keyframe_points])
 
@@ -113,7 +110,7 @@ def test_trial_is_one_collection_with_markers_under_a_root(bpy, box_c3d):
     assert bpy.context.scene.skel.marker_path == str(box_c3d)
 
 
-def test_a_gap_gets_no_key_and_hides_the_marker(bpy, tmp_path):
+def test_a_gap_gets_no_key_and_hides_the_marker(bpy, tmp_path, fcurves):
     rng = np.random.default_rng(1)
     xyz = rng.uniform(-800, 800, size=(12, 2, 3))
     xyz[4:7, 1] = np.nan  # marker B unseen in samples 4, 5, 6
@@ -123,9 +120,9 @@ def test_a_gap_gets_no_key_and_hides_the_marker(bpy, tmp_path):
     start = scene.frame_start
     objects = marker_objects(bpy)
     for axis in range(3):
-        np.testing.assert_array_equal(key_frames(objects["A"], "location", axis),
+        np.testing.assert_array_equal(key_frames(fcurves, objects["A"], "location", axis),
                                       start + np.arange(12))
-        np.testing.assert_array_equal(key_frames(objects["B"], "location", axis),
+        np.testing.assert_array_equal(key_frames(fcurves, objects["B"], "location", axis),
                                       start + np.array([0, 1, 2, 3, 7, 8, 9, 10, 11]))
     for sample in range(12):
         scene.frame_set(start + sample)
@@ -136,7 +133,7 @@ def test_a_gap_gets_no_key_and_hides_the_marker(bpy, tmp_path):
                                atol=TOL_M)
 
 
-def test_a_trc_gap_gets_no_key(bpy, tmp_path):
+def test_a_trc_gap_gets_no_key(bpy, tmp_path, fcurves):
     # OpenSim TRC, written by hand: an empty cell is a marker not seen.
     lines = ["PathFileType\t4\t(X/Y/Z)\tgap.trc",
              "DataRate\tCameraRate\tNumFrames\tNumMarkers\tUnits\tOrigDataRate\t"
@@ -151,7 +148,7 @@ def test_a_trc_gap_gets_no_key(bpy, tmp_path):
     path.write_text("\n".join(lines) + "\n")
     assert bpy.ops.skel.import_markers(filepath=str(path)) == {'FINISHED'}
     start = bpy.context.scene.frame_start
-    np.testing.assert_array_equal(key_frames(marker_objects(bpy)["B"], "location"),
+    np.testing.assert_array_equal(key_frames(fcurves, marker_objects(bpy)["B"], "location"),
                                   start + np.array([0, 1, 3, 4]))
 
 
