@@ -7,7 +7,7 @@ PY     := $(VENV)/bin/python
 STAMP  := $(VENV)/.skel-installed
 OUT    ?= out
 
-.PHONY: venv test demo bench extension clean
+.PHONY: venv test test-blender-versions demo bench extension clean
 
 venv: $(STAMP)
 
@@ -30,6 +30,11 @@ $(STAMP): pyproject.toml constraints.txt
 
 test: $(STAMP)
 	$(PY) -m pytest $(PYTEST_ARGS)
+
+# tests/blender under bpy 4.2.23, 4.5.15 and 5.0.1 (or BPY_VERSIONS="..."), one venv per version
+# outside the checkout (BPY_VENVS, default ~/.cache/skel-bpy). Not part of `make test` or CI.
+test-blender-versions:
+	.ci/test-blender-versions
 
 demo: $(STAMP)
 	$(VENV)/bin/skel demo --out $(OUT)
