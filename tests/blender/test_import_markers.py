@@ -43,10 +43,13 @@ def marker_objects(bpy):
 
 
 def key_frames(fcurves, obj, data_path, index=0):
-    """Frames of the keys on one F-curve of ``obj`` (``fcurves``: the conftest fixture, which
-    finds them in a slotted Action of 4.4+ or a legacy one of 4.2-4.3)."""
+    """Frames of the keys on one F-curve of ``obj``, which is in the channel group named after
+    the marker (``fcurves``: the conftest fixture, which finds the curves in a slotted Action of
+    4.4+ or a legacy one of 4.2-4.3)."""
     fcurve = fcurves(obj).find(data_path, index=index)
     assert fcurve is not None, f"{obj.name} has no {data_path}[{index}] F-curve"
+    # Grouped under the marker's label (4.4-4.5 have no fcurves.new(group_name=): checked here).
+    assert fcurve.group is not None and fcurve.group.name == obj["skel_marker"], fcurve.group
     return np.array([k.co[0] for k in fcurve.keyframe_points])
 
 
