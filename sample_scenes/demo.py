@@ -41,6 +41,10 @@ ADDON = "bl_ext.user_default.skel"
 SCENES = ("knee_markers", "pyomeca_box")
 # The figures' videos (skel render's sample scenes), in order.
 VIDEOS = ("knee_flexion", "shoe", "torso", "face")
+# The report's sections in the order of the paper's section 3 (MRI; tracking; uncalibrated,
+# Table 2; calibrated, Tables 3 and 4), then the real pins, knee angles, videos and times.
+REPORT_ORDER = ("mri_phantom", "mri_dess", "video", "table2", "k_curves", "table3", "table4",
+                "sta_pins", "knee_angles", "videos", "stages")
 
 
 class DemoError(Exception):
@@ -465,6 +469,8 @@ def main(argv=None) -> int:
                             "Wall-clock seconds on this machine. A stage whose parameters, "
                             "inputs and code had not changed since an earlier run was reused.",
                             tables=[stage_table(stages.timings)]))
+    sections.sort(key=lambda s: REPORT_ORDER.index(s["id"]) if s["id"] in REPORT_ORDER
+                  else len(REPORT_ORDER))
     md, html = write_report(out, sections, title="Skel: the paper's study on Skel's scenes",
                             preface=preface(out, root))
     total = time.perf_counter() - clock
