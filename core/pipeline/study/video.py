@@ -218,6 +218,24 @@ def _rigid_factorisation(uv, visible):
 
 # -- Table 2 --------------------------------------------------------------------------------------
 
+def _against_paper(path, skel, label, lines, paper, *, ylabel: str, title: str) -> None:
+    """Error against K: Skel's curve (blue) with its reference ``lines`` ((value, colour,
+    style, label) horizontals), the paper's curve and its rigid value in grey."""
+    plt = _pyplot()
+    fig, ax = plt.subplots(figsize=(6, 4))
+    ax.plot(KS, skel, "o-", color="tab:blue", label=label)
+    for value, colour, style, name in lines:
+        ax.axhline(value, color=colour, ls=style, label=name)
+    ax.plot(KS, [paper[k] for k in KS], "s-", color="grey", label="paper")
+    ax.axhline(paper["rigid"], color="grey", ls="--", label="paper rigid (S&V)")
+    ax.set_xlabel("number of basis shapes K")
+    ax.set_ylabel(ylabel)
+    ax.set_xticks(KS)
+    ax.legend(fontsize=8)
+    ax.set_title(title)
+    save_figure(fig, path)
+
+
 def table2(out, *, frames: int = 300, progress=None) -> dict:
     """Table 2: the synthetic face seen by two uncalibrated cameras (0.5 px noise), BMM with
     K = 1..5 and a rigid factorisation, RMS 3D error as % of face size beside the paper's."""
@@ -241,18 +259,9 @@ def table2(out, *, frames: int = 300, progress=None) -> dict:
              PAPER_TABLE2_PCT["rigid"]]]
     rows += [[f"K = {k} ({method})", _number(errors[k]), PAPER_TABLE2_PCT[k]] for k in KS]
     path, rel = figure_path(out, "table2")
-    plt = _pyplot()
-    fig, ax = plt.subplots(figsize=(6, 4))
-    ax.plot(KS, [errors[k] for k in KS], "o-", color="tab:blue", label=f"Skel ({method})")
-    ax.axhline(rigid_pct, color="tab:blue", ls="--", label="Skel rigid")
-    ax.plot(KS, [PAPER_TABLE2_PCT[k] for k in KS], "s-", color="grey", label="paper")
-    ax.axhline(PAPER_TABLE2_PCT["rigid"], color="grey", ls="--", label="paper rigid (S&V)")
-    ax.set_xlabel("number of basis shapes K")
-    ax.set_ylabel("RMS 3D error (% of face size)")
-    ax.set_xticks(KS)
-    ax.legend(fontsize=8)
-    ax.set_title("Table 2: face, two uncalibrated cameras")
-    save_figure(fig, path)
+    _against_paper(path, [errors[k] for k in KS], f"Skel ({method})", [
+        (rigid_pct, "tab:blue", "--", "Skel rigid")], PAPER_TABLE2_PCT,
+        ylabel="RMS 3D error (% of face size)", title="Table 2: face, two uncalibrated cameras")
 
     best = min(KS, key=lambda k: errors[k])
     true_k = sc.k
@@ -419,19 +428,10 @@ def table4(out, *, points: int = 30, frames: int = 60, progress=None) -> dict:
     seen_mm = {r["model"]: r["skel_seen_mm"] for r in rows}
     ks = [seen_mm[f"K = {k}"] for k in KS]
     path, rel = figure_path(out, "table4")
-    plt = _pyplot()
-    fig, ax = plt.subplots(figsize=(6, 4))
-    ax.plot(KS, ks, "o-", color="tab:blue", label="Skel (triangulated entries)")
-    ax.axhline(seen_mm["rigid (S&V)"], color="tab:blue", ls="--", label="Skel rigid (S&V)")
-    ax.axhline(seen_mm["triangulated"], color="tab:green", ls=":", label="triangulated")
-    ax.plot(KS, [PAPER_TABLE4_MM[k] for k in KS], "s-", color="grey", label="paper")
-    ax.axhline(PAPER_TABLE4_MM["rigid"], color="grey", ls="--", label="paper rigid (S&V)")
-    ax.set_xlabel("number of basis shapes K")
-    ax.set_ylabel("RMS 3D error (mm)")
-    ax.set_xticks(KS)
-    ax.legend(fontsize=8)
-    ax.set_title("Table 4: shoe, calibrated cameras")
-    save_figure(fig, path)
+    _against_paper(path, ks, "Skel (triangulated entries)", [
+        (seen_mm["rigid (S&V)"], "tab:blue", "--", "Skel rigid (S&V)"),
+        (seen_mm["triangulated"], "tab:green", ":", "triangulated")], PAPER_TABLE4_MM,
+        ylabel="RMS 3D error (mm)", title="Table 4: shoe, calibrated cameras")
 
     best = min(KS, key=lambda k: seen_mm[f"K = {k}"])
     unconverged = [k for k, r in zip(KS, rows[1:]) if not r["converged"]]
