@@ -87,9 +87,12 @@ def test_a_run_killed_while_writing_leaves_the_old_output(tmp_path, signame):
     # eight segments on the same markers: a CSV of some 3 million numbers takes seconds to
     # write, so the signal lands inside the write even on a loaded machine
     segments = [arg for i in range(8) for arg in ("--segment", f"s{i}=A,B,C")]
+    # A shell that starts this run in the background without job control gives it SIGINT
+    # ignored, and Python keeps an ignored SIGINT: give the child the default disposition.
     proc = subprocess.Popen([sys.executable, "-m", "core.cli", "correct", str(trial),
                              *segments, "--out", str(out), "--overwrite"],
-                            stderr=subprocess.PIPE, text=True)
+                            stderr=subprocess.PIPE, text=True,
+                            preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL))
     deadline = time.monotonic() + 120
     while not list(tmp_path.glob(".poses.*.tmp.csv")):
         assert proc.poll() is None, f"the run ended before writing: {proc.stderr.read()}"
