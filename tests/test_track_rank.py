@@ -88,3 +88,18 @@ def test_choose_rank_finds_the_rank_of_affine_motion(turning_plane):
     best, errors = choose_rank(noisy, known, ranks=range(2, 8))
     assert best == 3
     assert errors[3] < 0.3 < errors[2]
+
+
+def test_choose_rank_stops_the_sweep_with_the_rank_of_the_full_sweep(turning_plane):
+    # the held-out error rises past the true rank; stopping once it has clearly risen picks
+    # what trying every candidate picks, with the same errors for the candidates tried
+    video = turning_plane
+    tracks = video.uv[None]
+    known = np.ones(tracks.shape[:3], bool)
+    known[0, 10:20, :5] = False
+    noisy = tracks + np.random.default_rng(0).normal(scale=0.1, size=tracks.shape)
+    best_all, errors_all = choose_rank(noisy, known, patience=None)
+    best, errors = choose_rank(noisy, known)
+    assert best == best_all == 3
+    assert len(errors) < len(errors_all) == 15
+    assert all(errors[r] == errors_all[r] for r in errors)

@@ -137,7 +137,7 @@ def low_rank_fill(W: np.ndarray, mask: np.ndarray, rank: int, *, iterations: int
 
 
 def choose_rank(tracks: np.ndarray, known: np.ndarray, *, ranks=None, runs: float = 0.1,
-                seed: int = 0):
+                seed: int = 0, patience: int | None = 3, rise: float = 1.5):
     """The rank that best predicts hidden stretches of the reliable tracks.
 
     In each track a contiguous run of ``runs`` of the frames where it is known (never the first
@@ -155,12 +155,17 @@ def choose_rank(tracks: np.ndarray, known: np.ndarray, *, ranks=None, runs: floa
     runs : float
         Fraction of each track's known frames hidden.
     seed : int
+    patience : int or None
+        The candidates are tried in increasing order, and the sweep stops once this many in a
+        row predict worse than ``rise`` times the best error so far (a rank above what the
+        tracks support only overfits more); None tries every candidate.
+    rise : float
 
     Returns
     -------
     best : int
     errors : dict
-        Rank -> held-out RMS error, px.
+        Rank -> held-out RMS error, px, of the candidates tried.
     """
     C, F, N = known.shape
     rng = np.random.default_rng(seed)
@@ -178,12 +183,17 @@ def choose_rank(tracks: np.ndarray, known: np.ndarray, *, ranks=None, runs: floa
     test = np.repeat(hidden[:, :, None], 2, axis=2).reshape(2 * C * F, N)
     ranks = range(2, min(N - 1, 16) + 1) if ranks is None else ranks
     errors = {}
-    for r in ranks:
+    worse = 0
+    for r in sorted(int(r) for r in ranks):
         if r > min(W.shape):
             continue
         Q, B = low_rank_fill(W, train, r)
-        errors[int(r)] = float(np.sqrt(2 * np.mean(((Q @ B - W)[test]) ** 2))) if test.any() \
+        errors[r] = float(np.sqrt(2 * np.mean(((Q @ B - W)[test]) ** 2))) if test.any() \
             else float("nan")
+        best = min(np.nan_to_num(e, nan=np.inf) for e in errors.values())
+        worse = worse + 1 if errors[r] > rise * best else 0
+        if patience is not None and worse >= patience:
+            break
     if not errors:
         raise SkelError(f"no candidate rank fits {N} reliable features", field="rank")
     best = min(errors, key=lambda r: (np.nan_to_num(errors[r], nan=np.inf), r))
