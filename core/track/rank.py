@@ -375,7 +375,7 @@ def _q_step(Q, B, H, e, wgt, s, rho, tracks, known):
 
 
 def rank_flow(frames, x0, tracks, known, free, *, rank: int, window: int = 11,
-              levels: int = 3, iterations: int = 6, alternations: int = 2,
+              levels: int = 3, iterations: int = 3, alternations: int = 2,
               min_ncc: float = 0.7, smooth: float = 0.05, outlier_px: float = 1.0,
               progress=None) -> RankResult:
     """Rank-constrained tracks of all features (see the module notes).
@@ -399,7 +399,9 @@ def rank_flow(frames, x0, tracks, known, free, *, rank: int, window: int = 11,
     levels : int
         Pyramid levels, coarse to fine.
     iterations : int
-        Gauss-Newton steps on b per pyramid level (Q fixed, from the reliable tracks).
+        Gauss-Newton steps on b per pyramid level (Q fixed, from the reliable tracks). On the
+        500-frame shoe of `bench/bench_track.py`, 3 are as accurate as 6 (within 0.01 px) and 2
+        are not (0.09 px worse on the reliable features).
     alternations : int
         Then, at the finest level, rounds of a step on Q and a step on b.
     min_ncc : float
