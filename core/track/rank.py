@@ -302,16 +302,22 @@ def _chunk_terms(images, x, A, template, half):
     for gd in (gdx, gdy):
         gd -= gd.mean(axis=-1, keepdims=True)
         gd -= (_dot(gd, Ic) / icic)[..., None] * Ic
-    gxy = _dot(gdx, gdy).astype(float)
-    M = np.stack([_dot(gdx, gdx).astype(float), gxy, gxy, _dot(gdy, gdy).astype(float)],
-                 axis=-1).reshape(gxy.shape + (2, 2))
-    m = np.stack([_dot(gdx, r), _dot(gdy, r)], axis=-1).astype(float)
+    mxx, mxy, myy = (_dot(u, v).astype(float) for u, v in ((gdx, gdx), (gdx, gdy), (gdy, gdy)))
+    mx, my = _dot(gdx, r).astype(float), _dot(gdy, r).astype(float)
     # image gradient from the patch's: grad_d I(x + A d) = A^T grad_x I, so the displacement
-    # Jacobian is alpha A^-T (projected patch gradients)
-    inv = np.linalg.inv(A)
+    # Jacobian is alpha A^-T (projected patch gradients): H = alpha^2 A^-T M A^-1 and
+    # e = alpha A^-T m, written out for 2 x 2 matrices (a broadcast matmul of them is slow)
+    det = A[..., 0, 0] * A[..., 1, 1] - A[..., 0, 1] * A[..., 1, 0]
+    i00, i01 = A[..., 1, 1] / det, -A[..., 0, 1] / det
+    i10, i11 = -A[..., 1, 0] / det, A[..., 0, 0] / det
     a = alpha.astype(float)
-    H = (a * a)[..., None, None] * (np.swapaxes(inv, -1, -2) @ M @ inv)
-    e = a[..., None] * (np.swapaxes(inv, -1, -2) @ m[..., None])[..., 0]
+    u0, u1 = mxx * i00 + mxy * i10, mxy * i00 + myy * i10          # M A^-1, first column
+    v0, v1 = mxx * i01 + mxy * i11, mxy * i01 + myy * i11          # second column
+    h01 = i00 * v0 + i10 * v1
+    H = (a * a)[..., None, None] * np.stack([i00 * u0 + i10 * u1, h01, h01,
+                                             i01 * v0 + i11 * v1], axis=-1).reshape(a.shape
+                                                                                   + (2, 2))
+    e = a[..., None] * np.stack([i00 * mx + i10 * my, i01 * mx + i11 * my], axis=-1)
     corr = ictc / np.sqrt(icic * np.maximum(_dot(Tc, Tc), 1e-6))
     return H, e, corr
 
