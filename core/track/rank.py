@@ -137,7 +137,7 @@ def low_rank_fill(W: np.ndarray, mask: np.ndarray, rank: int, *, iterations: int
 
 
 def choose_rank(tracks: np.ndarray, known: np.ndarray, *, ranks=None, runs: float = 0.1,
-                seed: int = 0):
+                seed: int = 0, patience: int | None = 3, rise: float = 1.5):
     """The rank that best predicts hidden stretches of the reliable tracks.
 
     In each track a contiguous run of ``runs`` of the frames where it is known (never the first
@@ -155,12 +155,17 @@ def choose_rank(tracks: np.ndarray, known: np.ndarray, *, ranks=None, runs: floa
     runs : float
         Fraction of each track's known frames hidden.
     seed : int
+    patience : int or None
+        The candidates are tried in increasing order, and the sweep stops once this many in a
+        row predict worse than ``rise`` times the best error so far (a rank above what the
+        tracks support only overfits more); None tries every candidate.
+    rise : float
 
     Returns
     -------
     best : int
     errors : dict
-        Rank -> held-out RMS error, px.
+        Rank -> held-out RMS error, px, of the candidates tried.
     """
     C, F, N = known.shape
     rng = np.random.default_rng(seed)
@@ -178,12 +183,17 @@ def choose_rank(tracks: np.ndarray, known: np.ndarray, *, ranks=None, runs: floa
     test = np.repeat(hidden[:, :, None], 2, axis=2).reshape(2 * C * F, N)
     ranks = range(2, min(N - 1, 16) + 1) if ranks is None else ranks
     errors = {}
-    for r in ranks:
+    worse = 0
+    for r in sorted(int(r) for r in ranks):
         if r > min(W.shape):
             continue
         Q, B = low_rank_fill(W, train, r)
-        errors[int(r)] = float(np.sqrt(2 * np.mean(((Q @ B - W)[test]) ** 2))) if test.any() \
+        errors[r] = float(np.sqrt(2 * np.mean(((Q @ B - W)[test]) ** 2))) if test.any() \
             else float("nan")
+        best = min(np.nan_to_num(e, nan=np.inf) for e in errors.values())
+        worse = worse + 1 if errors[r] > rise * best else 0
+        if patience is not None and worse >= patience:
+            break
     if not errors:
         raise SkelError(f"no candidate rank fits {N} reliable features", field="rank")
     best = min(errors, key=lambda r: (np.nan_to_num(errors[r], nan=np.inf), r))
@@ -292,16 +302,22 @@ def _chunk_terms(images, x, A, template, half):
     for gd in (gdx, gdy):
         gd -= gd.mean(axis=-1, keepdims=True)
         gd -= (_dot(gd, Ic) / icic)[..., None] * Ic
-    gxy = _dot(gdx, gdy).astype(float)
-    M = np.stack([_dot(gdx, gdx).astype(float), gxy, gxy, _dot(gdy, gdy).astype(float)],
-                 axis=-1).reshape(gxy.shape + (2, 2))
-    m = np.stack([_dot(gdx, r), _dot(gdy, r)], axis=-1).astype(float)
+    mxx, mxy, myy = (_dot(u, v).astype(float) for u, v in ((gdx, gdx), (gdx, gdy), (gdy, gdy)))
+    mx, my = _dot(gdx, r).astype(float), _dot(gdy, r).astype(float)
     # image gradient from the patch's: grad_d I(x + A d) = A^T grad_x I, so the displacement
-    # Jacobian is alpha A^-T (projected patch gradients)
-    inv = np.linalg.inv(A)
+    # Jacobian is alpha A^-T (projected patch gradients): H = alpha^2 A^-T M A^-1 and
+    # e = alpha A^-T m, written out for 2 x 2 matrices (a broadcast matmul of them is slow)
+    det = A[..., 0, 0] * A[..., 1, 1] - A[..., 0, 1] * A[..., 1, 0]
+    i00, i01 = A[..., 1, 1] / det, -A[..., 0, 1] / det
+    i10, i11 = -A[..., 1, 0] / det, A[..., 0, 0] / det
     a = alpha.astype(float)
-    H = (a * a)[..., None, None] * (np.swapaxes(inv, -1, -2) @ M @ inv)
-    e = a[..., None] * (np.swapaxes(inv, -1, -2) @ m[..., None])[..., 0]
+    u0, u1 = mxx * i00 + mxy * i10, mxy * i00 + myy * i10          # M A^-1, first column
+    v0, v1 = mxx * i01 + mxy * i11, mxy * i01 + myy * i11          # second column
+    h01 = i00 * v0 + i10 * v1
+    H = (a * a)[..., None, None] * np.stack([i00 * u0 + i10 * u1, h01, h01,
+                                             i01 * v0 + i11 * v1], axis=-1).reshape(a.shape
+                                                                                   + (2, 2))
+    e = a[..., None] * np.stack([i00 * mx + i10 * my, i01 * mx + i11 * my], axis=-1)
     corr = ictc / np.sqrt(icic * np.maximum(_dot(Tc, Tc), 1e-6))
     return H, e, corr
 
@@ -365,7 +381,7 @@ def _q_step(Q, B, H, e, wgt, s, rho, tracks, known):
 
 
 def rank_flow(frames, x0, tracks, known, free, *, rank: int, window: int = 11,
-              levels: int = 3, iterations: int = 6, alternations: int = 2,
+              levels: int = 3, iterations: int = 3, alternations: int = 2,
               min_ncc: float = 0.7, smooth: float = 0.05, outlier_px: float = 1.0,
               progress=None) -> RankResult:
     """Rank-constrained tracks of all features (see the module notes).
@@ -389,7 +405,9 @@ def rank_flow(frames, x0, tracks, known, free, *, rank: int, window: int = 11,
     levels : int
         Pyramid levels, coarse to fine.
     iterations : int
-        Gauss-Newton steps on b per pyramid level (Q fixed, from the reliable tracks).
+        Gauss-Newton steps on b per pyramid level (Q fixed, from the reliable tracks). On the
+        500-frame shoe of `bench/bench_track.py`, 3 are as accurate as 6 (within 0.01 px) and 2
+        are not (0.09 px worse on the reliable features).
     alternations : int
         Then, at the finest level, rounds of a step on Q and a step on b.
     min_ncc : float
