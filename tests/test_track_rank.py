@@ -78,13 +78,18 @@ def test_rank_above_the_reliable_features_is_refused(turning_plane):
         rank_flow(video.frames[None], video.uv[None, 0], tracks, known, ~reliable, rank=0)
 
 
-def test_choose_rank_finds_the_rank_of_affine_motion(turning_plane):
-    # x_f = A_f x_0 + t_f: rank 3; some entries unknown as if features were lost for a while
-    video = turning_plane
+def _noisy_with_gaps(video):
+    """The plane's tracks with 0.1 px noise and some entries unknown, as if features were lost
+    for a while."""
     tracks = video.uv[None]
     known = np.ones(tracks.shape[:3], bool)
     known[0, 10:20, :5] = False
-    noisy = tracks + np.random.default_rng(0).normal(scale=0.1, size=tracks.shape)
+    return tracks + np.random.default_rng(0).normal(scale=0.1, size=tracks.shape), known
+
+
+def test_choose_rank_finds_the_rank_of_affine_motion(turning_plane):
+    # x_f = A_f x_0 + t_f: rank 3
+    noisy, known = _noisy_with_gaps(turning_plane)
     best, errors = choose_rank(noisy, known, ranks=range(2, 8))
     assert best == 3
     assert errors[3] < 0.3 < errors[2]
@@ -93,11 +98,7 @@ def test_choose_rank_finds_the_rank_of_affine_motion(turning_plane):
 def test_choose_rank_stops_the_sweep_with_the_rank_of_the_full_sweep(turning_plane):
     # the held-out error rises past the true rank; stopping once it has clearly risen picks
     # what trying every candidate picks, with the same errors for the candidates tried
-    video = turning_plane
-    tracks = video.uv[None]
-    known = np.ones(tracks.shape[:3], bool)
-    known[0, 10:20, :5] = False
-    noisy = tracks + np.random.default_rng(0).normal(scale=0.1, size=tracks.shape)
+    noisy, known = _noisy_with_gaps(turning_plane)
     best_all, errors_all = choose_rank(noisy, known, patience=None)
     best, errors = choose_rank(noisy, known)
     assert best == best_all == 3
