@@ -80,8 +80,8 @@ class Stages:
             return None
         if record.get("key") != key:
             return None
-        outputs = (record.get("result") or {}).get("outputs", []) \
-            if isinstance(record.get("result"), dict) else []
+        result = record.get("result")
+        outputs = result.get("outputs", []) if isinstance(result, dict) else []
         if not all((Path(self.out) / p).exists() for p in outputs):
             return None
         return record

@@ -37,6 +37,16 @@ def figure_path(out, stem: str) -> tuple[Path, str]:
     return path, relative
 
 
+def pyplot():
+    """matplotlib's pyplot on the Agg backend (no display needed)."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    return plt
+
+
 def save_figure(fig, path) -> None:
     """A matplotlib figure to PNG through a temporary name (an existing file is replaced: the
     report's figures are the demo's own outputs); the figure is closed."""
@@ -47,7 +57,7 @@ def save_figure(fig, path) -> None:
     plt.close(fig)
 
 
-def _plain(value):
+def plain(value):
     """NaN and infinities as None (strict JSON), numpy scalars as Python numbers."""
     if hasattr(value, "item") and not isinstance(value, (list, tuple, dict)):
         value = value.item()
@@ -59,7 +69,7 @@ def _plain(value):
 def section(id: str, title: str, text: str, *, tables=(), figures=(), outputs=()) -> dict:
     """A section dict (see the module's docstring), checked for the fields the report needs;
     numbers in rows become plain Python numbers, NaN becomes None."""
-    tables = [{**table, "rows": [[_plain(v) for v in row] for row in table["rows"]]}
+    tables = [{**table, "rows": [[plain(v) for v in row] for row in table["rows"]]}
               for table in tables]
     for table in tables:
         width = len(table["header"])
@@ -72,4 +82,4 @@ def section(id: str, title: str, text: str, *, tables=(), figures=(), outputs=()
                                                          {f["path"] for f in figures})}
 
 
-__all__ = ["FIGURES", "figure_path", "save_figure", "section"]
+__all__ = ["FIGURES", "figure_path", "plain", "pyplot", "save_figure", "section"]

@@ -24,7 +24,7 @@ import numpy as np
 
 from ...errors import SkelError
 from ...geometry import invert_transform, rotation_angle_deg, transform_points
-from . import figure_path, save_figure, section
+from . import figure_path, plain, pyplot, save_figure, section
 
 # The paper's Table 3 (mm): Spoor & Veldpaus, then homogeneous factorisation with K = 1..5.
 PAPER_TABLE3_RIGID_MM = 6.8
@@ -151,12 +151,6 @@ def pin_knee_rows(poses: dict, segments, methods) -> list[dict]:
     return rows
 
 
-def _none(value):
-    """A float for a table cell, None where it is undefined (NaN)."""
-    value = float(value)
-    return value if np.isfinite(value) else None
-
-
 def _mean(values):
     """Mean of the finite values, NaN if there are none."""
     values = np.asarray(values, dtype=float)
@@ -220,9 +214,7 @@ def table3(out: Path, *, n_datasets: int = 20, seed: int = 0, progress=None) -> 
     and orientation error, mean over data sets, beside the paper's numbers) and one figure
     (error against K).
     """
-    import matplotlib
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
+    plt = pyplot()
 
     from ...synth.markers import table3_datasets
 
@@ -245,8 +237,8 @@ def table3(out: Path, *, n_datasets: int = 20, seed: int = 0, progress=None) -> 
             paper = PAPER_TABLE3_FACTOR_MM.get(options["basis"])
         else:
             paper = None
-        rows.append([name, _none(thigh), _none(shank), _none(0.5 * (thigh + shank)), paper,
-                     _none(mean("thigh", name, 1)), _none(mean("shank", name, 1)),
+        rows.append([name, plain(thigh), plain(shank), plain(0.5 * (thigh + shank)), paper,
+                     plain(mean("thigh", name, 1)), plain(mean("shank", name, 1)),
                      defined("thigh", name), defined("shank", name)])
     header = ["method", "thigh marker RMS (mm)", "shank marker RMS (mm)",
               "mean of thigh and shank (mm)", "paper (mm)", "thigh orientation (deg)",
@@ -364,9 +356,7 @@ def sta_pins(out: Path, *, data_root, progress=None) -> dict:
                        "(expected ../shared/data/sta_isb, or $SKEL_DATA/sta_isb): this section "
                        "was not computed.")
 
-    import matplotlib
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
+    plt = pyplot()
 
     methods = sta_methods()
     names = [m[0] for m in methods]
@@ -401,9 +391,9 @@ def sta_pins(out: Path, *, data_root, progress=None) -> dict:
             done = np.isfinite(group[:, 0])
             orient = _mean(group[done, 0])
             orient_rigid = _mean(rigid[done, 0])
-            rows.append([kind, name, _none(orient),
-                         _none(100 * (orient / orient_rigid - 1)) if done.any() else None,
-                         _none(_mean(group[done, 1])), int(done.sum()), len(group)])
+            rows.append([kind, name, plain(orient),
+                         plain(100 * (orient / orient_rigid - 1)) if done.any() else None,
+                         plain(_mean(group[done, 1])), int(done.sum()), len(group)])
             bars[(kind, name)] = orient
     header = ["segment", "method", "orientation error (deg)", "orientation vs rigid (%)",
               "origin error (mm)", "segments defined", "segments"]
@@ -426,7 +416,7 @@ def sta_pins(out: Path, *, data_root, progress=None) -> dict:
             group = [r for r in knee if r["method"] == name]
             if group:
                 knee_table.append([name, len(group)] + [
-                    _none(_mean([r[key] for r in group]))
+                    plain(_mean([r[key] for r in group]))
                     for key in ("flexion_rms", "adduction_rms", "internal_rotation_rms")])
         tables.append({
             "caption": "Knee angles (Grood & Suntay) against the pins' on the trials with both "
@@ -546,9 +536,7 @@ def knee_angles(out: Path, *, seed: int = 0, cycles: int = 3, progress=None) -> 
     black, methods in colour. Table: RMS error per method and angle (deg, over all frames), and
     peak flexion of each method beside the truth's.
     """
-    import matplotlib
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
+    plt = pyplot()
 
     from ...synth.markers import gait
 
@@ -576,7 +564,7 @@ def knee_angles(out: Path, *, seed: int = 0, cycles: int = 3, progress=None) -> 
             rows.append([name, None, None, None, None, peak_truth])
             continue
         rows.append([name] + [rms(est[key] - truth[key]) for key, _ in KNEE_ANGLES]
-                    + [_none(np.nanmax(est["flexion_deg"])), peak_truth])
+                    + [plain(np.nanmax(est["flexion_deg"])), peak_truth])
     header = ["method", "flexion/extension RMS error (deg)", "ab/adduction RMS error (deg)",
               "internal/external rotation RMS error (deg)", "peak flexion (deg)",
               "true peak flexion (deg)"]

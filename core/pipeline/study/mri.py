@@ -18,7 +18,7 @@ import numpy as np
 
 from ...errors import SkelError
 from ...types import Mesh, Volume
-from . import figure_path, save_figure, section
+from . import figure_path, pyplot, save_figure, section
 
 #: What pyKNEEr reported for the real DESS knee's femoral cartilage (../shared/data README).
 PYKNEER = {"volume_mm3": 8716.0, "mean_mm": 1.93}
@@ -110,9 +110,7 @@ def read_segmentation(folder) -> tuple[Volume, dict, dict, dict]:
 def thickness_figure(maps: dict, path, title: str) -> None:
     """Each cartilage's thickness over its bone interface, seen along the direction in which the
     interface is thinnest (its smallest principal axis), one shared colour scale in mm."""
-    import matplotlib
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
+    plt = pyplot()
 
     names = [n for n in ("femoral_cartilage", "tibial_cartilage", "patellar_cartilage")
              if n in maps and len(maps[n][1])]

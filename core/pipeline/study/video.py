@@ -27,7 +27,7 @@ from pathlib import Path
 
 import numpy as np
 
-from . import figure_path, save_figure, section
+from . import figure_path, plain, pyplot, save_figure, section
 
 #: The paper's Table 2 (face, two uncalibrated cameras, RMS 3D error, % of face size).
 PAPER_TABLE2_PCT = {"rigid": 3.18, 1: 3.28, 2: 2.95, 3: 2.65, 4: 2.46, 5: 2.26}
@@ -50,12 +50,6 @@ def default_data_root() -> Path:
                                / "shared" / "data"))
 
 
-def _number(x):
-    """A float for a table cell, ``None`` for NaN or inf (JSON has no NaN)."""
-    x = float(x)
-    return x if np.isfinite(x) else None
-
-
 def _fmt(x, digits: int = 2) -> str:
     """A number for the text: fixed digits, "n/a" for None or NaN."""
     return "n/a" if x is None or not np.isfinite(x) else f"{x:.{digits}f}"
@@ -64,15 +58,6 @@ def _fmt(x, digits: int = 2) -> str:
 def _tick(progress, done, total):
     if progress is not None:
         progress(done, total)
-
-
-def _pyplot():
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    return plt
 
 
 # -- scores ---------------------------------------------------------------------------------------
@@ -221,7 +206,7 @@ def _rigid_factorisation(uv, visible):
 def _against_paper(path, skel, label, lines, paper, *, ylabel: str, title: str) -> None:
     """Error against K: Skel's curve (blue) with its reference ``lines`` ((value, colour,
     style, label) horizontals), the paper's curve and its rigid value in grey."""
-    plt = _pyplot()
+    plt = pyplot()
     fig, ax = plt.subplots(figsize=(6, 4))
     ax.plot(KS, skel, "o-", color="tab:blue", label=label)
     for value, colour, style, name in lines:
@@ -255,9 +240,9 @@ def table2(out, *, frames: int = 300, progress=None) -> dict:
         errors[k] = percent_of_size(_fit(method)(sc.uv, sc.visible, k).shapes, truth)
         _tick(progress, i + 2, total)
 
-    rows = [["rigid (Tomasi-Kanade rigid factorisation)", _number(rigid_pct),
+    rows = [["rigid (Tomasi-Kanade rigid factorisation)", plain(rigid_pct),
              PAPER_TABLE2_PCT["rigid"]]]
-    rows += [[f"K = {k} ({method})", _number(errors[k]), PAPER_TABLE2_PCT[k]] for k in KS]
+    rows += [[f"K = {k} ({method})", plain(errors[k]), PAPER_TABLE2_PCT[k]] for k in KS]
     path, rel = figure_path(out, "table2")
     _against_paper(path, [errors[k] for k in KS], f"Skel ({method})", [
         (rigid_pct, "tab:blue", "--", "Skel rigid")], PAPER_TABLE2_PCT,
@@ -332,7 +317,7 @@ def k_curves(out, *, frames: int = 60, data_root=None, progress=None) -> dict:
             curves[name, cameras] = curve
 
     path, rel = figure_path(out, "k_curves")
-    plt = _pyplot()
+    plt = pyplot()
     fig, axes = plt.subplots(1, len(SCENES), figsize=(12, 3.8))
     for ax, name in zip(axes, SCENES):
         for cameras, style in ((1, "o-"), (2, "s--")):
@@ -353,8 +338,8 @@ def k_curves(out, *, frames: int = 60, data_root=None, progress=None) -> dict:
                    "scale per frame)",
         "header": ["scene", "cameras", "method", "true K", "size (mm)"]
                   + [f"K = {k} (%)" for k in KS],
-        "rows": [[name, cameras, SAMPLE_NRSFM[name], K_TRUE[name], _number(sizes[name])]
-                 + [_number(e) for e in curves[name, cameras]]
+        "rows": [[name, cameras, SAMPLE_NRSFM[name], K_TRUE[name], plain(sizes[name])]
+                 + [plain(e) for e in curves[name, cameras]]
                  for name in SCENES for cameras in (1, 2)]}
     misses = [f"{n} with {c} camera{'s' if c > 1 else ''} ({SAMPLE_NRSFM[n]}: "
               f"{_fmt(curves[n, c][K_TRUE[n] - 1])} % at the true K against "
@@ -380,8 +365,8 @@ def k_curves(out, *, frames: int = 60, data_root=None, progress=None) -> dict:
             uv, truth = load_sequence(name, root)
             result = _fit("bmm")(uv, None, k)
             error = shape_error(result.points, truth)
-            rows.append([name, uv.shape[1], k, _number(error), dai,
-                         _number(100 * (error / dai - 1))])
+            rows.append([name, uv.shape[1], k, plain(error), dai,
+                         plain(100 * (error / dai - 1))])
             done += 1
             _tick(progress, done, total)
         worse = [r[0] for r in rows if r[3] is not None and r[3] > r[4]]
@@ -420,8 +405,8 @@ def table4(out, *, points: int = 30, frames: int = 60, progress=None) -> dict:
                                               progress=progress)
     names = {"rigid (S&V)": "rigid (Spoor & Veldpaus)", "triangulated":
              "triangulated points (no model)"}
-    table_rows = [[names.get(r["model"], r["model"]), _number(r["skel_seen_mm"]),
-                   _number(r["skel_mm"]), _number(r["paper_mm"]),
+    table_rows = [[names.get(r["model"], r["model"]), plain(r["skel_seen_mm"]),
+                   plain(r["skel_mm"]), plain(r["paper_mm"]),
                    ("yes" if r["converged"] else "no") if r["model"].startswith("K")
                    else "n/a (no refinement)"] for r in rows]
     errors = {r["model"]: r["skel_mm"] for r in rows}
@@ -486,7 +471,7 @@ def _overlay_figure(frame, uv, visible, kind, path, title):
     """One frame with its tracks drawn as `core.pipeline.track.write_overlay` draws them (the
     paper's Figure 4): reliable features hollow blue circles, edge features filled red ones,
     unseen entries left out."""
-    plt = _pyplot()
+    plt = pyplot()
     height, width = frame.shape
     fig, ax = plt.subplots(figsize=(width / 100, height / 100))
     ax.imshow(frame, cmap="gray", vmin=0, vmax=255)
@@ -516,7 +501,7 @@ def video_to_shapes(out, *, frames: int = 200, progress=None) -> dict:
     total = 5
     sc = video("shoe", frames=frames, cameras=1, seed=0)
     _tick(progress, 1, total)
-    plain = np.stack([pyramidal_lk(v, sc.uv[c, 0])[0] for c, v in enumerate(sc.frames)])
+    plain_lk = np.stack([pyramidal_lk(v, sc.uv[c, 0])[0] for c, v in enumerate(sc.frames)])
     _tick(progress, 2, total)
     result = track(list(sc.frames), list(sc.uv[:, 0]), rank=None, kind=sc.kind, fps=sc.fps)
     _tick(progress, 3, total)
@@ -524,12 +509,12 @@ def video_to_shapes(out, *, frames: int = 200, progress=None) -> dict:
     both = seen & result.visible
 
     def px(estimate, kinds, mask):
-        return _number(tracking_rms_px(estimate[:, :, kinds], sc.uv[:, :, kinds],
+        return plain(tracking_rms_px(estimate[:, :, kinds], sc.uv[:, :, kinds],
                                        mask[:, :, kinds]))
 
     track_rows = [
-        ["plain pyramidal LK (frame to frame)", px(plain, reliable, seen),
-         px(plain, ~reliable, seen)],
+        ["plain pyramidal LK (frame to frame)", px(plain_lk, reliable, seen),
+         px(plain_lk, ~reliable, seen)],
         [f"Skel: affine LK + rank-constrained flow (r = {result.rank}, auto)",
          px(result.uv, reliable, seen), px(result.uv, ~reliable, seen)],
         ["Skel, only entries it reports seen", px(result.uv, reliable, both),
@@ -538,13 +523,13 @@ def video_to_shapes(out, *, frames: int = 200, progress=None) -> dict:
     k = K_TRUE["shoe"]
     errors, per_frame = {}, {}
     for label, uv in (("Skel tracks", result.uv), ("true 2D positions", sc.uv),
-                      ("plain LK tracks", plain)):
+                      ("plain LK tracks", plain_lk)):
         try:
             errors[label], per_frame[label] = video_3d_error(uv, sc, k, per_frame=True)
         except (np.linalg.LinAlgError, ValueError):
             errors[label], per_frame[label] = float("nan"), None
     _tick(progress, 4, total)
-    recon_rows = [[label, _number(e)] for label, e in errors.items()]
+    recon_rows = [[label, plain(e)] for label, e in errors.items()]
 
     middle = frames // 2
     overlay, overlay_rel = figure_path(out, "video_overlay")
@@ -558,7 +543,7 @@ def video_to_shapes(out, *, frames: int = 200, progress=None) -> dict:
     except ValueError:        # no MP4 writer on this machine: the PNG frame still shows it
         pass
     curve, curve_rel = figure_path(out, "video_error")
-    plt = _pyplot()
+    plt = pyplot()
     fig, ax = plt.subplots(figsize=(7, 3.5))
     for label, values in per_frame.items():
         if values is not None:
