@@ -75,13 +75,12 @@ def _calibrate(args) -> int:
 def _match(args) -> int:
     import numpy as np
 
-    from .pipeline.cameras import load_rig, match, write_matched
-    from .pipeline.nrsfm import read_tracks
+    from .pipeline.cameras import load_rig, match, read_tracks_of_rig, write_matched
 
     _refuse_existing(args.out, args.overwrite)       # before the work, not after it
     cameras = load_rig(args.rig)
-    uv, vis, m = match(read_tracks(args.tracks), cameras, threshold_px=args.threshold,
-                       source=args.tracks)
+    tracks, source = read_tracks_of_rig(args.tracks)
+    uv, vis, m = match(tracks, cameras, threshold_px=args.threshold, source=source)
     write_matched(args.out, uv, vis, m, overwrite=args.overwrite)
     print(f"wrote {args.out}: {m.index.shape[1]} matched points, median score "
           f"{np.nanmedian(m.score_px) if len(m.score_px) else float('nan'):.3g} px")
@@ -91,17 +90,16 @@ def _match(args) -> int:
 def _triangulate(args) -> int:
     import numpy as np
 
-    from .pipeline.cameras import load_rig, match, triangulate, write_points
-    from .pipeline.nrsfm import read_tracks
+    from .pipeline.cameras import load_rig, match, read_tracks_of_rig, triangulate, write_points
 
     _refuse_existing(args.out, args.overwrite)       # before the work, not after it
     cameras = load_rig(args.rig)
-    tracks = read_tracks(args.tracks)
+    tracks, source = read_tracks_of_rig(args.tracks)
     if args.match:
-        uv, vis, _ = match(tracks, cameras, threshold_px=args.threshold, source=args.tracks)
+        uv, vis, _ = match(tracks, cameras, threshold_px=args.threshold, source=source)
     else:
         from .cameras.triangulate import check_tracks_for_rig
-        uv, vis = check_tracks_for_rig(cameras, tracks.uv, tracks.visible, source=args.tracks)
+        uv, vis = check_tracks_for_rig(cameras, tracks.uv, tracks.visible, source=source)
     result = triangulate(cameras, uv, vis)
     write_points(args.out, result, overwrite=args.overwrite)
     ok = np.isfinite(result.reprojection_px)
@@ -461,8 +459,10 @@ def build_parser() -> argparse.ArgumentParser:
         description="Find which track of each camera is which 3D point, from the rig's "
                     "epipolar geometry over whole trajectories; writes the tracks re-ordered "
                     "(column g is point g in every camera), with index, score_px and frames. "
-                    "Unmatched tracks are left out.")
-    mat.add_argument("tracks", type=Path, metavar="TRACKS.npz")
+                    "Unmatched tracks are left out. Give one TRACKS.npz of all cameras, or one "
+                    "per camera in the rig's order (as `skel track` writes each camera's own "
+                    "features).")
+    mat.add_argument("tracks", type=Path, nargs="+", metavar="TRACKS.npz")
     mat.add_argument("--rig", type=Path, required=True, metavar="RIG.toml")
     mat.add_argument("--threshold", type=float, default=3.0, metavar="PX",
                      help="largest mean symmetric epipolar distance of a match (default 3)")
@@ -476,7 +476,8 @@ def build_parser() -> argparse.ArgumentParser:
                     "it (DLT, then reprojection refinement; undistorted first). Writes xyz "
                     "(F, P, 3) mm, reprojection_px (F, P) and n_cameras (F, P); NaN where "
                     "fewer than two cameras saw a point.")
-    tri.add_argument("tracks", type=Path, metavar="TRACKS.npz")
+    tri.add_argument("tracks", type=Path, nargs="+", metavar="TRACKS.npz",
+                     help="one file of all cameras, or one per camera in the rig's order")
     tri.add_argument("--rig", type=Path, required=True, metavar="RIG.toml")
     tri.add_argument("--match", action="store_true",
                      help="correspond the tracks between cameras first (as skel match)")

@@ -44,7 +44,7 @@ VIDEOS = ("knee_flexion", "shoe", "torso", "face")
 # The report's sections in the order of the paper's section 3 (MRI; tracking; uncalibrated,
 # Table 2; calibrated, Tables 3 and 4), then the real pins, knee angles, videos and times.
 REPORT_ORDER = ("mri_phantom", "mri_dess", "video", "table2", "k_curves", "table3", "table4",
-                "sta_pins", "knee_angles", "videos", "stages")
+                "table4_rendered", "sta_pins", "knee_angles", "videos", "stages")
 
 
 class DemoError(Exception):
@@ -55,9 +55,10 @@ class Bar:
     """A progress bar for one stage: ``bar(done, total)``; redrawn in place on a terminal,
     a line at every quarter otherwise (a log)."""
 
-    def __init__(self, title: str):
+    def __init__(self, title: str, stream=None):
         self.title, self.start, self.shown = title, time.perf_counter(), -1
-        self.tty = sys.stdout.isatty()
+        self.stream = stream            # default: sys.stdout at each call
+        self.tty = (stream or sys.stdout).isatty()
 
     def __call__(self, done, total) -> None:
         total = max(int(total), 1)
@@ -66,11 +67,12 @@ class Bar:
         filled = width * done // total
         line = (f"  [{'#' * filled}{'.' * (width - filled)}] {done}/{total}  "
                 f"{time.perf_counter() - self.start:5.1f} s")
+        stream = self.stream or sys.stdout
         if self.tty:
-            print("\r" + line, end="\n" if done == total else "", flush=True)
+            print("\r" + line, end="\n" if done == total else "", flush=True, file=stream)
         elif 4 * done // total > self.shown:
             self.shown = 4 * done // total
-            print(line, flush=True)
+            print(line, flush=True, file=stream)
 
 
 def data_root() -> Path:
@@ -139,15 +141,16 @@ def save_blend(bpy, path: Path) -> None:
 
 @contextlib.contextmanager
 def output_to(log: Path):
-    """Send this process's stdout and stderr (Blender's C code too) to ``log`` for a while."""
+    """Send this process's stdout and stderr (Blender's C code too) to ``log`` for a while;
+    yields the terminal's stdout as a text stream (for a progress bar)."""
     sys.stdout.flush()
     sys.stderr.flush()
     saved = [os.dup(1), os.dup(2)]
-    with open(log, "w") as fh:
+    with open(log, "w") as fh, open(saved[0], "w", closefd=False) as terminal:
         os.dup2(fh.fileno(), 1)
         os.dup2(fh.fileno(), 2)
         try:
-            yield
+            yield terminal
         finally:
             sys.stdout.flush()
             sys.stderr.flush()
@@ -260,6 +263,33 @@ def make_figure_video(blender: Blender, say, name: str, out: Path) -> dict:
     outputs = [video, video.with_suffix(".blend"), still, source]
     return {"outputs": relative(out, *outputs + ([truth] if truth else [])),
             "still": relative(out, still)[0], "check": report}
+
+
+def make_rig_render(blender: Blender, say, out: Path) -> dict:
+    """The shoe and the checkerboard rendered by the installed add-on's rig renderer from the
+    calibrated cameras of `core.pipeline.study.rig.scene` (one PNG folder per camera and pass,
+    and the .blend); the report's section works on the images alone."""
+    import shutil
+
+    from core.pipeline.study import rig as study_rig
+
+    say("make the scene (core.synth.rig_video)")
+    rig = study_rig.scene()
+    folder = out / "rig"
+    if folder.exists():                    # the demo's own output of an earlier run
+        shutil.rmtree(folder)
+    bpy, _ = blender.start()
+    fresh_scene(bpy)
+    rig_render = importlib.import_module(f"{ADDON}.skel_addon.rig_render")
+    scene = rig_render.build(rig)
+    n = len(rig.cameras)
+    say(f"render {len(rig.T_lab_board)} board images and {len(rig.coeffs)} shoe frames from "
+        f"each of {n} cameras (Workbench)")
+    with output_to(out / "rig.log") as terminal:
+        rig_render.render(scene, folder, n_board=len(rig.T_lab_board),
+                          n_frames=len(rig.coeffs), progress=Bar("render", terminal))
+    save_blend(bpy, folder / "rig.blend")
+    return {"outputs": relative(out, folder)}
 
 
 def knee_mri_recipe() -> dict:
@@ -459,6 +489,15 @@ def main(argv=None) -> int:
                                 announce=say)
             stills[name] = result["still"]
             produced += result["outputs"]
+        from core.pipeline.study import rig as study_rig
+
+        produced += stages.run("rig_render", "shoe and board rendered by Blender from "
+                               f"{study_rig.RIG['cameras']} calibrated cameras",
+                               lambda: make_rig_render(blender, sub, out),
+                               params=study_rig.RIG, announce=say)["outputs"]
+        study("table4_rendered", "Table 4 end to end on the rendered rig: calibrate, track, "
+              "match, triangulate, factorise", study_rig.table4_rendered,
+              inputs=[out / "rig"], folder=out / "rig", **study_rig.RIG)
     except (DemoError, SkelError) as exc:
         print(f"demo.py: error: {' '.join(str(exc).split())}", file=sys.stderr)
         return 2

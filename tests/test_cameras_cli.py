@@ -97,6 +97,28 @@ def test_match_writes_corresponding_tracks(rig_and_tracks, capsys):
         assert len(truth) == 1
 
 
+def test_match_reads_one_tracks_file_per_camera(rig_and_tracks, capsys):
+    """As `skel track` writes them: one file per camera, each with its own features (here
+    camera 2 keeps only 20 of its tracks)."""
+    d, rt = rig_and_tracks
+    files = []
+    for c in range(3):
+        keep = slice(None) if c < 2 else slice(0, 20)
+        files.append(d / f"cam{c}.npz")
+        np.savez(files[-1], uv=rt.uv[c:c + 1, :, keep], visible=rt.visible[c:c + 1, :, keep])
+    assert main(["match", *map(str, files), "--rig", str(d / "rig.toml"),
+                 "--out", str(d / "matched.npz")]) == 0
+    with np.load(d / "matched.npz", allow_pickle=False) as f:
+        index = f["index"]
+    assert index.shape[0] == 3 and index[2].max() < 20
+    for g in range(index.shape[1]):
+        assert len({rt.order[c, index[c, g]] for c in range(3) if index[c, g] >= 0}) == 1
+    np.savez(d / "short.npz", uv=rt.uv[2:, :40], visible=rt.visible[2:, :40])
+    assert main(["match", str(files[0]), str(files[1]), str(d / "short.npz"), "--rig",
+                 str(d / "rig.toml"), "--out", str(d / "m2.npz")]) == 2
+    _one_line_error(capsys, "expected the same number of frames in every file")
+
+
 def test_tracks_with_another_camera_count_are_one_line(rig_and_tracks, capsys):
     d, rt = rig_and_tracks
     np.savez(d / "two.npz", uv=rt.uv[:2], visible=rt.visible[:2])

@@ -64,3 +64,19 @@ def test_patch_ncc_prefers_the_same_texture():
     assert np.allclose(np.diag(cost), 0.0, atol=1e-9)      # identical patches: NCC = 1
     off = cost[~np.eye(6, dtype=bool)]
     assert off.min() > 1.0                                  # unrelated noise: NCC near 0
+
+
+def test_match_quality_with_a_different_subset_per_camera():
+    """Cameras tracking different points (padding -1): a perfect matching scores 1 / 1, a
+    matching with one wrong pair loses precision, one missing pair loses recall."""
+    from core.cameras.match import match_quality
+
+    order = np.array([[0, 1, 2, 3, -1], [4, 3, 1, 2, 0]])        # camera 1 also sees point 4
+    visible = np.ones((2, 30, 5), bool)
+    visible[0, :, 4] = False
+    perfect = np.array([[0, 1, 2, 3], [4, 2, 3, 1]])            # point g: track of each camera
+    assert match_quality(perfect, order, visible) == (1.0, 1.0)
+    swapped = np.array([[0, 1, 2, 3], [4, 3, 2, 1]])            # points 1 and 2 swapped
+    assert match_quality(swapped, order, visible) == (0.5, 0.5)
+    missing = np.array([[0, 1, 2], [4, 2, 3]])
+    assert match_quality(missing, order, visible) == (1.0, 0.75)

@@ -232,27 +232,35 @@ def patch_ncc_cost(images, uv, *, half: int = 7, frames=None, weight_px: float =
 def match_quality(index, order, visible, *, min_frames: int = 10):
     """Precision and recall of a matching against the truth, over pairs of tracks.
 
-    ``order[c, j]`` is the true point of track j of camera c. Precision: the fraction of the
-    matched pairs (two tracks put in one point, in any two cameras) that are the same point.
-    Recall: the fraction of the true pairs whose cameras both saw the point in at least
-    ``min_frames`` common frames (the evidence a matcher needs) that were matched.
+    ``order[c, j]`` is the true point of track j of camera c (-1 for a column that is no
+    track; each camera may track a different subset of the points). Precision: the fraction of
+    the matched pairs (two tracks put in one point, in any two cameras) that are the same
+    point. Recall: the fraction of the true pairs (a point tracked by both cameras) seen by
+    both in at least ``min_frames`` common frames (the evidence a matcher needs) that were
+    matched.
     """
     order = np.asarray(order)
     n_cam = len(order)
+    n_points = int(order.max()) + 1 if order.size else 0
     found = correct = truth = hit = 0
     for a in range(n_cam):
         for b in range(a + 1, n_cam):
             both = (index[a] >= 0) & (index[b] >= 0)
             found += int(both.sum())
-            correct += int(np.sum(order[a][index[a, both]] == order[b][index[b, both]]))
-            inv_b = np.argsort(order[b])
-            partner = inv_b[order[a]]                     # track of b of a's track's point
-            co = np.sum(visible[a] & visible[b][:, partner], axis=0)
-            true_a = np.flatnonzero(co >= min_frames)
+            pa, pb = order[a][index[a, both]], order[b][index[b, both]]
+            correct += int(np.sum((pa == pb) & (pa >= 0)))
+            track_of_b = np.full(n_points + 1, -1)              # point -> track of b
+            mine = np.flatnonzero(order[b] >= 0)
+            track_of_b[order[b][mine]] = mine
+            ta = np.flatnonzero(order[a] >= 0)
+            partner = track_of_b[order[a][ta]]
+            ta, partner = ta[partner >= 0], partner[partner >= 0]
+            co = np.sum(visible[a][:, ta] & visible[b][:, partner], axis=0)
+            true_a, true_b = ta[co >= min_frames], partner[co >= min_frames]
             truth += len(true_a)
-            matched_b = np.full(len(order[a]), -1)
+            matched_b = np.full(order.shape[1], -1)
             matched_b[index[a, both]] = index[b, both]
-            hit += int(np.sum(matched_b[true_a] == partner[true_a]))
+            hit += int(np.sum(matched_b[true_a] == true_b))
     precision = correct / found if found else 1.0
     recall = hit / truth if truth else 1.0
     return precision, recall

@@ -142,6 +142,36 @@ class Camera:
         return Camera(**fields)
 
 
+BLENDER_SENSOR_WIDTH_MM = 36.0  # Blender's default sensor; any width gives the same image
+
+
+def blender_camera(camera: Camera) -> dict:
+    """A pinhole `Camera` in Blender's terms: ``lens_mm``, ``sensor_width_mm`` (sensor fit
+    horizontal), ``shift_x``, ``shift_y`` and ``matrix_world`` (4, 4) in metres.
+
+    Blender's camera looks down its -Z with +Y up; OpenCV's down +Z with +y down. Blender's
+    image spans [0, W] x [0, H] with the optical axis at ``W/2 - shift_x W`` from the left
+    and ``H/2 + shift_y W`` from the top (shifts are in units of the larger side, here W);
+    OpenCV's pixel centres are at integers, half a pixel less.
+    """
+    K = camera.matrix
+    W, H = camera.size
+    if np.any(camera.distortions != 0) or abs(K[0, 1]) > 1e-9 \
+            or abs(K[0, 0] - K[1, 1]) > 1e-6 * K[0, 0]:
+        raise SkelError("expected a pinhole camera with square pixels and no distortion "
+                        "(Blender renders no other)", field=camera.name)
+    if W < H:
+        raise SkelError(f"expected a landscape image (width >= height), got {W} x {H}",
+                        field=camera.name)
+    M = np.eye(4)
+    M[:3, :3] = camera.R.T @ np.diag([1.0, -1.0, -1.0])
+    M[:3, 3] = camera.center / 1000.0
+    return {"lens_mm": K[0, 0] * BLENDER_SENSOR_WIDTH_MM / W,
+            "sensor_width_mm": BLENDER_SENSOR_WIDTH_MM,
+            "shift_x": (W / 2 - 0.5 - K[0, 2]) / W, "shift_y": (K[1, 2] - (H / 2 - 0.5)) / W,
+            "matrix_world": M}
+
+
 def _toml_value(value) -> str:
     if isinstance(value, bool):
         return "true" if value else "false"
@@ -246,4 +276,4 @@ def essential(a: Camera, b: Camera) -> np.ndarray:
     return tx @ R
 
 
-__all__ = ["Camera", "read_rig", "write_rig", "relative_pose", "essential"]
+__all__ = ["Camera", "read_rig", "write_rig", "relative_pose", "essential", "blender_camera"]

@@ -96,6 +96,36 @@ def write_calibration(path, calibration: Calibration, *, board_spec: str = "",
                         "lab_frame": calibration.lab_frame})
 
 
+def stack_tracks(tracks, sources=None) -> Tracks:
+    """One Tracks of all cameras from several (one file per camera, as `skel track` writes
+    each camera's own features): cameras in the order given, each keeping its own features,
+    padded with unseen columns to the largest count. All must have the same frames."""
+    tracks = list(tracks)
+    sources = list(sources) if sources is not None else [None] * len(tracks)
+    if len(tracks) == 1:
+        return tracks[0]
+    frames = [t.uv.shape[1] for t in tracks]
+    if len(set(frames)) > 1:
+        raise SkelError(f"expected the same number of frames in every file, got {frames}",
+                        source=sources[int(np.argmin(frames))], field="uv")
+    n = max(t.uv.shape[2] for t in tracks)
+    uv, vis = [], []
+    for t in tracks:
+        pad = n - t.uv.shape[2]
+        uv.append(np.pad(t.uv, ((0, 0), (0, 0), (0, pad), (0, 0)), constant_values=np.nan))
+        vis.append(np.pad(t.visible, ((0, 0), (0, 0), (0, pad)), constant_values=False))
+    return Tracks(np.concatenate(uv), np.concatenate(vis))
+
+
+def read_tracks_of_rig(paths) -> tuple[Tracks, Path]:
+    """The tracks of one TRACKS.npz of all cameras, or of one file per camera stacked
+    (`stack_tracks`); and the file to name in errors (the first)."""
+    from .nrsfm import read_tracks
+
+    paths = [Path(p) for p in paths]
+    return stack_tracks([read_tracks(p) for p in paths], paths), paths[0]
+
+
 def _tracks_for_rig(tracks: Tracks, cameras, source=None):
     uv, vis = check_tracks_for_rig(cameras, tracks.uv, tracks.visible, source=source)
     return uv, vis
@@ -165,6 +195,7 @@ def rigid_reconstruction(xyz) -> np.ndarray:
     return np.einsum("fij,pj->fpi", T[:, :3, :3], ref) + T[:, None, :3, 3]
 
 
-__all__ = ["read_frames", "calibrate_sources", "write_calibration", "match", "write_matched",
+__all__ = ["stack_tracks", "read_tracks_of_rig",
+           "read_frames", "calibrate_sources", "write_calibration", "match", "write_matched",
            "write_points", "load_rig", "calibrated_pipeline", "CalibratedResult",
            "rigid_reconstruction", "triangulate"]

@@ -93,9 +93,11 @@ def board_texture(board: BoardSpec, px_per_mm: float = 2.0, margin_squares: floa
 
 
 def board_poses(n: int, *, seed: int = 0, max_tilt_deg: float = 30.0,
-                spread_mm: float = 250.0) -> np.ndarray:
-    """``T_lab_board`` (n, 4, 4): frame 0 flat on the floor at the origin, the others moved about
-    the middle of the rig, raised and tilted by up to ``max_tilt_deg``."""
+                spread_mm: float = 250.0, centre_mm=(240.0, 150.0),
+                raise_mm: float = 300.0) -> np.ndarray:
+    """``T_lab_board`` (n, 4, 4): frame 0 flat on the floor at the origin, the others moved by up
+    to ``spread_mm`` about the middle of the rig (board point ``centre_mm`` near the lab
+    origin), raised by up to ``raise_mm`` and tilted by up to ``max_tilt_deg``."""
     rng = np.random.default_rng(seed)
     T = np.tile(np.eye(4), (n, 1, 1))
     for i in range(1, n):
@@ -103,8 +105,9 @@ def board_poses(n: int, *, seed: int = 0, max_tilt_deg: float = 30.0,
                                     * np.deg2rad(max_tilt_deg) / np.sqrt(2))
         T[i, :3, :3] = (tilt * Rotation.from_euler("z", rng.uniform(-25, 25),
                                                    degrees=True)).as_matrix()
-        T[i, :3, 3] = [rng.uniform(-spread_mm, spread_mm) - 240,
-                       rng.uniform(-spread_mm, spread_mm) - 150, rng.uniform(0, 300)]
+        T[i, :3, 3] = [rng.uniform(-spread_mm, spread_mm) - centre_mm[0],
+                       rng.uniform(-spread_mm, spread_mm) - centre_mm[1],
+                       rng.uniform(0, raise_mm)]
     # frame 0: T[0] = identity, corner 0 of the board at the lab origin
     return T
 

@@ -160,9 +160,12 @@ def _pattern(kind: str, s: np.ndarray, radius: float, rng, letters: bool) -> np.
 class _Surface:
     """The textured grid mesh of a scene: vertices' fields, texture coordinates, the atlas."""
 
-    def __init__(self, sc: NrsfmScene, index, kind, rng):
+    def __init__(self, sc: NrsfmScene, index, kind, rng, *, scale: float | None = None):
+        """``scale``: pixels per mm at which cells and patterns are sized (default: the
+        scene's first camera in the first frame)."""
         model = _model(sc)
-        scale = float(np.linalg.norm(sc.rotations[0, 0, 0]))  # px per mm, first frame
+        if scale is None:
+            scale = float(np.linalg.norm(sc.rotations[0, 0, 0]))  # px per mm, first frame
         where = sc.params["surface_uv"][index]
         # the scene's basis is centred on its points: the same offset applies to the mesh
         fields_pts = np.concatenate([

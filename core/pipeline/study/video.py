@@ -151,39 +151,57 @@ def table4_scores(cameras, *, frames: int, points: int, seed: int = 0,
     """
     from ...cameras.match import match_quality
     from ...synth.cameras import shoe_tracks
-    from ..cameras import calibrated_pipeline, rigid_reconstruction
 
     rt = shoe_tracks(cameras, frames=frames, points=points, seed=seed, noise_px=noise_px,
                      missing=missing)
+
+    def truth_of(m):
+        first = np.argmax(m.index >= 0, axis=0)
+        return rt.xyz[:, rt.order[first, m.index[first, np.arange(m.index.shape[1])]]]
+
+    rows, m = table4_models(cameras, rt.uv, rt.visible, truth_of, progress=progress)
+    return rows, match_quality(m.index, rt.order, rt.visible, min_frames=10)
+
+
+def table4_models(cameras, uv, visible, truth_of, *, progress=None):
+    """The models of Table 4 on a rig's tracks (each camera's in its own order): automatic
+    matching (once), then per K the triangulation and homogeneous factorisation of the matched
+    points (`core.pipeline.cameras.calibrated_pipeline`), a Spoor & Veldpaus rigid fit of the
+    triangulated points (`rigid_reconstruction`) and the triangulated points themselves.
+
+    ``truth_of(matching)`` gives the true lab positions (F, G, 3) of the matched points.
+    Returns ``(rows, matching)``; the rows as `table4_scores` describes them.
+    """
+    from ...cameras.match import match_tracks, reorder
+    from ..cameras import calibrated_pipeline, rigid_reconstruction
+
+    m = match_tracks(cameras, uv, visible)
+    uv_m, vis_m = reorder(uv, visible, m.index)
+    truth = truth_of(m)
     rows = []
-    quality = (float("nan"), float("nan"))
     for i, k in enumerate(KS):
         start = time.perf_counter()
-        res = calibrated_pipeline(cameras, rt.uv, rt.visible, k=k)
-        m = res.matching
-        first = np.argmax(m.index >= 0, axis=0)
-        truth = rt.xyz[:, rt.order[first, m.index[first, np.arange(m.index.shape[1])]]]
+        res = calibrated_pipeline(cameras, uv_m, vis_m, k=k, matched=True)
         e = np.linalg.norm(res.shapes.points - truth, axis=-1)
-        tri_xyz, tri_truth = res.triangulation.xyz, truth
+        tri_xyz = res.triangulation.xyz
         seen = np.isfinite(tri_xyz[..., 0])
-        quality = match_quality(m.index, rt.order, rt.visible, min_frames=10)
         rows.append({"model": f"K = {k}", "skel_mm": float(np.sqrt(np.nanmean(e ** 2))),
-                     "skel_seen_mm": float(np.sqrt(np.mean(e[seen] ** 2))),
+                     "skel_seen_mm": float(np.sqrt(np.nanmean(e[seen] ** 2))),
                      "paper_mm": PAPER_TABLE4_MM[k], "fit_rms_mm": res.shapes.rms_mm,
                      "n_fev": res.shapes.n_fev, "converged": bool(res.shapes.success),
                      "seconds": time.perf_counter() - start})
         _tick(progress, i + 1, len(KS))
-    rigid = np.linalg.norm(rigid_reconstruction(tri_xyz) - tri_truth, axis=-1)
+    rigid = np.linalg.norm(rigid_reconstruction(tri_xyz) - truth, axis=-1)
     rows.insert(0, {"model": "rigid (S&V)", "skel_mm": float(np.sqrt(np.nanmean(rigid ** 2))),
                     "skel_seen_mm": float(np.sqrt(np.nanmean(rigid[seen] ** 2))),
                     "paper_mm": PAPER_TABLE4_MM["rigid"], "fit_rms_mm": float("nan"),
                     "n_fev": 0, "converged": True, "seconds": 0.0})
-    tri = np.linalg.norm(tri_xyz - tri_truth, axis=-1)
+    tri = np.linalg.norm(tri_xyz - truth, axis=-1)
     rows.append({"model": "triangulated", "skel_mm": float(np.sqrt(np.nanmean(tri ** 2))),
                  "skel_seen_mm": float(np.sqrt(np.nanmean(tri ** 2))),
                  "paper_mm": float("nan"), "fit_rms_mm": float("nan"), "n_fev": 0,
                  "converged": True, "seconds": 0.0})
-    return rows, quality
+    return rows, m
 
 
 def _fit(method: str):

@@ -1,0 +1,194 @@
+"""The textured shoe and a calibration board filmed by a rig of calibrated perspective cameras:
+the scene that Blender renders for the calibrated markerless pipeline (issue J, item 4).
+
+This module holds the scene and its truth as arrays (no bpy); `skel_addon.rig_render` builds it
+in Blender and renders one image folder per camera and pass (board, shoe).
+
+The scene
+---------
+* Cameras (`studio_rig`): pinholes without lens distortion (Blender's cameras have none), square
+  pixels, on an arc in front of the lab origin, looking down at the shoe;
+  `core.cameras.rig.blender_camera` converts one to Blender's terms (lens, sensor, shift,
+  ``matrix_world`` in metres).
+* The board: a checkerboard (`core.synth.cameras.BoardSpec`) as a textured plane at the poses of
+  `core.synth.cameras.board_poses`, pose 0 flat on the floor at the origin (the lab frame).
+* The shoe: the deforming shoe of `core.synth.nrsfm` with the textured grid mesh and atlas of
+  `core.synth.video` (blob patterns on the reliable features, straight edges on the others),
+  placed in the lab as `core.synth.cameras.shoe_tracks` places it. Its mesh is linear in the
+  coefficients (``coeffs[:, 0] = 1``): Blender's shape keys reproduce it exactly.
+
+Features and truth
+------------------
+Surface points facing at least two cameras in the first frame (within `FACING_DEG` of their
+normal) are thinned by farthest-point sampling to ``reliable + edge`` features. Camera c tracks
+those that face it in the first frame (``tracked[c]``). A feature is visible in a frame when its
+surface faces the camera within `core.synth.nrsfm.GRAZING_DEG`; ``uv`` are the exact
+projections of the true lab points ``xyz``.
+
+Image conventions
+-----------------
+Pixel centres at integer coordinates (OpenCV's), as `core.cameras.rig.Camera.project`. Texture
+row 0 is stored as the bottom row of the Blender image, so a texture pixel (x, y) is at UV
+``((x + 0.5) / width, (y + 0.5) / height)``.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from ..cameras.rig import Camera, blender_camera
+from ..errors import SkelError
+from .cameras import BoardSpec, board_poses, board_texture, look_at
+from .nrsfm import GRAZING_DEG, shoe
+from .video import FACING_DEG, _farthest, _Surface
+
+ALBEDO_SCALE = 0.75
+
+@dataclass(frozen=True, eq=False)
+class RigScene:
+    """A rendered rig scene's content and truth (lab frame, mm; see the module notes).
+
+    Attributes
+    ----------
+    cameras : list of Camera
+        The true cameras (no distortion).
+    board : BoardSpec
+    T_lab_board : ndarray (B, 4, 4)
+        The board's pose in each image of the calibration pass.
+    board_texture : ndarray of uint8 (h, w)
+        The board's image; it spans ``board_extent_mm`` = (x0, y0, x1, y1) of the board frame.
+    fields : ndarray (K, V, 3)
+        The shoe mesh's basis in the object frame (mm): vertices = ``coeffs[f] @ fields``.
+    faces : ndarray of int (T, 3)
+    uv_map : ndarray (V, 2)
+        Texture coordinates of the vertices (Blender's UV, v up).
+    atlas : ndarray of float32 (h, w)
+        The shoe's albedo, 0-1 (`core.synth.video`'s atlas scaled by `ALBEDO_SCALE` so that its
+        brightest patterns stay below white).
+    coeffs : ndarray (F, K)
+    T_lab_object : ndarray (F, 4, 4)
+    xyz : ndarray (F, P, 3)
+        True lab positions of the features.
+    kind : ndarray of str (P,)
+        "reliable" or "edge".
+    tracked : ndarray of bool (C, P)
+        The features each camera tracks (those facing it in the first frame).
+    uv : ndarray (C, F, P, 2)
+        True pixel positions.
+    visible : ndarray of bool (C, F, P)
+    fps : float
+    """
+
+    cameras: list
+    board: BoardSpec
+    T_lab_board: np.ndarray
+    board_texture: np.ndarray
+    board_extent_mm: tuple
+    fields: np.ndarray
+    faces: np.ndarray
+    uv_map: np.ndarray
+    atlas: np.ndarray
+    coeffs: np.ndarray
+    T_lab_object: np.ndarray
+    xyz: np.ndarray
+    kind: np.ndarray
+    tracked: np.ndarray
+    uv: np.ndarray
+    visible: np.ndarray
+    fps: float = 30.0
+
+    def blender_cameras(self) -> list[dict]:
+        """The cameras in Blender's terms (`core.cameras.rig.blender_camera`)."""
+        return [dict(blender_camera(c), name=c.name) for c in self.cameras]
+
+    def features(self, camera: int):
+        """``(index, uv0, kind)`` of the features camera ``camera`` tracks: their indices into
+        the scene's features, their pixels in the first frame, their kinds."""
+        index = np.flatnonzero(self.tracked[camera])
+        return index, self.uv[camera, 0, index], self.kind[index]
+
+
+def studio_rig(n_cameras: int = 3, *, seed: int = 0, size=(640, 480), focal_px: float = 1000.0,
+               radius_mm: float = 1000.0, height_mm: float = 650.0, spread_deg: float = 100.0,
+               target_mm=(0.0, 0.0, 120.0)) -> list[Camera]:
+    """``n_cameras`` pinhole cameras (no distortion, square pixels) on an arc of ``spread_deg``
+    in front of the origin (-Y side), ``radius_mm`` away and ``height_mm`` up, aimed at
+    ``target_mm`` with a small seeded jitter of position, aim, roll, focal length and principal
+    point."""
+    if not 1 <= n_cameras <= 8:
+        raise SkelError(f"expected 1 to 8 cameras, got {n_cameras}", field="cameras")
+    rng = np.random.default_rng(seed)
+    cams = []
+    for i in range(n_cameras):
+        frac = i / (n_cameras - 1) - 0.5 if n_cameras > 1 else 0.0
+        az = np.deg2rad(-90.0 + spread_deg * frac)
+        center = np.array([radius_mm * np.cos(az), radius_mm * np.sin(az), height_mm])
+        center += rng.normal(0, 20, 3)
+        target = np.asarray(target_mm, float) + rng.normal(0, 10, 3)
+        rvec, tvec = look_at(center, target, rng.normal(0, 2))
+        f = focal_px * rng.uniform(0.97, 1.03)
+        K = np.array([[f, 0, size[0] / 2 - 0.5 + rng.normal(0, 4)],
+                      [0, f, size[1] / 2 - 0.5 + rng.normal(0, 4)],
+                      [0, 0, 1]])
+        cams.append(Camera(f"cam_{i + 1}", size, K, np.zeros(5), rvec, tvec))
+    return cams
+
+
+def rig_scene(cameras=None, *, frames: int = 150, reliable: int = 30, edge: int = 80,
+              board: BoardSpec = BoardSpec(9, 6, 30.0), board_images: int = 16, seed: int = 0,
+              height_mm: float = 150.0, fps: float = 30.0,
+              motion_frames: int | None = None) -> RigScene:
+    """The scene of the module notes for ``cameras`` (default `studio_rig`): the first
+    ``frames`` frames of the shoe's motion played over ``motion_frames`` (default ``frames``;
+    more frames of the same motion mean less motion per frame)."""
+    cameras = studio_rig() if cameras is None else list(cameras)
+    n_features = reliable + edge
+    motion_frames = frames if motion_frames is None else int(motion_frames)
+    if frames < 2 or n_features < 1 or board_images < 1 or motion_frames < frames:
+        raise SkelError(f"expected at least 2 frames, 1 feature, 1 board image and "
+                        f"motion_frames >= frames, got {frames}, {n_features}, {board_images} "
+                        f"and {motion_frames}", field="rig_scene")
+    sc = shoe(frames=motion_frames, points=min(max(10 * n_features, 500), 2000), seed=seed,
+              self_occlusion=True)
+    R = sc.params["R_world_object"][:frames]
+    pos = sc.params["position_mm"][:frames] * 3.0 + np.array([0.0, 0.0, height_mm])
+    T = np.tile(np.eye(4), (frames, 1, 1))
+    T[:, :3, :3], T[:, :3, 3] = R, pos
+    xyz = np.einsum("fij,fpj->fpi", R, sc.points[:frames]) + pos[:, None]
+    normals = np.einsum("fij,fpj->fpi", R, sc.normals[:frames])
+    centers = np.stack([c.center for c in cameras])
+    ray = centers[:, None, None] - xyz[None]                     # (C, F, N, 3)
+    cosine = np.sum(ray * normals[None], axis=-1) / np.linalg.norm(ray, axis=-1)
+    facing0 = cosine[:, 0] > np.cos(np.deg2rad(FACING_DEG))      # (C, N)
+    ok = np.flatnonzero(facing0.sum(axis=0) >= min(2, len(cameras)))
+    if len(ok) < n_features:
+        raise SkelError(f"only {len(ok)} surface points face two cameras; ask for fewer "
+                        f"features", field="reliable, edge")
+    index = ok[_farthest(sc.basis[0, ok], n_features)]
+    kind = np.array(["reliable"] * reliable + ["edge"] * edge)
+    distance = np.linalg.norm(centers - pos[0], axis=1)
+    scale = float(np.mean([c.matrix[0, 0] for c in cameras] / distance))   # px per mm
+    rng = np.random.default_rng(np.random.SeedSequence(seed).spawn(7)[6])
+    surface = _Surface(sc, index, kind, rng, scale=scale)
+    fields = np.concatenate([g[0] for g in surface.fields], axis=1)     # (K, V, 3)
+    h, w = surface.atlas.shape
+    uv_map = (surface.tex + 0.5) / np.array([w, h])
+    texture, (px_per_mm, lo) = board_texture(board, px_per_mm=4.0)
+    extent = (lo, lo, lo + texture.shape[1] / px_per_mm, lo + texture.shape[0] / px_per_mm)
+    centre = (board.cols - 1) * board.square_mm / 2, (board.rows - 1) * board.square_mm / 2
+    T_lab_board = board_poses(board_images, seed=seed, spread_mm=100.0, centre_mm=centre,
+                              raise_mm=200.0)
+    pts = xyz[:, index]
+    uv = np.stack([c.project(pts) for c in cameras])
+    visible = cosine[:, :, index] > np.cos(np.deg2rad(GRAZING_DEG))
+    return RigScene(cameras=cameras, board=board, T_lab_board=T_lab_board,
+                    board_texture=texture, board_extent_mm=extent, fields=fields,
+                    faces=surface.tris, uv_map=uv_map,
+                    atlas=np.clip(surface.atlas * ALBEDO_SCALE, 0.0, 1.0),
+                    coeffs=sc.coeffs[:frames], T_lab_object=T, xyz=pts, kind=kind,
+                    tracked=facing0[:, index], uv=uv, visible=visible, fps=fps)
+
+
+__all__ = ["RigScene", "studio_rig", "rig_scene"]

@@ -1,0 +1,114 @@
+"""skel_addon.rig_render: the calibrated rig scene rendered by Blender lands where the cameras
+say it does (issue J, item 4)."""
+
+from __future__ import annotations
+
+import importlib
+
+import numpy as np
+import pytest
+
+BOARD_IMAGES = 10
+FRAMES = 4
+
+
+@pytest.fixture(scope="module")
+def rig():
+    from core.synth.cameras import BoardSpec
+    from core.synth.rig_video import rig_scene, studio_rig
+
+    return rig_scene(studio_rig(2, seed=3, spread_deg=40.0), frames=FRAMES, reliable=10, edge=10,
+                     board=BoardSpec(9, 6, 30.0), board_images=BOARD_IMAGES, seed=3)
+
+
+@pytest.fixture(scope="module")
+def rendered(bpy, addon, rig, tmp_path_factory):
+    rig_render = importlib.import_module(f"{addon.__name__}.skel_addon.rig_render")
+    scene = rig_render.build(rig)
+    out = tmp_path_factory.mktemp("rig")
+    done = []
+    folders = rig_render.render(scene, out, n_board=BOARD_IMAGES, n_frames=FRAMES,
+                                progress=lambda d, n: done.append((d, n)))
+    assert done[-1] == (4, 4)
+    return folders
+
+
+def test_board_corners_land_on_the_true_projections(rig, rendered):
+    """The camera conversion (`core.cameras.rig.blender_camera`): detected corners within
+    0.25 px of the projections, half-pixel convention included (a half-pixel slip is 0.7 px
+    RMS)."""
+    import cv2
+
+    from core.cameras.calibrate import detect, parse_board
+
+    board = parse_board("checkerboard:9x6:30")
+    errors = []
+    for c, folder in enumerate(rendered["board"]):
+        files = sorted(folder.glob("*.png"))
+        assert len(files) == BOARD_IMAGES
+        for i, path in enumerate(files):
+            found = detect(cv2.imread(str(path), cv2.IMREAD_GRAYSCALE), board)
+            if found is None:
+                continue
+            uv, ids = found
+            corners = board.object_points()[ids]
+            lab = corners @ rig.T_lab_board[i, :3, :3].T + rig.T_lab_board[i, :3, 3]
+            errors.append(uv - rig.cameras[c].project(lab))
+    errors = np.concatenate(errors)
+    assert len(errors) >= 54 * BOARD_IMAGES, "the board was found in fewer than half the images"
+    assert np.sqrt(np.mean(np.sum(errors ** 2, axis=1))) < 0.25
+
+
+def test_calibration_from_the_rendered_boards_finds_the_cameras(rig, rendered):
+    from core.geometry import rotation_angle_deg
+    from core.pipeline.cameras import calibrate_sources
+
+    cal = calibrate_sources(rendered["board"], "checkerboard:9x6:30", origin_frame=0)
+    assert cal.rms_px < 0.3
+    for truth, found in zip(rig.cameras, cal.cameras):
+        # the board is 300 mm across at about 1 m: 0.25 px of corner noise over ~500 corners
+        # puts a camera within a few mm and a few tenths of a degree
+        assert np.linalg.norm(truth.center - found.center) < 5.0
+        assert rotation_angle_deg(truth.R, found.R) < 0.3
+
+
+def test_shoe_mesh_is_the_scene_at_every_frame(bpy, addon, rig):
+    """Shape keys and keyed pose reproduce ``T_lab_object[f] @ (coeffs[f] @ fields)``."""
+    rig_render = importlib.import_module(f"{addon.__name__}.skel_addon.rig_render")
+    scene = rig_render.build(rig)
+    shoe = scene.objects["shoe"]
+    for f in range(FRAMES):
+        scene.frame_set(1 + f)
+        depsgraph = scene.view_layers[0].depsgraph     # this scene's, not the window's
+        depsgraph.update()
+        evaluated = shoe.evaluated_get(depsgraph)
+        mesh = evaluated.to_mesh()
+        co = np.empty(3 * len(mesh.vertices), np.float32)
+        mesh.vertices.foreach_get("co", co)
+        evaluated.to_mesh_clear()
+        M = np.array(evaluated.matrix_world)
+        world = co.reshape(-1, 3).astype(float) @ M[:3, :3].T + M[:3, 3]
+        T = rig.T_lab_object[f]
+        truth = (rig.coeffs[f] @ rig.fields.reshape(len(rig.fields), -1)).reshape(-1, 3)
+        truth = (truth @ T[:3, :3].T + T[:3, 3]) / 1000.0
+        # float32 vertices of a shoe ~0.5 m from the origin: ~1e-7 m
+        np.testing.assert_allclose(world, truth, atol=2e-6)
+
+
+def test_every_tracked_feature_is_on_the_rendered_shoe(rig, rendered):
+    import cv2
+
+    background = None
+    for c, folder in enumerate(rendered["shoe"]):
+        files = sorted(folder.glob("*.png"))
+        assert len(files) == FRAMES
+        image = cv2.imread(str(files[0]), cv2.IMREAD_GRAYSCALE)
+        background = np.median(np.r_[image[0], image[-1]])     # the world colour at the edges
+        index, uv0, _ = rig.features(c)
+        x, y = np.rint(uv0).astype(int).T
+        # the background is one flat grey; somewhere in a feature's 3 x 3 pixels is the shoe
+        near = np.stack([image[y + dy, x + dx] for dy in (-1, 0, 1) for dx in (-1, 0, 1)])
+        assert np.all(np.any(near != background, axis=0))
+        # and a frame differs from the next: the shoe moves
+        assert np.abs(cv2.imread(str(files[1]), 0).astype(float) - image).mean() > 0.5
+    assert background is not None
