@@ -145,6 +145,12 @@ MODE_ROTATION_WEIGHT = 10.0
 #: only fix a gauge, but the rotation rows refer to the mean shape, so a weak hold lets the
 #: optimiser slide the mean shape away from the average shape to dodge the condition.
 MEAN_COEFFICIENT_WEIGHT = 100.0
+#: Most LSMR iterations per trust-region step (an inexact Newton step; the trust region still
+#: decides each step). Unbounded (scipy's default, the number of parameters), a step on 100
+#: frames of 50 triangulated points with K = 4 ran ~1,000 iterations and the refinement took
+#: 53 s; capped at 200 it took 12 s and ended at the same 100-evaluation cap within 5% of the
+#: same residual.
+LSMR_MAXITER = 200
 INITS = ("auto", "factor", "procrustes")
 
 
@@ -852,7 +858,8 @@ def homogeneous_factorization(xyz, *, k: int, mask=None, refine: bool = True,
         sol = least_squares(problem.residuals, x0, jac=problem.jacobian, method="trf",
                             tr_solver="lsmr", x_scale="jac", max_nfev=int(max_iter),
                             ftol=1e-8, xtol=1e-10, gtol=1e-10,
-                            tr_options={"atol": 1e-12, "btol": 1e-12})
+                            tr_options={"atol": 1e-12, "btol": 1e-12,
+                                        "maxiter": LSMR_MAXITER})
         omega, t, l, B = problem.unpack(sol.x)
         R = problem.rotations(omega)
         R = _project_so3(R)

@@ -15,7 +15,7 @@ Files
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 
 import cv2
@@ -167,11 +167,17 @@ class CalibratedResult:
 
 
 def calibrated_pipeline(cameras, uv, visible, *, k: int, matched: bool = False,
-                        threshold_px: float = 3.0) -> CalibratedResult:
+                        threshold_px: float = 3.0,
+                        max_reprojection_px: float | None = 3.0) -> CalibratedResult:
     """Tracks of a calibrated rig -> (correspondence unless ``matched``) -> triangulation ->
     homogeneous factorisation with ``k`` basis shapes; shapes with absolute pose in the lab
     frame (``T_world_object`` is lab <- object, the object frame being the lab frame at
-    frame 0)."""
+    frame 0).
+
+    Triangulated entries whose reprojection RMS exceeds ``max_reprojection_px`` (a track that
+    drifted off its feature in that frame: its cameras no longer agree) are left out (NaN in
+    the triangulation, unseen by the factorisation); None keeps them all.
+    """
     uv, vis = check_tracks_for_rig(cameras, uv, visible)
     if matched:
         idx = np.tile(np.arange(uv.shape[2]), (len(cameras), 1))
@@ -180,6 +186,11 @@ def calibrated_pipeline(cameras, uv, visible, *, k: int, matched: bool = False,
         m = match_tracks(cameras, uv, vis, threshold_px=threshold_px)
         uv, vis = reorder(uv, vis, m.index)
     tri = triangulate(cameras, uv, vis)
+    if max_reprojection_px is not None:
+        bad = tri.reprojection_px > max_reprojection_px            # NaN compares False
+        if bad.any():
+            tri = replace(tri, xyz=np.where(bad[..., None], np.nan, tri.xyz),
+                          reprojection_px=np.where(bad, np.nan, tri.reprojection_px))
     seen = np.isfinite(tri.xyz[..., 0])
     shapes = homogeneous_factorization(np.where(seen[..., None], tri.xyz, 0.0), k=k, mask=seen,
                                        too_few="nan")
