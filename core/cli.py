@@ -383,7 +383,8 @@ def build_parser() -> argparse.ArgumentParser:
                     "multi-frame flow (Torresani et al. 2001). Writes TRACKS.npz for skel nrsfm "
                     "('uv' (C, F, P, 2) in the order of the features, 'visible', 'kind').")
     trk.add_argument("videos", nargs="+", type=Path, metavar="VIDEO",
-                     help="video file(s) OpenCV can read, the same frames in each")
+                     help="video file(s) OpenCV can read, or folders of images (one frame "
+                          "each, in name order), the same frames in each")
     trk.add_argument("--features", action="append", metavar="auto|FILE.csv",
                      help="'auto' (one video), or per video a CSV with header x,y (pixels in "
                           "its first frame; optional column kind: reliable|edge)")

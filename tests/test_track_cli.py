@@ -107,3 +107,25 @@ def test_visible_all_passes_the_low_rank_fill_as_seen(study, tmp_path):
     assert tracks.visible.all()
     error = np.linalg.norm(tracks.uv[0] - video.uv, axis=-1)
     assert np.sqrt(np.mean(error ** 2)) < 0.3
+
+
+def test_track_reads_a_folder_of_images(study, tmp_path, capsys):
+    """A folder of frames (as a renderer writes them) is a video: the same tracks as from the
+    lossless video of the same frames."""
+    source, video = study
+    folder = tmp_path / "frames"
+    folder.mkdir()
+    for f, frame in enumerate(video.frames):
+        cv2.imwrite(str(folder / f"{f + 1:04d}.png"), frame)
+    features = str(source / "features.csv")
+    out = tmp_path / "tracks.npz"
+    assert main(["track", str(folder), "--features", features, "--rank", "3", "--out",
+                 str(out)]) == 0
+    tracks = read_tracks(out)
+    assert tracks.uv.shape == (1, 24, 18, 2) and tracks.visible.mean() > 0.9
+    error = np.linalg.norm(tracks.uv[0] - video.uv, axis=-1)[tracks.visible[0]]
+    assert np.sqrt(np.mean(error ** 2)) < 0.3
+    (folder / "0003.png").write_bytes(b"not an image")
+    assert main(["track", str(folder), "--features", features, "--rank", "3", "--out",
+                 str(tmp_path / "t2.npz")]) == 2
+    assert "0003.png: not a readable image" in capsys.readouterr().err

@@ -18,7 +18,6 @@ from __future__ import annotations
 from dataclasses import dataclass, replace
 from pathlib import Path
 
-import cv2
 import numpy as np
 
 from ..cameras.calibrate import Calibration, calibrate_rig, detect, parse_board
@@ -30,26 +29,13 @@ from ..geometry import fit_rigid
 from ..io.npz import write_arrays
 from ..nrsfm.homogeneous import HomogeneousResult, homogeneous_factorization
 from ..types import Tracks
-from .track import read_video
-
-IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg", ".bmp", ".tif", ".tiff")
-
+from .track import IMAGE_SUFFIXES, read_image_folder, read_video  # noqa: F401 (re-exported)
 
 def read_frames(source) -> list[np.ndarray]:
     """Grey frames of one camera: a folder of images (sorted by name) or a video file."""
     source = Path(source)
     if source.is_dir():
-        files = sorted(p for p in source.iterdir() if p.suffix.lower() in IMAGE_SUFFIXES)
-        if not files:
-            raise SkelError(f"no images ({', '.join(IMAGE_SUFFIXES)}) in the folder",
-                            source=source)
-        frames = []
-        for p in files:
-            img = cv2.imread(str(p), cv2.IMREAD_GRAYSCALE)
-            if img is None:
-                raise SkelError("not a readable image", source=p)
-            frames.append(img)
-        return frames
+        return list(read_image_folder(source))   # calibration: one image is enough
     if not source.is_file():
         raise SkelError("no such file or folder", source=source)
     frames, _ = read_video(source)      # the tracking stage's reader: truncation checked too

@@ -54,9 +54,38 @@ class TrackResult:
     fps: float
 
 
-def read_video(path) -> tuple[np.ndarray, float]:
-    """Grey frames (F, H, W) uint8 and the frame rate of a video file (cv2.VideoCapture)."""
+IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg", ".bmp", ".tif", ".tiff")
+
+
+def read_image_folder(path) -> np.ndarray:
+    """Grey frames (F, H, W) uint8 of a folder of images, in the order of their names."""
     path = Path(path)
+    files = sorted(p for p in path.iterdir() if p.suffix.lower() in IMAGE_SUFFIXES)
+    if not files:
+        raise SkelError(f"no images ({', '.join(IMAGE_SUFFIXES)}) in the folder", source=path)
+    frames = []
+    for p in files:
+        img = cv2.imread(str(p), cv2.IMREAD_GRAYSCALE)
+        if img is None:
+            raise SkelError("not a readable image", source=p)
+        if frames and img.shape != frames[0].shape:
+            raise SkelError(f"expected every image of the folder to be {frames[0].shape[1]} x "
+                            f"{frames[0].shape[0]}, got {img.shape[1]} x {img.shape[0]}",
+                            source=p)
+        frames.append(img)
+    return np.stack(frames)
+
+
+def read_video(path, *, folder_fps: float = 30.0) -> tuple[np.ndarray, float]:
+    """Grey frames (F, H, W) uint8 and the frame rate of a video file (cv2.VideoCapture), or
+    of a folder of images (one frame each, in name order, at ``folder_fps``)."""
+    path = Path(path)
+    if path.is_dir():
+        frames = read_image_folder(path)
+        if len(frames) < 2:
+            raise SkelError(f"expected at least 2 images in the folder, found {len(frames)}",
+                            source=path)
+        return frames, float(folder_fps)
     if not path.is_file():
         raise SkelError("no such file", source=path)
     capture = cv2.VideoCapture(str(path))

@@ -140,7 +140,7 @@ def _frames_figure(folders, rig, path) -> None:
     """The first shoe frame of every camera with its tracked features' true positions."""
     import cv2
 
-    from ..cameras import IMAGE_SUFFIXES
+    from ..track import IMAGE_SUFFIXES
 
     plt = pyplot()
     n = len(folders)
