@@ -90,9 +90,18 @@ def _match(args) -> int:
 def _triangulate(args) -> int:
     import numpy as np
 
-    from .pipeline.cameras import load_rig, match, read_tracks_of_rig, triangulate, write_points
+    from .pipeline.cameras import (calibrated_pipeline, drop_outliers, load_rig, match,
+                                   read_tracks_of_rig, triangulate, write_lab_shapes,
+                                   write_points)
 
+    if (args.basis is None) != (args.shapes is None):
+        raise SkelError("expected --basis K and --shapes SHAPES.npz together",
+                        field="--basis" if args.basis is None else "--shapes")
+    if args.basis is not None and args.basis < 1:
+        raise SkelError(f"expected at least 1 basis shape, got {args.basis}", field="--basis")
     _refuse_existing(args.out, args.overwrite)       # before the work, not after it
+    if args.shapes is not None:
+        _refuse_existing(args.shapes, args.overwrite)
     cameras = load_rig(args.rig)
     tracks, source = read_tracks_of_rig(args.tracks)
     if args.match:
@@ -100,8 +109,18 @@ def _triangulate(args) -> int:
     else:
         from .cameras.triangulate import check_tracks_for_rig
         uv, vis = check_tracks_for_rig(cameras, tracks.uv, tracks.visible, source=source)
-    result = triangulate(cameras, uv, vis)
+    limit = args.max_reprojection if args.max_reprojection > 0 else None
+    if args.basis is not None:
+        res = calibrated_pipeline(cameras, uv, vis, k=args.basis, matched=True,
+                                  max_reprojection_px=limit)
+        result = res.triangulation
+    else:
+        result = drop_outliers(triangulate(cameras, uv, vis), limit)
     write_points(args.out, result, overwrite=args.overwrite)
+    if args.basis is not None:
+        write_lab_shapes(args.shapes, res.shapes, overwrite=args.overwrite)
+        print(f"wrote {args.shapes}: K = {args.basis} basis shapes, fit RMS "
+              f"{res.shapes.rms_mm:.3g} mm, in the lab frame")
     ok = np.isfinite(result.reprojection_px)
     print(f"wrote {args.out}: {result.xyz.shape[0]} frames x {result.xyz.shape[1]} points, "
           f"{ok.mean():.0%} triangulated, median reprojection "
@@ -484,6 +503,14 @@ def build_parser() -> argparse.ArgumentParser:
                      help="correspond the tracks between cameras first (as skel match)")
     tri.add_argument("--threshold", type=float, default=3.0, metavar="PX",
                      help="with --match: largest mean epipolar distance of a match")
+    tri.add_argument("--max-reprojection", type=float, default=3.0, metavar="PX",
+                     help="leave out (NaN) entries reprojecting worse than this (default 3; "
+                          "0 keeps all)")
+    tri.add_argument("--basis", type=int, default=None, metavar="K",
+                     help="then fit K basis shapes (homogeneous factorisation) to the points")
+    tri.add_argument("--shapes", type=Path, default=None, metavar="SHAPES.npz",
+                     help="with --basis: the shapes, their lab pose T_world_object and the "
+                          "model's lab positions xyz")
     tri.add_argument("--out", type=Path, required=True, metavar="POINTS.npz")
     tri.add_argument("--overwrite", action="store_true", help="replace an existing output")
     tri.set_defaults(func=_triangulate)

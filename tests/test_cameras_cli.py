@@ -97,6 +97,26 @@ def test_match_writes_corresponding_tracks(rig_and_tracks, capsys):
         assert len(truth) == 1
 
 
+def test_triangulate_with_basis_writes_lab_shapes(rig_and_tracks, capsys):
+    """--basis K: the homogeneous factorisation of the triangulated points, in the lab frame;
+    noise-free tracks of the K = 3 shoe, so the model's lab positions meet the truth where
+    triangulated."""
+    d, rt = rig_and_tracks
+    shapes = d / "shapes.npz"
+    assert main(["triangulate", str(d / "tracks.npz"), "--rig", str(d / "rig.toml"), "--match",
+                 "--basis", "3", "--shapes", str(shapes), "--out", str(d / "points.npz")]) == 0
+    with np.load(d / "points.npz", allow_pickle=False) as f:
+        tri = f["xyz"]
+    with np.load(shapes, allow_pickle=False) as f:
+        xyz, T, basis, coeffs = f["xyz"], f["T_world_object"], f["basis"], f["coeffs"]
+    assert T.shape == (80, 4, 4) and basis.shape[0] == 3 and coeffs.shape == (80, 3)
+    seen = np.isfinite(tri[..., 0])
+    assert np.sqrt(np.mean(np.sum((xyz[seen] - tri[seen]) ** 2, axis=-1))) < 0.5
+    assert main(["triangulate", str(d / "tracks.npz"), "--rig", str(d / "rig.toml"),
+                 "--basis", "3", "--out", str(d / "p2.npz")]) == 2
+    _one_line_error(capsys, "expected --basis K and --shapes SHAPES.npz together")
+
+
 def test_match_reads_one_tracks_file_per_camera(rig_and_tracks, capsys):
     """As `skel track` writes them: one file per camera, each with its own features (here
     camera 2 keeps only 20 of its tracks)."""

@@ -152,6 +152,39 @@ class CalibratedResult:
     shapes: HomogeneousResult | None
 
 
+def drop_outliers(tri: Triangulation, max_reprojection_px: float | None) -> Triangulation:
+    """The triangulation with the entries that reproject worse than ``max_reprojection_px``
+    set to NaN (None: unchanged)."""
+    if max_reprojection_px is None:
+        return tri
+    if not max_reprojection_px > 0:
+        raise SkelError(f"expected a positive number of pixels, got {max_reprojection_px}",
+                        field="max_reprojection_px")
+    bad = tri.reprojection_px > max_reprojection_px            # NaN compares False
+    if not bad.any():
+        return tri
+    return replace(tri, xyz=np.where(bad[..., None], np.nan, tri.xyz),
+                   reprojection_px=np.where(bad, np.nan, tri.reprojection_px))
+
+
+def write_lab_shapes(path, result: HomogeneousResult, *, fps: float = 30.0,
+                     overwrite: bool = False) -> None:
+    """SHAPES.npz of a calibrated reconstruction: ``points``, ``basis``, ``coeffs`` in the
+    object frame (as `skel nrsfm` writes them, for the add-on), plus ``T_world_object``
+    (F, 4, 4) lab <- object and ``xyz`` (F, P, 3), the model's lab positions, mm."""
+    from ..nrsfm.homogeneous import to_shapes
+
+    if np.isnan(result.coeffs).any():
+        bad = np.flatnonzero(np.isnan(result.coeffs).any(axis=1))
+        raise SkelError(f"{len(bad)} frames (the first {bad[0]}) had fewer than 3 "
+                        "triangulated points and were not fitted", field="--basis")
+    shapes = to_shapes(result, np.arange(len(result.coeffs)) / fps)
+    write_arrays(path, {"points": shapes.points, "basis": shapes.basis,
+                        "coeffs": shapes.coeffs, "method": np.array("homogeneous"),
+                        "k": np.array(shapes.k), "T_world_object": result.T_world_object,
+                        "xyz": result.points}, overwrite=overwrite)
+
+
 def calibrated_pipeline(cameras, uv, visible, *, k: int, matched: bool = False,
                         threshold_px: float = 3.0,
                         max_reprojection_px: float | None = 3.0) -> CalibratedResult:
@@ -171,12 +204,7 @@ def calibrated_pipeline(cameras, uv, visible, *, k: int, matched: bool = False,
     else:
         m = match_tracks(cameras, uv, vis, threshold_px=threshold_px)
         uv, vis = reorder(uv, vis, m.index)
-    tri = triangulate(cameras, uv, vis)
-    if max_reprojection_px is not None:
-        bad = tri.reprojection_px > max_reprojection_px            # NaN compares False
-        if bad.any():
-            tri = replace(tri, xyz=np.where(bad[..., None], np.nan, tri.xyz),
-                          reprojection_px=np.where(bad, np.nan, tri.reprojection_px))
+    tri = drop_outliers(triangulate(cameras, uv, vis), max_reprojection_px)
     seen = np.isfinite(tri.xyz[..., 0])
     shapes = homogeneous_factorization(np.where(seen[..., None], tri.xyz, 0.0), k=k, mask=seen,
                                        too_few="nan")
@@ -192,7 +220,7 @@ def rigid_reconstruction(xyz) -> np.ndarray:
     return np.einsum("fij,pj->fpi", T[:, :3, :3], ref) + T[:, None, :3, 3]
 
 
-__all__ = ["stack_tracks", "read_tracks_of_rig",
+__all__ = ["stack_tracks", "read_tracks_of_rig", "drop_outliers", "write_lab_shapes",
            "read_frames", "calibrate_sources", "write_calibration", "match", "write_matched",
            "write_points", "load_rig", "calibrated_pipeline", "CalibratedResult",
            "rigid_reconstruction", "triangulate"]
