@@ -24,7 +24,7 @@ from types import SimpleNamespace
 
 import numpy as np
 
-from common import report
+from common import quiet, report
 
 ROOT = Path(__file__).resolve().parents[1]
 N_OBJECTS, N_FRAMES = 3, 10_000
@@ -190,7 +190,7 @@ def bench_render(bpy, batch, tmp: Path) -> list[dict]:
                            size=f"{SIZE[0]}x{SIZE[1]}", method=None, truth=None, cache=tmp,
                            no_blend=False, overwrite=True)
     # Warm-up (untimed): the first render of a process compiles Workbench's shaders.
-    with _quiet():
+    with quiet():
         batch.run(SimpleNamespace(**{**vars(args), "frames": "1-2", "out": tmp / "warm.mp4"}),
                   bpy)
     # The add-on's picture holds the two views side by side at one orthographic scale.
@@ -204,11 +204,11 @@ def bench_render(bpy, batch, tmp: Path) -> list[dict]:
     addon_times, bare_times = [], []
     for _ in range(3):
         start = time.perf_counter()
-        with _quiet():
+        with quiet():
             bare_render(bpy, study, out, cameras)
         bare_times.append(time.perf_counter() - start)
         start = time.perf_counter()
-        with _quiet():
+        with quiet():
             batch.run(args, bpy)
         addon_times.append(time.perf_counter() - start)
     addon_s, bare_s = min(addon_times), min(bare_times)
@@ -224,20 +224,6 @@ def bench_render(bpy, batch, tmp: Path) -> list[dict]:
     ]
 
 
-class _quiet:
-    """Blender prints a line per frame from C; keep them out of the table."""
-
-    def __enter__(self):
-        sys.stdout.flush()
-        self.saved = os.dup(1)
-        self.null = os.open(os.devnull, os.O_WRONLY)
-        os.dup2(self.null, 1)
-
-    def __exit__(self, *exc):
-        sys.stdout.flush()
-        os.dup2(self.saved, 1)
-        os.close(self.saved)
-        os.close(self.null)
 
 
 def main() -> None:

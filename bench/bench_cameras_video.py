@@ -11,7 +11,7 @@ cameras of `core.pipeline.study.rig.scene` (3 cameras, 640 x 480), then on the i
 4. Table 4: triangulation with the calibrated rig, homogeneous factorisation K = 1..5 and a
    Spoor & Veldpaus rigid fit, RMS 3D error (mm) in the lab frame beside the paper's.
 
-Also the render's own time. Takes about 5 minutes on 2 cores.
+Also the render's own time. Takes about 2.5 minutes on 2 cores.
 """
 
 from __future__ import annotations
@@ -22,7 +22,7 @@ import tempfile
 import time
 from pathlib import Path
 
-from common import report
+from common import quiet, report
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -40,8 +40,9 @@ def main():
 
         start = time.perf_counter()
         scene = rig_render.build(rig)
-        folders = rig_render.render(scene, Path(tmp) / "rig", n_board=len(rig.T_lab_board),
-                                    n_frames=len(rig.coeffs))
+        with quiet():
+            folders = rig_render.render(scene, Path(tmp) / "rig",
+                                        n_board=len(rig.T_lab_board), n_frames=len(rig.coeffs))
         seconds = time.perf_counter() - start
         n_images = len(rig.cameras) * (len(rig.T_lab_board) + len(rig.coeffs))
         result = study_rig.scores(rig, folders)

@@ -3,7 +3,9 @@
 from __future__ import annotations
 
 import json
+import os
 import platform
+import sys
 import time
 from pathlib import Path
 
@@ -30,6 +32,23 @@ def table(rows: list[dict], title: str) -> str:
              "| " + " | ".join("-" * w for w in widths) + " |"]
     lines += ["| " + " | ".join(c.ljust(w) for c, w in zip(row, widths)) + " |" for row in fmt]
     return "\n".join(lines)
+
+
+class quiet:
+    """Blender prints a line per frame from C; keep them out of the table (stdout's file
+    descriptor goes to /dev/null for a while)."""
+
+    def __enter__(self):
+        sys.stdout.flush()
+        self.saved = os.dup(1)
+        self.null = os.open(os.devnull, os.O_WRONLY)
+        os.dup2(self.null, 1)
+
+    def __exit__(self, *exc):
+        sys.stdout.flush()
+        os.dup2(self.saved, 1)
+        os.close(self.saved)
+        os.close(self.null)
 
 
 def report(name: str, title: str, rows: list[dict], **extra) -> None:
