@@ -25,7 +25,7 @@ from common import best_of, report
 from core.cameras.calibrate import calibrate_rig, detect, parse_board
 from core.cameras.match import match_quality, match_tracks
 from core.cameras.triangulate import triangulate
-from core.geometry import rotation_angle_deg
+from core.pipeline.study.rig import calibration_rows
 from core.pipeline.study.video import table4_scores
 from core.synth.cameras import BoardSpec, board_images, board_poses, rig, shoe_tracks
 
@@ -43,17 +43,7 @@ def calibration():
     detections = [[detect(im, board) for im in row] for row in images]
     cal = calibrate_rig(detections, board, [c.size for c in truth], origin_frame=0)
     seconds = time.perf_counter() - start
-    rows = []
-    for c, (t, f) in enumerate(zip(truth, cal.cameras)):
-        rows.append({"camera": t.name, "boards_found": int(cal.n_views[c]),
-                     "rms_px": float(cal.rms_per_camera_px[c]),
-                     "position_err_mm": float(np.linalg.norm(t.center - f.center)),
-                     "rotation_err_deg": float(rotation_angle_deg(t.R, f.R)),
-                     "focal_err_px": float(abs(t.matrix[0, 0] - f.matrix[0, 0]))})
-    rows.append({"camera": "all", "boards_found": int(cal.n_views.sum()), "rms_px": cal.rms_px,
-                 "position_err_mm": max(r["position_err_mm"] for r in rows),
-                 "rotation_err_deg": max(r["rotation_err_deg"] for r in rows),
-                 "focal_err_px": max(r["focal_err_px"] for r in rows)})
+    rows = calibration_rows(truth, cal)
     report("cameras_calibration", f"Rig calibration from rendered boards ({BOARD_POSES} poses, "
            f"render + detect + calibrate {seconds:.0f} s); 'all' = RMS and worst camera; "
            "targets RMS <= 0.3 px, <= 0.5 mm, <= 0.1 deg", rows)
