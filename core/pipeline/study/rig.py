@@ -24,7 +24,7 @@ import numpy as np
 
 from ...geometry import rotation_angle_deg
 from . import figure_path, plain, pyplot, save_figure, section
-from .video import KS, PAPER_TABLE4_MM, _against_paper, _tick
+from .video import KS, PAPER_TABLE4_MM, TABLE4_NAMES, _against_paper, _tick
 
 BOARD_SPEC = "checkerboard:9x6:30"
 # 100 frames of a motion that spans 300: about 1.7 px of image motion per frame (median)
@@ -198,8 +198,8 @@ def report_section(out, rig, folders: dict, result: dict) -> dict:
                     "tracked and matched automatically, beside the paper's",
          "header": ["model", "Skel RMS, triangulated entries (mm)",
                     "Skel RMS, every matched point (mm)", "paper (mm)"],
-         "rows": [[r["model"], plain(seen_mm[r["model"]]), plain(every_mm[r["model"]]),
-                   plain(r["paper_mm"])] for r in rows]},
+         "rows": [[TABLE4_NAMES.get(r["model"], r["model"]), plain(seen_mm[r["model"]]),
+                   plain(every_mm[r["model"]]), plain(r["paper_mm"])] for r in rows]},
         {"caption": "Calibration from the rendered board images against the true cameras",
          "header": ["camera", "boards found", "RMS (px)", "position error (mm)",
                     "rotation error (deg)", "focal length error (px)"],

@@ -33,6 +33,9 @@ from . import figure_path, plain, pyplot, save_figure, section
 PAPER_TABLE2_PCT = {"rigid": 3.18, 1: 3.28, 2: 2.95, 3: 2.65, 4: 2.46, 5: 2.26}
 #: The paper's Table 4 (real shoe video, calibrated cameras, RMS 3D error, mm).
 PAPER_TABLE4_MM = {"rigid": 2.3, 1: 2.6, 2: 2.3, 3: 2.0, 4: 1.8, 5: 1.7}
+#: The report's names of the Table 4 rows that are not a K.
+TABLE4_NAMES = {"rigid (S&V)": "rigid (Spoor & Veldpaus)",
+                "triangulated": "triangulated points (no model)"}
 #: The standard sequences: (published K, Akhter's error of Dai, Li & He 2012), from the comment
 #: in their released code (../shared/data/README.md).
 DAI_2012 = {"drink": (12, 0.0266), "pickup": (12, 0.1731), "yoga": (10, 0.1150),
@@ -421,9 +424,7 @@ def table4(out, *, points: int = 30, frames: int = 60, progress=None) -> dict:
     cameras = rig(4, seed=0)
     rows, (precision, recall) = table4_scores(cameras, frames=frames, points=points,
                                               progress=progress)
-    names = {"rigid (S&V)": "rigid (Spoor & Veldpaus)", "triangulated":
-             "triangulated points (no model)"}
-    table_rows = [[names.get(r["model"], r["model"]), plain(r["skel_seen_mm"]),
+    table_rows = [[TABLE4_NAMES.get(r["model"], r["model"]), plain(r["skel_seen_mm"]),
                    plain(r["skel_mm"]), plain(r["paper_mm"]),
                    ("yes" if r["converged"] else "no") if r["model"].startswith("K")
                    else "n/a (no refinement)"] for r in rows]
