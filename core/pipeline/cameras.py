@@ -5,12 +5,15 @@ triangulation -> homogeneous factorisation with K basis shapes, in the lab frame
 Files
 -----
 * rig.toml: the Pose2Sim camera TOML (`core.cameras.rig`), translation in metres.
-* TRACKS.npz: as `skel nrsfm` reads it (``uv`` (C, F, P, 2) px, ``visible`` (C, F, P)).
+* TRACKS.npz: as `skel nrsfm` reads it (``uv`` (C, F, P, 2) px, ``visible`` (C, F, P)); or
+  one such file per camera (C = 1 each, its own features), stacked by `stack_tracks`.
 * MATCHED.npz (`skel match`): ``uv`` and ``visible`` re-ordered so that point g is column g in
   every camera, plus ``index`` (C, G) (the input track of each camera, -1 for none),
   ``score_px`` (G,) and ``frames`` (G,).
 * POINTS.npz (`skel triangulate`): ``xyz`` (F, P, 3) mm in the lab frame, ``reprojection_px``
-  (F, P), ``n_cameras`` (F, P); NaN where fewer than two cameras saw a point.
+  (F, P), ``n_cameras`` (F, P); NaN where fewer than two cameras saw a point or where it
+  reprojects worse than ``--max-reprojection`` (`drop_outliers`).
+* SHAPES.npz (`skel triangulate --basis K --shapes`): `write_lab_shapes`.
 """
 
 from __future__ import annotations
@@ -30,6 +33,7 @@ from ..io.npz import write_arrays
 from ..nrsfm.homogeneous import HomogeneousResult, homogeneous_factorization
 from ..types import Tracks
 from .track import IMAGE_SUFFIXES, read_image_folder, read_video  # noqa: F401 (re-exported)
+
 
 def read_frames(source) -> list[np.ndarray]:
     """Grey frames of one camera: a folder of images (sorted by name) or a video file."""
