@@ -10,7 +10,8 @@ transform Standard, so texture values come out unchanged) with anti-aliasing (`A
 light, which turns with each camera.
 
 Folders: ``OUT/board/cam_1/0001.png ...`` (one image per board pose) and
-``OUT/shoe/cam_1/0001.png ...`` (one per frame); the .blend is saved as ``OUT/rig.blend``.
+``OUT/shoe/cam_1/0001.png ...`` (one per frame). Saving the .blend is the caller's (the demo
+saves ``out/rig/rig.blend``).
 """
 
 from __future__ import annotations
@@ -21,8 +22,8 @@ import bpy
 import numpy as np
 
 from .scene import _enum_value, _Keyer, _key_fcurve
+from .units import MM_PER_M
 
-MM_PER_M = 1000.0
 PASSES = ("board", "shoe")
 # Multisampling on the board, whose corners are its measurement; FXAA on the shoe, whose
 # features lie inside its surface (texture filtering smooths them) and whose frames are many:

@@ -22,6 +22,7 @@ import time
 
 import numpy as np
 
+from ...errors import SkelError
 from ...geometry import rotation_angle_deg
 from . import figure_path, plain, pyplot, save_figure, section
 from .video import KS, PAPER_TABLE4_MM, TABLE4_NAMES, _against_paper, _tick
@@ -81,7 +82,8 @@ def track_cameras(rig, shoe_folders, *, seed: int = 0, progress=None):
     for c, folder in enumerate(shoe_folders):
         frames = np.stack(read_frames(folder))
         if frames.shape[0] != n_frames:
-            raise ValueError(f"{folder}: expected {n_frames} frames, found {frames.shape[0]}")
+            raise SkelError(f"expected {n_frames} frames, found {frames.shape[0]}",
+                            source=folder)
         index, uv0, kind = rig.features(c)
         perm = rng.permutation(len(index))
         index, uv0, kind = index[perm], uv0[perm], kind[perm]
@@ -239,7 +241,6 @@ def table4_rendered(out, *, folder, progress=None, **params) -> dict:
     folders = folders_of(folder, len(rig.cameras))
     missing = [str(f) for fs in folders.values() for f in fs if not f.is_dir()]
     if missing:
-        from ...errors import SkelError
         raise SkelError(f"the rendered rig is missing ({', '.join(missing)}); render it with "
                         "skel_addon.rig_render first", source=folder)
     result = scores(rig, folders, progress=progress)
