@@ -146,8 +146,9 @@ def build(rig_scene, *, light: str = "STUDIO", name: str = "Skel rig") -> bpy.ty
                     rig_scene.coeffs[:, k], linear, "coefficients")
     _key_pose(keyer, shoe, frames, rig_scene.T_lab_object, linear)
 
-    scene["skel_cameras"] = [c["name"] for c in rig_scene.blender_cameras()]
-    for view in rig_scene.blender_cameras():
+    views = rig_scene.blender_cameras()
+    scene["skel_cameras"] = [v["name"] for v in views]
+    for view in views:
         _camera(scene, view)
 
     scene.render.engine = 'BLENDER_WORKBENCH'

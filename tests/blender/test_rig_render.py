@@ -98,7 +98,6 @@ def test_shoe_mesh_is_the_scene_at_every_frame(bpy, addon, rig):
 def test_every_tracked_feature_is_on_the_rendered_shoe(rig, rendered):
     import cv2
 
-    background = None
     for c, folder in enumerate(rendered["shoe"]):
         files = sorted(folder.glob("*.png"))
         assert len(files) == FRAMES
@@ -111,4 +110,3 @@ def test_every_tracked_feature_is_on_the_rendered_shoe(rig, rendered):
         assert np.all(np.any(near != background, axis=0))
         # and a frame differs from the next: the shoe moves
         assert np.abs(cv2.imread(str(files[1]), 0).astype(float) - image).mean() > 0.5
-    assert background is not None

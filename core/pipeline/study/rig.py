@@ -68,8 +68,7 @@ def track_cameras(rig, shoe_folders, *, seed: int = 0, progress=None):
     (C, P), rows)`` with ``order[c, j]`` the true feature of track j of camera c (-1 for
     padding) and one row of tracking errors (px, against the true projections where the
     feature is visible and tracked) per camera."""
-    from ..cameras import read_frames
-    from ..track import track
+    from ..track import read_video, track
 
     rng = np.random.default_rng(seed + 29)
     n_cam, n_frames = len(rig.cameras), len(rig.coeffs)
@@ -80,7 +79,7 @@ def track_cameras(rig, shoe_folders, *, seed: int = 0, progress=None):
     order = np.full((n_cam, width), -1)
     rows = []
     for c, folder in enumerate(shoe_folders):
-        frames = np.stack(read_frames(folder))
+        frames, _ = read_video(folder)
         if frames.shape[0] != n_frames:
             raise SkelError(f"expected {n_frames} frames, found {frames.shape[0]}",
                             source=folder)
