@@ -21,16 +21,25 @@ import sys
 import tomllib
 from pathlib import Path
 
-# The third-party distributions the add-on imports inside Blender, and nothing else: versions
-# are read from pyproject.toml (and must agree with constraints.txt). numpy is never bundled:
-# Blender ships its own, and a second numpy in the extension breaks every other add-on.
-ADDON_WHEELS = ("ezc3d",)
+# The third-party distributions the add-on's operators import inside Blender, and nothing else
+# (tests/blender/test_isolated_operators.py runs every operator where only these and what
+# Blender ships can be imported). Versions come from pyproject.toml, or from constraints.txt
+# for those the project does not name itself, and must agree with both. numpy is never
+# bundled: Blender ships its own, and a second numpy in the extension breaks other add-ons.
+# Of scikit-image's own dependencies only lazy-loader is reached (measure, morphology and
+# registration); imageio, tifffile, pillow and networkx serve skimage.io and skimage.graph,
+# which no operator calls. packaging and typing-extensions are nibabel's.
+ADDON_WHEELS = ("ezc3d", "scipy", "scikit-image", "lazy-loader", "trimesh", "nibabel",
+                "packaging", "typing-extensions", "pydicom")
 
-# Blender's platform names -> the pip platform tag whose wheels run there.
+# Blender's platform names -> the pip platform tags whose wheels run there, best first.
+# macOS arm64 takes the macOS 12 wheels (scipy 1.15 has none for 11); Intel Macs are supported
+# by Blender 4.2-4.5.
 PLATFORM_TAGS = {
-    "linux-x64": "manylinux_2_28_x86_64",
-    "macos-arm64": "macosx_11_0_arm64",
-    "windows-x64": "win_amd64",
+    "linux-x64": ("manylinux_2_28_x86_64", "manylinux_2_17_x86_64", "manylinux2014_x86_64"),
+    "macos-arm64": ("macosx_12_0_arm64",),
+    "macos-x64": ("macosx_10_13_x86_64",),
+    "windows-x64": ("win_amd64",),
 }
 PYTHON_VERSION = "3.11"  # the Python of Blender 4.2-5.0
 
@@ -49,7 +58,8 @@ def _canonical(name: str) -> str:
 
 
 def pinned_versions(root: Path = ROOT) -> dict[str, str]:
-    """``{distribution: version}`` for ADDON_WHEELS, from the project's exact pins."""
+    """``{distribution: version}`` for ADDON_WHEELS, from the project's exact pins (pyproject.toml
+    first, constraints.txt for dependencies of dependencies)."""
     if any(_canonical(n) == "numpy" for n in ADDON_WHEELS):
         raise BuildError("numpy must not be bundled: Blender ships it")
     with open(root / "pyproject.toml", "rb") as fh:
@@ -69,12 +79,13 @@ def pinned_versions(root: Path = ROOT) -> dict[str, str]:
     versions = {}
     for name in ADDON_WHEELS:
         key = _canonical(name)
-        if key not in pins:
-            raise BuildError(f"pyproject.toml pins no exact version of {name} ({name}==X.Y.Z)")
-        if key in constraints and constraints[key] != pins[key]:
+        if key not in pins and key not in constraints:
+            raise BuildError(f"neither pyproject.toml nor constraints.txt pins an exact version "
+                             f"of {name} ({name}==X.Y.Z)")
+        if key in constraints and key in pins and constraints[key] != pins[key]:
             raise BuildError(f"{name}: pyproject.toml pins {pins[key]} but constraints.txt "
                              f"pins {constraints[key]}")
-        versions[name] = pins[key]
+        versions[name] = pins.get(key, constraints.get(key))
     return versions
 
 
@@ -128,17 +139,17 @@ def fetch_wheels(versions: dict[str, str], platforms: list[str], cache: Path) ->
             wheel = _cached_wheel(folder, name, version)
             if wheel is None:
                 print(f"  downloading {name}=={version} for {platform}", flush=True)
+                tags = [arg for tag in PLATFORM_TAGS[platform] for arg in ("--platform", tag)]
                 cmd = [sys.executable, "-m", "pip", "download", "--quiet",
                        "--disable-pip-version-check", "--only-binary=:all:", "--no-deps",
-                       "--python-version", PYTHON_VERSION, "--platform", PLATFORM_TAGS[platform],
-                       "--dest", str(folder),
+                       "--python-version", PYTHON_VERSION, *tags, "--dest", str(folder),
                        f"{name}=={version}"]
                 run = subprocess.run(cmd, capture_output=True, text=True)
                 wheel = _cached_wheel(folder, name, version)
                 if run.returncode != 0 or wheel is None:
                     reason = _last_line(run.stderr or run.stdout) or "no wheel was saved"
                     raise BuildError(f"pip download {name}=={version} for {platform} "
-                                     f"({PLATFORM_TAGS[platform]}) failed: {reason}")
+                                     f"({', '.join(PLATFORM_TAGS[platform])}) failed: {reason}")
             else:
                 print(f"  cached {wheel.name}", flush=True)
             wheels.append(wheel)
@@ -215,7 +226,8 @@ def _build(out: Path, platforms: list[str], *, root: Path, work: Path, versions:
     print(f"staging the add-on in {staged}", flush=True)
     stage(root, staged)
     print("wheels: " + ", ".join(f"{n}=={v}" for n, v in versions.items()), flush=True)
-    wheels = fetch_wheels(versions, platforms, work / "wheels")
+    # A pure-Python wheel is the same file for every platform: listed and zipped once.
+    wheels = list({w.name: w for w in fetch_wheels(versions, platforms, work / "wheels")}.values())
     (staged / "wheels").mkdir()
     for wheel in wheels:
         shutil.copy2(wheel, staged / "wheels" / wheel.name)

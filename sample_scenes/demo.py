@@ -237,7 +237,7 @@ def make_figure_video(blender: Blender, say, name: str, out: Path) -> dict:
     folder.mkdir(parents=True, exist_ok=True)
     video = folder / f"{name}.mp4"
     cache = out / "cache"
-    # The sample data come from the checkout's core (core.synth is not in the extension).
+    # The sample data come from the checkout's core (the same generators the extension ships).
     from core.pipeline.samples import sample_files
 
     say("chains of every correction method (core.pipeline.chains)" if name == "knee_flexion"

@@ -9,11 +9,11 @@ import sys
 
 import bpy
 
-from . import operators, panels, properties
+from . import operators, panels, preferences, properties
 
 # Registration order: a PropertyGroup before the PointerProperty that uses it, operators before
 # the panels that draw them. unregister() walks the same list backwards.
-_CLASSES = (*properties.CLASSES, *operators.CLASSES, *panels.CLASSES)
+_CLASSES = (*preferences.CLASSES, *properties.CLASSES, *operators.CLASSES, *panels.CLASSES)
 _ADDON = __package__.rpartition(".")[0] or __package__
 _registered = False
 

@@ -1,7 +1,14 @@
-"""Skel's operators: thin adapters that call core.pipeline and hand the result to scene.py."""
+"""Skel's operators: thin adapters that call core.pipeline and hand the result to scene.py.
+
+Every operator is `_guarded`: whatever goes wrong inside it (a bad file, a missing wheel, a
+bug) ends as one report line naming the file and what was expected, and whatever it had added
+to the blend file is removed, so no operator shows a Python traceback or leaves half a result.
+"""
 
 from __future__ import annotations
 
+import functools
+import sys
 import warnings
 from pathlib import Path
 
@@ -9,15 +16,117 @@ import bpy
 from bpy.props import CollectionProperty, EnumProperty, StringProperty
 from bpy_extras.io_utils import ImportHelper
 
+from .preferences import output_folder, preferences, sample_folder
 from .properties import METHOD_ITEMS
+
+# The modules the extension bundles as wheels (build.py ADDON_WHEELS), by import name.
+_BUNDLED = {"ezc3d", "scipy", "skimage", "lazy_loader", "trimesh", "nibabel", "packaging",
+            "typing_extensions", "pydicom"}
 
 
 def _one_line(exc) -> str:
     return " ".join(str(exc).split())
 
 
-class SKEL_OT_import_markers(bpy.types.Operator, ImportHelper):
+# The kinds of data-block an operator may add; on failure the new ones are removed.
+_KINDS = ("objects", "meshes", "collections", "actions", "materials", "node_groups", "cameras",
+          "lights", "worlds", "images", "scenes")
+
+
+def _datablocks() -> dict[str, set[int]]:
+    return {kind: {block.as_pointer() for block in getattr(bpy.data, kind)} for kind in _KINDS}
+
+
+def _remove_new(before: dict[str, set[int]]) -> None:
+    new = [block for kind in _KINDS for block in getattr(bpy.data, kind)
+           if block.as_pointer() not in before[kind]]
+    if new:
+        bpy.data.batch_remove(new)
+
+
+def _platform() -> str:
+    import platform
+
+    machine = platform.machine().lower()
+    arch = "arm64" if machine in ("arm64", "aarch64") else "x64"
+    system = {"darwin": "macos", "win32": "windows"}.get(sys.platform, "linux")
+    return f"{system}-{arch}"
+
+
+def explain(exc: BaseException, source: str, expected: str) -> str:
+    """One report line for any exception of an operator that read ``source`` (a file or
+    folder) and expected ``expected`` there."""
+    from ..core.errors import SkelError
+
+    if isinstance(exc, SkelError):
+        return _one_line(exc)    # core's errors name the file, the field and what was expected
+    if isinstance(exc, ImportError):
+        name = (getattr(exc, "name", None) or str(exc)).split(".")[0]
+        if name in _BUNDLED:
+            return (f"Skel could not import {name}, which its extension zip bundles: install "
+                    f"the Skel zip made for this platform ({_platform()}) again from Edit > "
+                    f"Preferences > Get Extensions > Install from Disk ({_one_line(exc)})")
+        return f"Skel could not import {name}: {_one_line(exc)}"
+    if isinstance(exc, OSError) and exc.filename:
+        return f"{exc.filename}: {exc.strerror or _one_line(exc)}"
+    where = source or "the input"
+    return (f"{where}: expected {expected}, but reading it failed with "
+            f"{type(exc).__name__}: {_one_line(exc) or 'no message'}")
+
+
+def _guarded(method):
+    """Wrap an operator's execute, invoke or modal: any exception -> one report line, the
+    data-blocks made since the operator started removed, {'CANCELLED'}. Blender checks the
+    number of arguments, so each kind gets a wrapper of its own signature."""
+
+    def guard(self, context, *args):
+        if method.__name__ != "modal":
+            self._before = _datablocks()
+        try:
+            return method(self, context, *args)
+        except Exception as exc:
+            stop = getattr(self, "_stop", None)
+            if stop is not None:          # a modal operator's timer and progress bar
+                try:
+                    stop(context)
+                except Exception:
+                    pass
+            before = getattr(self, "_before", None)
+            if before is not None:
+                _remove_new(before)
+            text = explain(exc, self._source(context), self._expects)
+            context.scene.skel.status = text
+            self.report({'ERROR'}, text)
+            return {'CANCELLED'}
+
+    if method.__name__ == "execute":
+        def run(self, context):
+            return guard(self, context)
+    else:
+        def run(self, context, event):
+            return guard(self, context, event)
+    return functools.wraps(method)(run)
+
+
+class _Operator:
+    """What every Skel operator shares: the guard, and what its report says it reads."""
+
+    _expects = "a file Skel reads"
+
+    def _source(self, context) -> str:
+        return bpy.path.abspath(getattr(self, "filepath", "") or "")
+
+    def __init_subclass__(cls, **kwargs):
+        super().__init_subclass__(**kwargs)
+        for name in ("execute", "invoke", "modal"):
+            if name in cls.__dict__:
+                setattr(cls, name, _guarded(cls.__dict__[name]))
+
+
+class SKEL_OT_import_markers(_Operator, bpy.types.Operator, ImportHelper):
     """Import a C3D or TRC marker trial as keyframed empties in a new collection"""
+
+    _expects = "a C3D or TRC marker file"
 
     bl_idname = "skel.import_markers"
     bl_label = "Import Markers"
@@ -68,8 +177,18 @@ class SKEL_OT_import_markers(bpy.types.Operator, ImportHelper):
         return {'FINISHED'}
 
 
-class SKEL_OT_import_meshes(bpy.types.Operator, ImportHelper):
+class SKEL_OT_import_meshes(_Operator, bpy.types.Operator, ImportHelper):
     """Import bone and cartilage meshes (PLY, STL, OBJ in mm) into a new collection, in metres"""
+
+    _expects = "PLY, STL or OBJ meshes in mm"
+
+    def _paths(self) -> list[Path]:
+        if self.directory and len(self.files):
+            return [Path(self.directory) / f.name for f in self.files if f.name]
+        return [Path(bpy.path.abspath(self.filepath))]
+
+    def _source(self, context):
+        return ", ".join(str(p) for p in self._paths())
 
     bl_idname = "skel.import_meshes"
     bl_label = "Import Meshes"
@@ -85,8 +204,7 @@ class SKEL_OT_import_meshes(bpy.types.Operator, ImportHelper):
         from ..core.io.mesh import read_mesh
         from .chains import ESTIMATE_RGBA, _mesh_object
 
-        paths = [Path(self.directory) / f.name for f in self.files if f.name] \
-            if self.directory and len(self.files) else [Path(bpy.path.abspath(self.filepath))]
+        paths = self._paths()
         if not paths or not str(paths[0]).strip() or paths[0] == Path("."):
             self.report({'ERROR'}, "No mesh file given: choose .ply, .stl or .obj files")
             return {'CANCELLED'}
@@ -111,9 +229,11 @@ class SKEL_OT_import_meshes(bpy.types.Operator, ImportHelper):
         return {'FINISHED'}
 
 
-class SKEL_OT_import_chains(bpy.types.Operator, ImportHelper):
+class SKEL_OT_import_chains(_Operator, bpy.types.Operator, ImportHelper):
     """Import a CHAINS.npz: every segment's Table 1 chain as parented, keyed empties, the bone
     and cartilage meshes children of the last link, one Action per correction method"""
+
+    _expects = "a CHAINS.npz written by skel chains"
 
     bl_idname = "skel.import_chains"
     bl_label = "Import Chains"
@@ -166,9 +286,11 @@ def _build_study(op, context, study):
     return {'FINISHED'}
 
 
-class SKEL_OT_knee_flexion_sample(bpy.types.Operator):
+class SKEL_OT_knee_flexion_sample(_Operator, bpy.types.Operator):
     """Make the knee flexion sample (synthetic MRI meshes and skin markers, every correction
     method) and build its chains; with the UI it shows progress and stops on Esc"""
+
+    _expects = "the knee flexion sample"
 
     bl_idname = "skel.knee_flexion_sample"
     bl_label = "Knee Flexion Sample"
@@ -182,9 +304,10 @@ class SKEL_OT_knee_flexion_sample(bpy.types.Operator):
         from ..core.pipeline.samples import _synth_available
 
         if not _synth_available():
-            # The extension ships no core.synth; a checkout (or `skel render`) has it.
-            cls.poll_message_set("The sample generators (core.synth) are not in the "
-                                 "extension: use `skel render knee_flexion` from a checkout")
+            # The extension and a checkout ship core.synth; an installation without it can
+            # still render the samples from a checkout with `skel render`.
+            cls.poll_message_set("The sample generators (core.synth) are not installed: use "
+                                 "`skel render knee_flexion` from a Skel checkout")
             return False
         return True
 
@@ -209,7 +332,7 @@ class SKEL_OT_knee_flexion_sample(bpy.types.Operator):
         wm.modal_handler_add(self)
         return {'RUNNING_MODAL'}
 
-    def _finish(self, context):
+    def _stop(self, context):
         wm = context.window_manager
         wm.event_timer_remove(self._timer)
         wm.progress_end()
@@ -220,7 +343,7 @@ class SKEL_OT_knee_flexion_sample(bpy.types.Operator):
 
         if event.type == 'ESC':
             self._steps.close()   # nothing was added to the scene yet
-            self._finish(context)
+            self._stop(context)
             context.scene.skel.status = "Knee flexion sample cancelled"
             self.report({'WARNING'}, "Knee flexion sample cancelled; nothing was added")
             return {'CANCELLED'}
@@ -229,10 +352,10 @@ class SKEL_OT_knee_flexion_sample(bpy.types.Operator):
         try:
             what, done, total = next(self._steps)
         except StopIteration as end:
-            self._finish(context)
+            self._stop(context)
             return _build_study(self, context, end.value)
         except SkelError as exc:
-            self._finish(context)
+            self._stop(context)
             self.report({'ERROR'}, _one_line(exc))
             return {'CANCELLED'}
         context.window_manager.progress_update(int(100 * done / total))
@@ -246,7 +369,7 @@ class _Cancelled(Exception):
     """Raised inside the MRI pipeline's progress callback when the user pressed Esc."""
 
 
-class SKEL_OT_run_mri(bpy.types.Operator):
+class SKEL_OT_run_mri(_Operator, bpy.types.Operator):
     """Segment the knee scan with the labelled template (core's MRI pipeline), write its
     outputs to the output folder and import the bone and cartilage meshes; with the UI it runs
     in the background with progress and stops on Esc"""
@@ -259,15 +382,37 @@ class SKEL_OT_run_mri(bpy.types.Operator):
     _thread = None
     _state = None
 
+    _expects = "a knee MRI (DICOM folder, NIfTI or NPZ) and a labelled template"
+
+    def _source(self, context):
+        return bpy.path.abspath(context.scene.skel.mri_subject)
+
     @staticmethod
     def _inputs(context):
+        """The four paths of the MRI section; the template and the output folder fall back on
+        the add-on preferences (a new folder named after the scan in the output folder)."""
         settings = context.scene.skel
+        prefs = preferences(context)
+        raw = {prop: getattr(settings, prop).strip() for prop in
+               ("mri_subject", "mri_template_scan", "mri_template_labels", "mri_out")}
+        if prefs is not None:
+            raw["mri_template_scan"] = raw["mri_template_scan"] or prefs.template_scan.strip()
+            raw["mri_template_labels"] = (raw["mri_template_labels"]
+                                          or prefs.template_labels.strip())
         names = (("mri_subject", "a scan"), ("mri_template_scan", "a template scan"),
-                 ("mri_template_labels", "template labels"), ("mri_out", "an output folder"))
-        missing = [what for prop, what in names if not getattr(settings, prop).strip()]
+                 ("mri_template_labels", "template labels"))
+        missing = [what for prop, what in names if not raw[prop]]
         if missing:
-            return None, f"Choose {', '.join(missing)} in the MRI section"
-        paths = {prop: Path(bpy.path.abspath(getattr(settings, prop))) for prop, _ in names}
+            return None, (f"Choose {', '.join(missing)} in the MRI section (or the template in "
+                          "Edit > Preferences > Add-ons > Skel)")
+        paths = {prop: Path(bpy.path.abspath(value)) for prop, value in raw.items() if value}
+        if "mri_out" not in paths:
+            stem = paths["mri_subject"].name.split(".")[0] or "knee"
+            folder = output_folder(context)
+            folder.mkdir(parents=True, exist_ok=True)
+            paths["mri_out"] = next(folder / name for name in
+                                    (stem, *(f"{stem}_{i}" for i in range(2, 10000)))
+                                    if not (folder / name).exists())
         return paths, None
 
     @staticmethod
@@ -293,8 +438,9 @@ class SKEL_OT_run_mri(bpy.types.Operator):
             state["result"] = result
         except _Cancelled:
             state["cancelled"] = True
-        except (SkelError, OSError) as exc:
-            state["error"] = _one_line(exc)
+        except Exception as exc:          # a thread's exception would reach no one
+            state["error"] = explain(exc, str(paths["mri_subject"]),
+                                     SKEL_OT_run_mri._expects)
 
     def _import(self, context, paths, result):
         from .chains import ESTIMATE_RGBA, _mesh_object
@@ -350,6 +496,13 @@ class SKEL_OT_run_mri(bpy.types.Operator):
         wm.modal_handler_add(self)
         return {'RUNNING_MODAL'}
 
+    def _stop(self, context):
+        if self._state is not None:
+            self._state["cancel"] = True
+        context.window_manager.event_timer_remove(self._timer)
+        context.window_manager.progress_end()
+        context.workspace.status_text_set(None)
+
     def modal(self, context, event):
         if event.type == 'ESC':
             self._state["cancel"] = True      # the pipeline stops at its next step
@@ -363,19 +516,19 @@ class SKEL_OT_run_mri(bpy.types.Operator):
             context.workspace.status_text_set(text)
             context.scene.skel.status = text
             return {'RUNNING_MODAL'}
-        context.window_manager.event_timer_remove(self._timer)
-        context.window_manager.progress_end()
-        context.workspace.status_text_set(None)
+        self._stop(context)
         return self._ended(context, self._paths, state)
 
 
-class SKEL_OT_set_method(bpy.types.Operator):
+class SKEL_OT_set_method(_Operator, bpy.types.Operator):
     """Show the bone poses of another correction method on every chain (swaps the keyed
     Actions; nothing is rebuilt)"""
 
     bl_idname = "skel.set_method"
     bl_label = "Set Correction Method"
     bl_options = {'REGISTER', 'UNDO'}
+
+    _expects = "chains in this scene"
 
     method: EnumProperty(name="Method", items=METHOD_ITEMS)
 
@@ -393,7 +546,7 @@ class SKEL_OT_set_method(bpy.types.Operator):
         return {'FINISHED'}
 
 
-class SKEL_OT_import_shapes(bpy.types.Operator, ImportHelper):
+class SKEL_OT_import_shapes(_Operator, bpy.types.Operator, ImportHelper):
     """Import a reconstruction (SHAPES.npz): basis shapes as shape keys, their coefficients
     keyed per frame (eq. 9), as a point cloud; with a ground truth file, the truth in red and the
     estimate aligned onto it in blue"""
@@ -401,6 +554,8 @@ class SKEL_OT_import_shapes(bpy.types.Operator, ImportHelper):
     bl_idname = "skel.import_shapes"
     bl_label = "Import Shapes"
     bl_options = {'REGISTER', 'UNDO'}
+
+    _expects = "a SHAPES.npz written by skel nrsfm (and, if given, a ground truth SHAPES.npz)"
 
     filter_glob: StringProperty(default="*.npz", options={'HIDDEN'})
     truth: StringProperty(name="Ground Truth", subtype='FILE_PATH',
@@ -414,10 +569,6 @@ class SKEL_OT_import_shapes(bpy.types.Operator, ImportHelper):
         return super().invoke(context, event)
 
     def execute(self, context):
-        from ..core.errors import SkelError
-        from ..core.pipeline.shapes import align_to, read_shapes
-        from .shapes import build_shapes, remove_shapes_object
-
         settings = context.scene.skel
         raw = self.filepath or settings.shapes_path
         if not raw:
@@ -425,36 +576,46 @@ class SKEL_OT_import_shapes(bpy.types.Operator, ImportHelper):
             return {'CANCELLED'}
         path = Path(bpy.path.abspath(raw))
         truth_raw = self.truth or settings.truth_path
-        scene = context.scene
-        collection = bpy.data.collections.new(path.stem)
-        try:
-            estimate, _ = read_shapes(path)
-            truth = read_shapes(bpy.path.abspath(truth_raw))[0] if truth_raw else None
-            if truth is not None:
-                estimate = align_to(estimate, truth)
-            scene.collection.children.link(collection)
-            names = []
-            if truth is not None:
-                names.append(build_shapes(scene, truth, name=f"{path.stem} truth", truth=True,
-                                          collection=collection).object_name)
-            names.append(build_shapes(scene, estimate, name=f"{path.stem} estimate",
+        return _import_shapes(self, context, path, truth_raw)
+
+
+def _import_shapes(op, context, path: Path, truth_raw: str):
+    """Import ``path`` (and the truth ``truth_raw``, if any) into a new collection."""
+    from ..core.errors import SkelError
+    from ..core.pipeline.shapes import align_to, read_shapes
+    from .shapes import build_shapes, remove_shapes_object
+
+    settings = context.scene.skel
+    scene = context.scene
+    collection = bpy.data.collections.new(path.stem)
+    try:
+        estimate, _ = read_shapes(path)
+        truth = read_shapes(bpy.path.abspath(truth_raw))[0] if truth_raw else None
+        if truth is not None:
+            estimate = align_to(estimate, truth)
+        scene.collection.children.link(collection)
+        names = []
+        if truth is not None:
+            names.append(build_shapes(scene, truth, name=f"{path.stem} truth", truth=True,
                                       collection=collection).object_name)
-        except BaseException as exc:
-            # Whatever failed, the truth that was already built goes too: nothing half-made.
-            for obj in list(collection.objects):
-                remove_shapes_object(obj)
-            bpy.data.collections.remove(collection)
-            if not isinstance(exc, SkelError):
-                raise
-            self.report({'ERROR'}, _one_line(exc))
-            return {'CANCELLED'}
-        settings.shapes_path = str(path)
-        self.report({'INFO'}, f"Imported {', '.join(names)}: {estimate.k} basis shapes, "
-                              f"{len(estimate.coeffs)} frames, {estimate.points.shape[1]} points")
-        return {'FINISHED'}
+        names.append(build_shapes(scene, estimate, name=f"{path.stem} estimate",
+                                  collection=collection).object_name)
+    except BaseException as exc:
+        # Whatever failed, the truth that was already built goes too: nothing half-made.
+        for obj in list(collection.objects):
+            remove_shapes_object(obj)
+        bpy.data.collections.remove(collection)
+        if not isinstance(exc, SkelError):
+            raise
+        op.report({'ERROR'}, _one_line(exc))
+        return {'CANCELLED'}
+    settings.shapes_path = str(path)
+    op.report({'INFO'}, f"Imported {', '.join(names)}: {estimate.k} basis shapes, "
+                        f"{len(estimate.coeffs)} frames, {estimate.points.shape[1]} points")
+    return {'FINISHED'}
 
 
-class SKEL_OT_render_video(bpy.types.Operator):
+class SKEL_OT_render_video(_Operator, bpy.types.Operator):
     """Render the scene's chains (side-by-side views in the fixed segment's frame) or
     reconstructions to an MP4; from the UI with Blender's render progress (Esc cancels)"""
 
@@ -462,7 +623,16 @@ class SKEL_OT_render_video(bpy.types.Operator):
     bl_label = "Render Video"
     bl_options = {'REGISTER'}
 
+    _expects = "a .mp4 file in a folder Skel may write"
+
     filepath: StringProperty(subtype='FILE_PATH', options={'SKIP_SAVE'})
+
+    def _source(self, context):
+        raw = self.filepath or context.scene.skel.video_path
+        if raw.startswith("//") and not bpy.data.filepath:
+            # An unsaved blend file has no folder for "//": the preferences' output folder.
+            return str(output_folder(context) / raw[2:])
+        return bpy.path.abspath(raw)
 
     def _setup(self, context):
         from .chains import chain_roots
@@ -470,9 +640,12 @@ class SKEL_OT_render_video(bpy.types.Operator):
 
         settings = context.scene.skel
         scene = context.scene
-        path = bpy.path.abspath(self.filepath or settings.video_path)
+        path = self._source(context)
         if not path.lower().endswith(".mp4"):
             raise ValueError(f"the video must be a .mp4 file, got {path!r}")
+        if Path(path).exists() and not settings.video_overwrite:
+            raise ValueError(f"{path} exists already: choose another file, or tick Overwrite")
+        Path(path).parent.mkdir(parents=True, exist_ok=True)   # an OSError names the folder
         roots = chain_roots(scene)
         if roots:
             views = [v.strip() for v in settings.views.split(",") if v.strip()]
@@ -490,7 +663,11 @@ class SKEL_OT_render_video(bpy.types.Operator):
         except (ValueError, RuntimeError) as exc:
             self.report({'ERROR'}, _one_line(exc))
             return {'CANCELLED'}
-        self.report({'INFO'}, f"Rendered {video.render.filepath}")
+        path = Path(bpy.path.abspath(video.render.filepath))
+        if not path.is_file() or path.stat().st_size == 0:
+            self.report({'ERROR'}, f"{path}: Blender wrote no video there (see its console)")
+            return {'CANCELLED'}
+        self.report({'INFO'}, f"Rendered {path}")
         return {'FINISHED'}
 
     def invoke(self, context, event):
@@ -504,6 +681,75 @@ class SKEL_OT_render_video(bpy.types.Operator):
         return {'FINISHED'}
 
 
+SHAPES_SAMPLES = (('shoe', "Shoe", "A shoe sole bending as it rolls (K = 3 basis shapes)"),
+                  ('torso', "Torso", "A torso breathing and twisting"),
+                  ('face', "Face", "A face talking"))
+
+
+class SKEL_OT_shapes_sample(_Operator, bpy.types.Operator):
+    """Reconstruct a sample deforming shape from its tracks (non-rigid factorisation) and import
+    it with its ground truth; the SHAPES.npz files are kept in the sample data folder"""
+
+    bl_idname = "skel.shapes_sample"
+    bl_label = "Shapes Sample"
+    bl_options = {'REGISTER', 'UNDO'}
+
+    _expects = "a sample reconstruction"
+
+    sample: EnumProperty(name="Sample", items=SHAPES_SAMPLES, default='shoe')
+
+    @classmethod
+    def poll(cls, context):
+        return SKEL_OT_knee_flexion_sample.poll(context)
+
+    def execute(self, context):
+        from ..core.pipeline.samples import sample_files
+
+        path, truth = sample_files(self.sample, sample_folder(context))
+        context.scene.skel.truth_path = str(truth)
+        return _import_shapes(self, context, path, str(truth))
+
+
+class SKEL_OT_write_sample_data(_Operator, bpy.types.Operator):
+    """Write the bundled sample data as files (a knee MRI with a labelled template, a knee
+    flexion marker trial and its chains) into the sample data folder, and fill in the empty
+    fields of the panel and of the template preferences with them"""
+
+    bl_idname = "skel.write_sample_data"
+    bl_label = "Write Sample Data"
+    bl_options = {'REGISTER'}
+
+    _expects = "a folder Skel may write the sample data into"
+
+    def _source(self, context):
+        return str(sample_folder(context))
+
+    @classmethod
+    def poll(cls, context):
+        return SKEL_OT_knee_flexion_sample.poll(context)
+
+    def execute(self, context):
+        from ..core.pipeline.samples import write_sample_data
+
+        paths = write_sample_data(sample_folder(context))
+        settings = context.scene.skel
+        for prop in ("mri_subject", "mri_template_scan", "mri_template_labels"):
+            if not getattr(settings, prop).strip():
+                setattr(settings, prop, str(paths[prop]))
+        if not settings.marker_path.strip():
+            settings.marker_path = str(paths["markers"])
+        if not settings.chains_path.strip():
+            settings.chains_path = str(paths["chains"])
+        prefs = preferences(context)
+        if prefs is not None:
+            prefs.template_scan = prefs.template_scan or str(paths["mri_template_scan"])
+            prefs.template_labels = prefs.template_labels or str(paths["mri_template_labels"])
+        text = f"Wrote the sample data into {paths['chains'].parent}"
+        settings.status = text
+        self.report({'INFO'}, text)
+        return {'FINISHED'}
+
+
 def menu_import(self, context):
     self.layout.operator(SKEL_OT_import_markers.bl_idname, text="Skel Markers (.c3d, .trc)")
     self.layout.operator(SKEL_OT_import_meshes.bl_idname, text="Skel Meshes (.ply, .stl, .obj)")
@@ -513,4 +759,4 @@ def menu_import(self, context):
 
 CLASSES = (SKEL_OT_import_markers, SKEL_OT_import_meshes, SKEL_OT_run_mri, SKEL_OT_import_chains,
            SKEL_OT_knee_flexion_sample, SKEL_OT_set_method, SKEL_OT_import_shapes,
-           SKEL_OT_render_video)
+           SKEL_OT_shapes_sample, SKEL_OT_write_sample_data, SKEL_OT_render_video)

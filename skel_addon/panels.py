@@ -6,7 +6,7 @@ import bpy
 
 from .operators import (SKEL_OT_import_chains, SKEL_OT_import_markers, SKEL_OT_import_meshes,
                         SKEL_OT_import_shapes, SKEL_OT_knee_flexion_sample, SKEL_OT_render_video,
-                        SKEL_OT_run_mri)
+                        SKEL_OT_run_mri, SKEL_OT_shapes_sample, SKEL_OT_write_sample_data)
 
 
 def _section(layout, idname: str, label: str, *, closed: bool = True):
@@ -28,6 +28,7 @@ class SKEL_PT_main(bpy.types.Panel):
         settings = context.scene.skel
 
         if body := _section(layout, "skel_mri", "MRI"):
+            body.operator(SKEL_OT_write_sample_data.bl_idname, icon='FILE_NEW')
             body.operator(SKEL_OT_import_meshes.bl_idname, icon='IMPORT')
             for prop in ("mri_subject", "mri_template_scan", "mri_template_labels", "mri_out",
                          "mri_mirror"):
@@ -55,9 +56,13 @@ class SKEL_PT_main(bpy.types.Panel):
         if body := _section(layout, "skel_markerless", "Markerless"):
             body.prop(settings, "truth_path")
             body.operator(SKEL_OT_import_shapes.bl_idname, icon='IMPORT')
+            row = body.row()
+            row.operator_menu_enum(SKEL_OT_shapes_sample.bl_idname, "sample",
+                                   icon='EXPERIMENTAL')
 
         if body := _section(layout, "skel_render", "Render"):
             body.prop(settings, "video_path", text="")
+            body.prop(settings, "video_overwrite")
             body.prop(settings, "engine")
             body.prop(settings, "views")
             body.operator(SKEL_OT_render_video.bl_idname, icon='RENDER_ANIMATION')

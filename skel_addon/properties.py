@@ -81,6 +81,11 @@ class SkelSettings(bpy.types.PropertyGroup):
         default="//skel.mp4",
         subtype='FILE_PATH',
     )
+    video_overwrite: BoolProperty(
+        name="Overwrite",
+        description="Render Video may replace an existing file of that name",
+        default=False,
+    )
     views: StringProperty(
         name="Views",
         description="Cameras of a chain video, side by side: anterior, lateral, medial, "

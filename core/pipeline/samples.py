@@ -1,8 +1,9 @@
 """The sample scenes of `skel render` as files: CHAINS.npz for knee flexion, SHAPES.npz (and its
 ground truth) for the shoe, torso and face, made once into a cache folder.
 
-They come from `core.synth`, which a Skel checkout has and the Blender extension does not ship;
-without it the request fails with a SkelError that says so.
+They come from `core.synth`, which a Skel checkout and the Blender extension both have (a pip
+install of the wheel does too); where it is missing the request fails with a SkelError that
+says so.
 """
 
 from __future__ import annotations
@@ -40,9 +41,9 @@ def sample_files(name: str, cache, *, overwrite: bool = False) -> tuple[Path, Pa
     if not todo:
         return path, truth
     if not _synth_available():
-        raise SkelError("the sample scenes are made by core.synth, which the Blender extension "
-                        "does not ship; make them with `skel render` from a Skel checkout, or "
-                        "render a CHAINS.npz or SHAPES.npz file", field="scene")
+        raise SkelError("the sample scenes are made by core.synth, which this installation "
+                        "lacks; make them with `skel render` from a Skel checkout, or render a "
+                        "CHAINS.npz or SHAPES.npz file", field="scene")
     cache.mkdir(parents=True, exist_ok=True)
     if name == "knee_flexion":
         from .chains import knee_flexion_study, write_study
@@ -60,4 +61,47 @@ def sample_files(name: str, cache, *, overwrite: bool = False) -> tuple[Path, Pa
     return path, truth
 
 
-__all__ = ["sample_files", "SAMPLE_NRSFM"]
+# What `write_sample_data` writes, relative to its folder: the inputs of every panel stage.
+SAMPLE_DATA = {
+    "mri_subject": "knee_mri/subject.nii.gz",
+    "mri_template_scan": "knee_mri/template.nii.gz",
+    "mri_template_labels": "knee_mri/template_labels.nii.gz",
+    "markers": "knee_flexion/markers.c3d",
+    "chains": "knee_flexion_CHAINS.npz",
+}
+
+
+def write_sample_data(folder, *, overwrite: bool = False) -> dict[str, Path]:
+    """Write the bundled sample data into ``folder`` as a user's own files would be: a knee
+    MRI (subject, and a template of another shape with its labels; NIfTI at half the paper's
+    in-plane resolution), the knee flexion skin-marker trial (C3D) and its chains (CHAINS.npz).
+
+    Files already there are kept unless ``overwrite``. Returns ``{role: path}`` (SAMPLE_DATA).
+    """
+    if not _synth_available():
+        raise SkelError("the sample data is made by core.synth, which this installation lacks",
+                        field="samples")
+    from ..io import write_markers, write_volume
+    from ..synth.markers import knee_flexion_trial
+    from ..synth.mri import knee_phantom
+
+    folder = Path(folder)
+    paths = {role: folder / name for role, name in SAMPLE_DATA.items()}
+    for path in paths.values():
+        path.parent.mkdir(parents=True, exist_ok=True)
+    scans = ((paths["mri_subject"], "subject", 0), (paths["mri_template_scan"], "template", 1))
+    for path, variant, seed in scans:
+        if overwrite or not path.is_file() or (variant == "template"
+                                               and not paths["mri_template_labels"].is_file()):
+            phantom = knee_phantom(seed=seed, variant=variant, scale=0.5)
+            write_volume(path, phantom.volume, overwrite=True)
+            if variant == "template":
+                write_volume(paths["mri_template_labels"], phantom.labels, overwrite=True)
+    if overwrite or not paths["markers"].is_file():
+        write_markers(paths["markers"], knee_flexion_trial(
+            seed=0, rate_hz=30.0, max_flexion_deg=60.0, artefact_mm=15.0, noise_mm=0.3), overwrite=True)
+    sample_files("knee_flexion", folder, overwrite=overwrite)
+    return paths
+
+
+__all__ = ["sample_files", "write_sample_data", "SAMPLE_DATA", "SAMPLE_NRSFM"]

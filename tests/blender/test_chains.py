@@ -149,7 +149,12 @@ def test_meshes_import_in_metres(bpy, tmp_path):
         bpy.ops.skel.import_meshes(filepath=str(tmp_path / "nothere.stl"))
 
 
-def test_the_sample_operator_says_why_it_is_off_in_the_extension(bpy):
-    # core.synth is not shipped in the extension (blender_manifest.toml), so the sample
-    # generator is greyed out there rather than failing half-way.
-    assert not bpy.ops.skel.knee_flexion_sample.poll()
+def test_the_sample_operators_are_on_in_the_installed_extension(bpy, extension_zip):
+    # The zip ships core.synth (the generators), so a user's Blender can make the samples;
+    # test_isolated_operators.py runs them there.
+    import zipfile
+
+    assert "core/synth/markers.py" in zipfile.ZipFile(extension_zip).namelist()
+    for op in (bpy.ops.skel.knee_flexion_sample, bpy.ops.skel.shapes_sample,
+               bpy.ops.skel.write_sample_data):
+        assert op.poll(), op.idname()

@@ -7,7 +7,10 @@ import sys
 import textwrap
 import zipfile
 
+from pathlib import Path
+
 ADDON = "bl_ext.user_default.skel"
+ROOT = Path(__file__).resolve().parents[2]
 
 
 def test_zip_passes_blenders_validator(extension_zip, blender_ext):
@@ -18,11 +21,23 @@ def test_zip_passes_blenders_validator(extension_zip, blender_ext):
     assert run.returncode == 0 and "error" not in run.stdout.lower(), run.stdout + run.stderr
 
 
-def test_zip_bundles_ezc3d_wheel_but_not_numpy(extension_zip):
+def test_zip_bundles_each_pinned_wheel_once_and_not_numpy(extension_zip):
+    import importlib.util
+
+    spec = importlib.util.spec_from_file_location("skel_build", ROOT / "build.py")
+    build = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(build)
     names = zipfile.ZipFile(extension_zip).namelist()
-    wheels = [n for n in names if n.startswith("wheels/")]
-    assert len(wheels) == 1 and wheels[0].startswith("wheels/ezc3d-1.7.2-cp311-"), wheels
-    assert "manylinux" in wheels[0]
+    wheels = sorted(n for n in names if n.startswith("wheels/"))
+    stems = sorted(n.split("/")[1].split("-")[0].lower() for n in wheels)
+    expected = sorted(d.replace("-", "_").lower() for d in build.ADDON_WHEELS)
+    assert stems == expected, wheels                            # one of each, no duplicates
+    for wheel in wheels:
+        name, version = wheel.split("/")[1].split("-")[:2]
+        assert build.pinned_versions()[next(
+            d for d in build.ADDON_WHEELS if d.replace("-", "_").lower() == name.lower())] \
+            == version, wheel
+        assert wheel.endswith(("-none-any.whl", "x86_64.whl")), wheel   # linux-x64 or pure
     assert not [n for n in names if "numpy" in n.lower()]
 
 
@@ -137,6 +152,11 @@ class _Layout:
         self.log.append(("operator", idname, self.operator_context))
         return type("Props", (), {})()
 
+    def operator_menu_enum(self, idname, prop, **_):
+        self.operator(idname)
+        category, name = idname.split(".")
+        assert prop in getattr(getattr(self.bpy.ops, category), name).get_rna_type().properties
+
     def row(self, **_):
         return self
 
@@ -158,10 +178,11 @@ def test_panel_draws_every_section_with_its_operators(bpy, addon):
         assert {e[1] for e in operators} == {
             "skel.import_meshes", "skel.import_markers", "skel.import_chains",
             "skel.knee_flexion_sample", "skel.import_shapes", "skel.render_video",
-            "skel.run_mri"}
+            "skel.run_mri", "skel.write_sample_data", "skel.shapes_sample"}
         markers = [e[2] for e in operators if e[1] == "skel.import_markers"]
         assert markers == ["INVOKE_DEFAULT"] + extra
-        assert {"up_axis", "marker_size", "method", "engine", "views", "mri_subject",
+        assert {"up_axis", "marker_size", "method", "engine", "views", "video_overwrite",
+                "mri_subject",
                 "mri_template_scan", "mri_template_labels", "mri_out", "mri_mirror"} <= {
             e[1] for e in log if e[0] == "prop"}
 

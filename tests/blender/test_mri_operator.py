@@ -59,8 +59,8 @@ def test_run_mri_on_bad_input_reports_and_leaves_nothing(bpy, scans, tmp_path):
     with pytest.raises(RuntimeError, match="constant"):
         bpy.ops.skel.run_mri()
     assert not out.exists() and len(bpy.data.collections) == collections
-    settings.mri_out = ""
-    with pytest.raises(RuntimeError, match="output folder"):
+    settings.mri_subject = ""
+    with pytest.raises(RuntimeError, match="Choose a scan"):
         bpy.ops.skel.run_mri()
 
 
