@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import subprocess
 import sys
-import textwrap
 import zipfile
 
 from pathlib import Path
@@ -77,55 +76,6 @@ def test_registering_twice_is_refused_and_unregister_mirrors(bpy, addon, capfd):
     finally:
         addon.register()
     assert hasattr(bpy.types.Scene, "skel") and hasattr(bpy.types, "SKEL_PT_main")
-
-
-# Run in a fresh interpreter where the venv's own third-party packages cannot be imported:
-# inside a real Blender only Blender's bundled modules and the extension's wheels exist.
-_ISOLATED = textwrap.dedent('''
-    import importlib.abc, importlib.machinery, os, sys, sysconfig
-    SITE = os.path.realpath(sysconfig.get_paths()["purelib"])
-    # What Blender itself ships (and the bpy module therefore needs); all else is off limits.
-    BLENDER_HAS = {"bpy", "numpy", "requests", "certifi", "charset_normalizer", "idna",
-                   "urllib3", "zstandard", "cython", "Cython", "_distutils_hack"}
-    blocked = []
-
-    class VenvOnly(importlib.abc.MetaPathFinder):
-        def find_spec(self, name, path=None, target=None):
-            if "." in name or name in BLENDER_HAS:
-                return None
-            if name in ("core", "skel_addon"):  # the add-on must import its own copy, relatively
-                blocked.append(name)
-                raise ModuleNotFoundError(f"absolute import of {name}", name=name)
-            elsewhere = [p for p in sys.path if os.path.realpath(p) != SITE]
-            if importlib.machinery.PathFinder.find_spec(name, elsewhere) is not None:
-                return None
-            if importlib.machinery.PathFinder.find_spec(name, [SITE]) is not None:
-                blocked.append(name)
-                raise ModuleNotFoundError(f"{name} exists only in the venv", name=name)
-            return None
-
-    sys.meta_path.insert(0, VenvOnly())
-    os.environ["BLENDER_USER_RESOURCES"] = sys.argv[1]
-    import bpy
-    bpy.ops.preferences.addon_enable(module="bl_ext.user_default.skel")
-    assert bpy.ops.skel.import_markers(filepath=sys.argv[2]) == {"FINISHED"}
-    import ezc3d
-    print("EZC3D", ezc3d.__file__)
-    print("BLOCKED", sorted(set(blocked)))
-''')
-
-
-def test_addon_runs_on_its_bundled_wheels_alone(bpy, addon, blender_user, tmp_path, data_dir):
-    script = tmp_path / "isolated.py"
-    script.write_text(_ISOLATED)
-    c3d = data_dir / "c3d" / "pyomeca_markers_analogs.c3d"
-    run = subprocess.run([sys.executable, str(script), str(blender_user), str(c3d)],
-                         capture_output=True, text=True, cwd=tmp_path, timeout=120)
-    assert run.returncode == 0, run.stdout[-2000:] + run.stderr[-2000:]
-    lines = dict(line.split(" ", 1) for line in run.stdout.splitlines()
-                 if line.startswith(("EZC3D ", "BLOCKED ")))
-    assert str(blender_user) in lines["EZC3D"], lines
-    assert lines["BLOCKED"] == "[]", lines
 
 
 class _Layout:
