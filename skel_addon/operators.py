@@ -94,7 +94,11 @@ def _guarded(method):
             before = getattr(self, "_before", None)
             if before is not None:
                 _remove_new(before)
-            text = explain(exc, self._source(context), self._expects)
+            try:
+                source = self._source(context)
+            except Exception:             # e.g. a preferences folder that cannot be made
+                source = ""
+            text = explain(exc, source, self._expects)
             context.scene.skel.status = text
             self.report({'ERROR'}, text)
             return {'CANCELLED'}

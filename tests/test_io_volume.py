@@ -10,6 +10,7 @@ import pytest
 from core.errors import SkelError
 from core.io import read, read_volume, write_volume
 from core.types import Volume
+from dicom_series import write_series
 
 nib = pytest.importorskip("nibabel")
 pydicom = pytest.importorskip("pydicom")
@@ -121,50 +122,6 @@ def test_bad_nifti_is_an_error_naming_the_file(tmp_path, content):
 
 
 # -- synthetic DICOM -----------------------------------------------------------------------------
-
-def _ds(value: float) -> str:
-    return f"{value:.6f}"   # DICOM DS strings hold at most 16 characters
-
-
-def write_series(folder, pixels, row, col, spacing, positions, *, series_uid=None, slope=None,
-                 intercept=None, order=None, drop=None):
-    """One single-frame MR slice per file; ``pixels`` (K, rows, columns) int16; positions (K, 3).
-
-    Files get random names and instance numbers in ``order``, so only the positions tell the
-    slice order. ``drop`` = (slice, tag) leaves a tag out. Returns the series UID.
-    """
-    from pydicom.dataset import Dataset, FileMetaDataset
-    from pydicom.uid import ExplicitVRLittleEndian, MRImageStorage, generate_uid
-
-    series_uid = series_uid or generate_uid()
-    order = np.arange(len(pixels)) if order is None else order
-    for k, image in enumerate(pixels):
-        meta = FileMetaDataset()
-        meta.MediaStorageSOPClassUID = MRImageStorage
-        meta.MediaStorageSOPInstanceUID = generate_uid()
-        meta.TransferSyntaxUID = ExplicitVRLittleEndian
-        ds = Dataset()
-        ds.file_meta = meta
-        ds.SOPClassUID, ds.SOPInstanceUID = MRImageStorage, meta.MediaStorageSOPInstanceUID
-        ds.Modality = "MR"
-        ds.StudyInstanceUID = "1.2.3.4"
-        ds.SeriesInstanceUID = series_uid
-        ds.InstanceNumber = int(order[k]) + 1
-        ds.ImageOrientationPatient = [_ds(v) for v in (*row, *col)]
-        ds.ImagePositionPatient = [_ds(v) for v in positions[k]]
-        ds.PixelSpacing = [_ds(v) for v in spacing]
-        ds.SliceThickness = _ds(1.0)
-        ds.Rows, ds.Columns = image.shape
-        ds.SamplesPerPixel, ds.PhotometricInterpretation = 1, "MONOCHROME2"
-        ds.BitsAllocated, ds.BitsStored, ds.HighBit, ds.PixelRepresentation = 16, 16, 15, 1
-        if slope is not None:
-            ds.RescaleSlope, ds.RescaleIntercept = _ds(slope), _ds(intercept)
-        ds.PixelData = image.astype("<i2").tobytes()
-        if drop is not None and drop[0] == k:
-            delattr(ds, drop[1])
-        ds.save_as(folder / f"{generate_uid()[-12:]}_{order[k]:03d}.dcm", enforce_file_format=True)
-    return series_uid
-
 
 @pytest.fixture
 def oblique_series(tmp_path):

@@ -270,20 +270,21 @@ def import_shapes_with_truth():
         assert len(obj.data.vertices) == files["shapes_points"]
 
 
+def segment(subject_key: str) -> None:
+    out = work / f"mri_{subject_key}"
+    set_mri(files[subject_key], out)
+    finished(ops.run_mri)
+    check_mri(files[subject_key], out)
+
+
 @case
 def segment_knee_mri_nifti():
-    out = work / "mri_nifti"
-    set_mri(files["subject_nifti"], out)
-    finished(ops.run_mri)
-    check_mri(files["subject_nifti"], out)
+    segment("subject_nifti")
 
 
 @case
 def segment_knee_mri_dicom():
-    out = work / "mri_dicom"
-    set_mri(files["subject_dicom"], out)
-    finished(ops.run_mri)
-    check_mri(files["subject_dicom"], out)
+    segment("subject_dicom")
 
 
 @case
@@ -368,8 +369,8 @@ def bad_mri_scans():
         set_mri(path, out)
         clean_error(ops.run_mri, Path(path).name)
         assert not out.exists(), f"{out} was written"
-    set_mri(files["subject_nifti"], work / "mri_nifti")     # written by the good case, or not
-    if (work / "mri_nifti").exists():
+    set_mri(files["subject_nifti"], work / "mri_subject_nifti")   # made by the good case, or not
+    if (work / "mri_subject_nifti").exists():
         clean_error(ops.run_mri, "exists already")
 
 

@@ -84,40 +84,6 @@ def blender_python(tmp_path_factory) -> Path:
     return python
 
 
-def write_dicom_series(folder: Path, volume) -> None:
-    """``volume`` (RAS, mm) as one MR slice per file (LPS), as a scanner writes it."""
-    from pydicom.dataset import Dataset, FileMetaDataset
-    from pydicom.uid import ExplicitVRLittleEndian, MRImageStorage, generate_uid
-
-    folder.mkdir()
-    lps = np.diag([-1.0, -1.0, 1.0, 1.0]) @ volume.affine
-    di, dj = lps[:3, 0], lps[:3, 1]
-    row, col = di / np.linalg.norm(di), dj / np.linalg.norm(dj)
-    slope = float(volume.data.max()) / 30000.0
-    series = generate_uid()
-    for k in range(volume.data.shape[2]):
-        meta = FileMetaDataset()
-        meta.MediaStorageSOPClassUID = MRImageStorage
-        meta.MediaStorageSOPInstanceUID = generate_uid()
-        meta.TransferSyntaxUID = ExplicitVRLittleEndian
-        ds = Dataset()
-        ds.file_meta = meta
-        ds.SOPClassUID, ds.SOPInstanceUID = MRImageStorage, meta.MediaStorageSOPInstanceUID
-        ds.Modality, ds.StudyInstanceUID, ds.SeriesInstanceUID = "MR", "1.2.3.4", series
-        ds.InstanceNumber = k + 1
-        ds.ImageOrientationPatient = [f"{v:.6f}" for v in (*row, *col)]
-        ds.ImagePositionPatient = [f"{v:.6f}" for v in (lps @ [0, 0, k, 1])[:3]]
-        ds.PixelSpacing = [f"{np.linalg.norm(dj):.6f}", f"{np.linalg.norm(di):.6f}"]
-        ds.SliceThickness = f"{np.linalg.norm(lps[:3, 2]):.6f}"
-        image = np.round(volume.data[:, :, k].T / slope).astype("<i2")
-        ds.Rows, ds.Columns = image.shape
-        ds.SamplesPerPixel, ds.PhotometricInterpretation = 1, "MONOCHROME2"
-        ds.BitsAllocated, ds.BitsStored, ds.HighBit, ds.PixelRepresentation = 16, 16, 15, 1
-        ds.RescaleSlope, ds.RescaleIntercept = f"{slope:.9g}", "0"
-        ds.PixelData = image.tobytes()
-        ds.save_as(folder / f"IM{k:04d}.dcm", enforce_file_format=True)
-
-
 @pytest.fixture(scope="session")
 def user_files(tmp_path_factory, data_dir) -> Path:
     """A user's own files on disk, written with the project's writers, and what each holds."""
@@ -128,6 +94,7 @@ def user_files(tmp_path_factory, data_dir) -> Path:
     from core.pipeline.shapes import sample_reconstruction, write_shapes_npz
     from core.synth.markers import knee_flexion_trial
     from core.synth.mri import knee_phantom
+    from dicom_series import write_volume_series
 
     folder = tmp_path_factory.mktemp("user_files")
     files = {"work": str(folder / "work")}
@@ -147,7 +114,8 @@ def user_files(tmp_path_factory, data_dir) -> Path:
         files[key] = str(folder / f"{key}.nii.gz")
         write_volume(files[key], volume)
     dicom = folder / "subject_dicom"
-    write_dicom_series(dicom, subject.volume)
+    dicom.mkdir()
+    write_volume_series(dicom, subject.volume)
     # The reader orders slices along row x column, which runs against the phantom's k axis:
     # the same voxels in the world, k reversed.
     back, n = read_volume(dicom), subject.volume.data.shape[2]
