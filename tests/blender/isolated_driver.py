@@ -18,6 +18,7 @@ import importlib.abc
 import json
 import os
 import sys
+import time
 import traceback
 from pathlib import Path
 from types import SimpleNamespace
@@ -430,13 +431,14 @@ def main():
     cases = {"isolation": CASES["isolation"], **MISSING} if mode == "missing" else CASES
     for name, fn in cases.items():
         bpy.ops.wm.read_homefile(app_template="")
+        start = time.monotonic()
         try:
             fn()
             results[name] = "ok"
         except Exception:
             results[name] = traceback.format_exc(limit=6)
-        print(f"isolated {mode}: {name}: {'ok' if results[name] == 'ok' else 'FAILED'}",
-              flush=True)
+        print(f"isolated {mode}: {name}: {'ok' if results[name] == 'ok' else 'FAILED'} "
+              f"({time.monotonic() - start:.1f} s)", flush=True)
     Path(results_path).write_text(json.dumps(results, indent=1))
 
 

@@ -183,6 +183,7 @@ def _run_driver(python, extension_zip, user_files, tmp_path_factory, mode):
                          capture_output=True, text=True, env=env, cwd=user, timeout=1800)
     seconds = time.monotonic() - start
     print(f"isolated {mode} run: {seconds:.0f} s")
+    print("\n".join(line for line in run.stdout.splitlines() if line.startswith("isolated ")))
     assert run.returncode == 0 and results.is_file(), run.stdout[-3000:] + run.stderr[-3000:]
     return {"results": json.loads(results.read_text()), "stdout": run.stdout,
             "stderr": run.stderr, "seconds": seconds}
