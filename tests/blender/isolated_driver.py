@@ -409,7 +409,22 @@ def needs_module(op, **props):
     clean_error(op, "could not import", "Install from Disk", **props)
 
 
+def others_run_without_the_wheels():
+    """What reaches no bundled module works without them: a TRC trial, a SHAPES.npz and its
+    video; set method still says there is no chain."""
+    finished(ops.import_markers, filepath=files["trc"])
+    finished(ops.import_shapes, filepath=files["shapes"])
+    clean_error(ops.set_method, "No chain", method='pct')
+    scene = bpy.context.scene
+    scene.frame_end = scene.frame_start + 4
+    video = work / "shapes.mp4"
+    video.unlink(missing_ok=True)             # this case's own video of an earlier run
+    finished(ops.render_video, filepath=str(video))
+    assert video.read_bytes()[4:8] == b"ftyp"
+
+
 MISSING = {
+    "missing_others_run_without_the_wheels": others_run_without_the_wheels,
     "missing_import_markers_c3d": lambda: needs_module(ops.import_markers,
                                                        filepath=files["c3d"]),
     "missing_import_meshes": lambda: needs_module(ops.import_meshes,

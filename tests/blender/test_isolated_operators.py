@@ -33,7 +33,7 @@ USE_CASES = [
 MISSING_CASES = [
     "isolation", "missing_import_markers_c3d", "missing_import_meshes", "missing_import_chains",
     "missing_segment_knee_mri", "missing_knee_flexion_sample", "missing_shapes_sample",
-    "missing_write_sample_data"]
+    "missing_write_sample_data", "missing_others_run_without_the_wheels"]
 
 
 def _requirements(dist: str) -> list[str]:
