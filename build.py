@@ -26,9 +26,9 @@ from pathlib import Path
 # Blender ships can be imported). Versions come from pyproject.toml, or from constraints.txt
 # for those the project does not name itself, and must agree with both. numpy is never
 # bundled: Blender ships its own, and a second numpy in the extension breaks other add-ons.
-# Of scikit-image's own dependencies only lazy-loader is reached (measure, morphology and
-# registration); imageio, tifffile, pillow and networkx serve skimage.io and skimage.graph,
-# which no operator calls. packaging and typing-extensions are nibabel's.
+# Of scikit-image's own dependencies only lazy-loader is reached (core uses its exposure,
+# filters, transform and measure); imageio, tifffile, pillow and networkx serve skimage.io and
+# skimage.graph, which no operator calls, and trimesh only tries them. packaging and typing-extensions are nibabel's.
 ADDON_WHEELS = ("ezc3d", "scipy", "scikit-image", "lazy-loader", "trimesh", "nibabel",
                 "packaging", "typing-extensions", "pydicom")
 

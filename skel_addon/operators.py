@@ -34,12 +34,15 @@ _KINDS = ("objects", "meshes", "collections", "actions", "materials", "node_grou
 
 
 def _datablocks() -> dict[str, set[int]]:
-    return {kind: {block.as_pointer() for block in getattr(bpy.data, kind)} for kind in _KINDS}
+    # session_uid, not the memory address: an address freed by the user may be reused.
+    return {kind: {block.session_uid for block in getattr(bpy.data, kind)} for kind in _KINDS}
 
 
-def _remove_new(before: dict[str, set[int]]) -> None:
+def _remove_new(before: dict[str, set[int]] | None) -> None:
+    if before is None:
+        return
     new = [block for kind in _KINDS for block in getattr(bpy.data, kind)
-           if block.as_pointer() not in before[kind]]
+           if block.session_uid not in before[kind]]
     if new:
         bpy.data.batch_remove(new)
 
@@ -70,7 +73,7 @@ def explain(exc: BaseException, source: str, expected: str) -> str:
     if isinstance(exc, OSError) and exc.filename:
         return f"{exc.filename}: {exc.strerror or _one_line(exc)}"
     where = source or "the input"
-    return (f"{where}: expected {expected}, but reading it failed with "
+    return (f"{where}: expected {expected}, but Skel failed on it with "
             f"{type(exc).__name__}: {_one_line(exc) or 'no message'}")
 
 
@@ -91,9 +94,7 @@ def _guarded(method):
                     stop(context)
                 except Exception:
                     pass
-            before = getattr(self, "_before", None)
-            if before is not None:
-                _remove_new(before)
+            _remove_new(getattr(self, "_before", None))
             try:
                 source = self._source(context)
             except Exception:             # e.g. a preferences folder that cannot be made
@@ -116,9 +117,13 @@ class _Operator:
     """What every Skel operator shares: the guard, and what its report says it reads."""
 
     _expects = "a file Skel reads"
+    _setting = ""      # the Scene.skel path an empty filepath falls back on, as execute does
 
     def _source(self, context) -> str:
-        return bpy.path.abspath(getattr(self, "filepath", "") or "")
+        raw = getattr(self, "filepath", "") or ""
+        if not raw and self._setting:
+            raw = getattr(context.scene.skel, self._setting)
+        return bpy.path.abspath(raw)
 
     def __init_subclass__(cls, **kwargs):
         super().__init_subclass__(**kwargs)
@@ -131,6 +136,7 @@ class SKEL_OT_import_markers(_Operator, bpy.types.Operator, ImportHelper):
     """Import a C3D or TRC marker trial as keyframed empties in a new collection"""
 
     _expects = "a C3D or TRC marker file"
+    _setting = "marker_path"
 
     bl_idname = "skel.import_markers"
     bl_label = "Import Markers"
@@ -238,6 +244,7 @@ class SKEL_OT_import_chains(_Operator, bpy.types.Operator, ImportHelper):
     and cartilage meshes children of the last link, one Action per correction method"""
 
     _expects = "a CHAINS.npz written by skel chains"
+    _setting = "chains_path"
 
     bl_idname = "skel.import_chains"
     bl_label = "Import Chains"
@@ -334,6 +341,9 @@ class SKEL_OT_knee_flexion_sample(_Operator, bpy.types.Operator):
         self._timer = wm.event_timer_add(0.05, window=context.window)
         wm.progress_begin(0, 100)
         wm.modal_handler_add(self)
+        # The user goes on working while it runs: what the guard may remove is counted from
+        # the build step (modal), not from here.
+        self._before = None
         return {'RUNNING_MODAL'}
 
     def _stop(self, context):
@@ -357,6 +367,7 @@ class SKEL_OT_knee_flexion_sample(_Operator, bpy.types.Operator):
             what, done, total = next(self._steps)
         except StopIteration as end:
             self._stop(context)
+            self._before = _datablocks()
             return _build_study(self, context, end.value)
         except SkelError as exc:
             self._stop(context)
@@ -422,16 +433,17 @@ class SKEL_OT_run_mri(_Operator, bpy.types.Operator):
     @staticmethod
     def _work(paths, mirror, state):
         """The whole pipeline (core only, no bpy): in a thread from the UI, inline headless."""
-        from ..core.errors import SkelError
-        from ..core.io import read_volume
-        from ..core.pipeline.mri import segment_knee, write_outputs
-
         def progress(step, done, total):
             state["step"], state["done"], state["total"] = step, done, total
             if state.get("cancel"):
                 raise _Cancelled()
 
         try:
+            # Inside the try: in a thread, a missing wheel would reach no one.
+            from ..core.errors import SkelError
+            from ..core.io import read_volume
+            from ..core.pipeline.mri import segment_knee, write_outputs
+
             out = paths["mri_out"]
             if out.exists():
                 raise SkelError("exists already; choose a new output folder", source=out)
@@ -498,6 +510,7 @@ class SKEL_OT_run_mri(_Operator, bpy.types.Operator):
         self._timer = wm.event_timer_add(0.2, window=context.window)
         wm.progress_begin(0, 100)
         wm.modal_handler_add(self)
+        self._before = None          # counted from the import step (modal), as above
         return {'RUNNING_MODAL'}
 
     def _stop(self, context):
@@ -521,6 +534,7 @@ class SKEL_OT_run_mri(_Operator, bpy.types.Operator):
             context.scene.skel.status = text
             return {'RUNNING_MODAL'}
         self._stop(context)
+        self._before = _datablocks()
         return self._ended(context, self._paths, state)
 
 
@@ -537,14 +551,18 @@ class SKEL_OT_set_method(_Operator, bpy.types.Operator):
     method: EnumProperty(name="Method", items=METHOD_ITEMS)
 
     def execute(self, context):
-        from .chains import chain_roots
+        from .chains import chain_roots, set_chain_method
 
         roots = [r for r in chain_roots(context.scene)
                  if self.method in list(r["skel_methods"])]
         if not roots:
             self.report({'ERROR'}, f"No chain in this scene has the method '{self.method}'")
             return {'CANCELLED'}
-        context.scene.skel.method = self.method   # its update swaps the Actions
+        for root in roots:
+            # Here, not only in the property's update: an update callback's exception is
+            # printed and swallowed by Blender, the operator would report success.
+            set_chain_method(root, self.method)
+        context.scene.skel.method = self.method   # its update finds every chain switched
         self.report({'INFO'}, f"Chains show the {self.method} correction "
                               f"({', '.join(r.name for r in roots)})")
         return {'FINISHED'}
@@ -560,6 +578,7 @@ class SKEL_OT_import_shapes(_Operator, bpy.types.Operator, ImportHelper):
     bl_options = {'REGISTER', 'UNDO'}
 
     _expects = "a SHAPES.npz written by skel nrsfm (and, if given, a ground truth SHAPES.npz)"
+    _setting = "shapes_path"
 
     filter_glob: StringProperty(default="*.npz", options={'HIDDEN'})
     truth: StringProperty(name="Ground Truth", subtype='FILE_PATH',
@@ -665,10 +684,12 @@ class SKEL_OT_render_video(_Operator, bpy.types.Operator):
             video = self._setup(context)
             bpy.ops.render.render(animation=True, scene=video.name)
         except (ValueError, RuntimeError) as exc:
+            _remove_new(self._before)     # the cameras, views and lights _setup added
             self.report({'ERROR'}, _one_line(exc))
             return {'CANCELLED'}
         path = Path(bpy.path.abspath(video.render.filepath))
         if not path.is_file() or path.stat().st_size == 0:
+            _remove_new(self._before)
             self.report({'ERROR'}, f"{path}: Blender wrote no video there (see its console)")
             return {'CANCELLED'}
         self.report({'INFO'}, f"Rendered {path}")
@@ -698,7 +719,10 @@ class SKEL_OT_shapes_sample(_Operator, bpy.types.Operator):
     bl_label = "Shapes Sample"
     bl_options = {'REGISTER', 'UNDO'}
 
-    _expects = "a sample reconstruction"
+    _expects = "a folder Skel may write the sample's SHAPES.npz files into"
+
+    def _source(self, context):
+        return str(sample_folder(context))
 
     sample: EnumProperty(name="Sample", items=SHAPES_SAMPLES, default='shoe')
 
@@ -710,7 +734,6 @@ class SKEL_OT_shapes_sample(_Operator, bpy.types.Operator):
         from ..core.pipeline.samples import sample_files
 
         path, truth = sample_files(self.sample, sample_folder(context))
-        context.scene.skel.truth_path = str(truth)
         return _import_shapes(self, context, path, str(truth))
 
 

@@ -34,9 +34,9 @@ class SkelPreferences(bpy.types.AddonPreferences):
     )
     sample_folder: StringProperty(
         name="Sample Data",
-        description="Where Write Sample Data puts the bundled samples: a knee MRI with its "
-                    "template, a knee flexion marker trial and its chains, the shoe's shapes "
-                    "(empty: the extension's own user folder)",
+        description="Where Write Sample Data puts the bundled samples (a knee MRI with its "
+                    "template, a knee flexion marker trial and its chains) and Shapes Sample "
+                    "its SHAPES.npz files (empty: the extension's own user folder)",
         subtype='DIR_PATH',
     )
 
@@ -60,7 +60,14 @@ def preferences(context) -> SkelPreferences | None:
 
 def _user_folder(name: str) -> Path:
     # Never the add-on's own folder: an update replaces it (Blender's extension rules).
-    return Path(bpy.utils.extension_path_user(ADDON, path=name, create=True))
+    try:
+        folder = bpy.utils.extension_path_user(ADDON, path=name, create=True)
+    except ValueError:          # not installed as an extension (a script's import)
+        folder = ""
+    if not folder:              # Blender could not make it (it printed why)
+        raise OSError(13, "Blender could not make the extension's user folder; choose a "
+                          "folder in Edit > Preferences > Add-ons > Skel", name)
+    return Path(folder)
 
 
 def output_folder(context) -> Path:

@@ -18,7 +18,7 @@ def _method_changed(self, context):
     from .chains import chain_roots, set_chain_method
 
     for root in chain_roots(context.scene):
-        if self.method in list(root["skel_methods"]):
+        if self.method in list(root["skel_methods"]) and root.get("skel_method") != self.method:
             set_chain_method(root, self.method)
 
 

@@ -57,8 +57,9 @@ def case(fn):
     return fn
 
 
-def counts() -> dict[str, int]:
-    return {kind: len(getattr(bpy.data, kind)) for kind in KINDS}
+def counts() -> dict[str, list[int]]:
+    """Which data-blocks there are, by kind (session_uid: the same block, not only as many)."""
+    return {kind: sorted(b.session_uid for b in getattr(bpy.data, kind)) for kind in KINDS}
 
 
 def run(op, **props):
@@ -206,11 +207,10 @@ def isolation():
 
 @case
 def panel_and_menus_draw_operators_that_run():
-    addon = sys.modules[ADDON]
     panel = drawn(bpy.types.SKEL_PT_main.draw)
     menu = drawn(sys.modules[f"{ADDON}.skel_addon.operators"].menu_import)
     prefs = drawn(type(preferences()).draw)
-    assert addon is not None and set(menu) <= set(panel), (menu, panel)
+    assert len(menu) == 4 and set(menu) <= set(panel), (menu, panel)
     for idname in sorted(set(panel) | set(menu) | set(prefs)):
         category, name = idname.split(".")
         op = getattr(getattr(bpy.ops, category), name)

@@ -12,7 +12,7 @@ KINDS = ("objects", "meshes", "collections", "actions", "materials", "node_group
 
 
 def counts(bpy):
-    return {kind: len(getattr(bpy.data, kind)) for kind in KINDS}
+    return {kind: sorted(b.session_uid for b in getattr(bpy.data, kind)) for kind in KINDS}
 
 
 def one_line(error) -> str:
@@ -51,6 +51,7 @@ def test_a_bug_half_way_through_import_meshes_leaves_nothing(bpy, addon, tmp_pat
 
 def test_a_missing_module_names_it_and_the_zip_to_install(bpy, addon, tmp_path, monkeypatch):
     chains = importlib.import_module(f"{addon.__name__}.core.pipeline.chains")
+    operators = importlib.import_module(f"{addon.__name__}.skel_addon.operators")
 
     def no_scipy(path):
         raise ModuleNotFoundError("No module named 'scipy'", name="scipy")
@@ -60,7 +61,7 @@ def test_a_missing_module_names_it_and_the_zip_to_install(bpy, addon, tmp_path, 
     with pytest.raises(RuntimeError) as error:
         bpy.ops.skel.import_chains(filepath=str(tmp_path / "x_CHAINS.npz"))
     text = one_line(error)
-    assert "could not import scipy" in text and "linux-x64" in text, text
+    assert "could not import scipy" in text and operators._platform() in text, text
     assert counts(bpy) == before
     assert bpy.context.scene.skel.status in text
 
@@ -69,3 +70,25 @@ def test_a_missing_file_is_named_in_one_line(bpy, tmp_path):
     with pytest.raises(RuntimeError) as error:
         bpy.ops.skel.import_shapes(filepath=str(tmp_path / "none_SHAPES.npz"))
     assert "none_SHAPES.npz" in one_line(error)
+
+
+def test_set_method_on_a_chain_whose_action_is_gone_reports_it(bpy, tmp_path):
+    """The switch runs in the operator, not only in the property's update (whose exceptions
+    Blender prints and swallows): a renamed Action is one report line, not a success."""
+    from core.pipeline.chains import knee_flexion_study, write_study
+
+    path = tmp_path / "tiny_CHAINS.npz"
+    write_study(path, knee_flexion_study(duration_s=0.5, rate_hz=20.0, mri_scale=0.3,
+                                         methods=("rigid", "pct")))
+    assert bpy.ops.skel.import_chains(filepath=str(path)) == {'FINISHED'}
+    root = next(o for o in bpy.context.scene.objects if o.get("skel_kind") == "chain_study")
+    if hasattr(bpy.types, "ActionSlot"):
+        bpy.data.actions[root["skel_actions"]["pct"]].name = "renamed by the user"
+    else:
+        for obj in root.children_recursive:
+            if "pct" in obj.get("skel_actions", {}):
+                bpy.data.actions[obj["skel_actions"]["pct"]].name = "renamed by the user"
+    with pytest.raises(RuntimeError) as error:
+        bpy.ops.skel.set_method(method='pct')
+    text = one_line(error)
+    assert "chains in this scene" in text and "KeyError" in text, text
