@@ -299,9 +299,15 @@ def _build_study(op, context, study):
 
 class SKEL_OT_knee_flexion_sample(_Operator, bpy.types.Operator):
     """Make the knee flexion sample (synthetic MRI meshes and skin markers, every correction
-    method) and build its chains; with the UI it shows progress and stops on Esc"""
+    method) as a CHAINS.npz in the sample data folder and build its chains from that file;
+    with the UI it shows progress and stops on Esc"""
 
-    _expects = "the knee flexion sample"
+    _expects = "a folder Skel may write the sample's CHAINS.npz into"
+
+    def _source(self, context):
+        from ..core.pipeline.samples import SAMPLE_DATA
+
+        return str(sample_folder(context) / SAMPLE_DATA["chains"])
 
     bl_idname = "skel.knee_flexion_sample"
     bl_label = "Knee Flexion Sample"
@@ -323,19 +329,18 @@ class SKEL_OT_knee_flexion_sample(_Operator, bpy.types.Operator):
         return True
 
     def execute(self, context):
-        from ..core.errors import SkelError
-        from ..core.pipeline.chains import knee_flexion_study
+        from ..core.pipeline.chains import read_study
+        from ..core.pipeline.samples import sample_files
 
-        try:
-            study = knee_flexion_study()
-        except SkelError as exc:
-            self.report({'ERROR'}, _one_line(exc))
-            return {'CANCELLED'}
-        return _build_study(self, context, study)
+        # Made once into the sample folder, then read back as a user's own file would be.
+        path, _ = sample_files("knee_flexion", sample_folder(context))
+        return _build_study(self, context, read_study(path))
 
     def invoke(self, context, event):
         from ..core.pipeline.chains import knee_flexion_steps
 
+        if Path(self._source(context)).is_file():
+            return self.execute(context)         # made before: nothing to wait for
         self._steps = knee_flexion_steps()
         wm = context.window_manager
         self._timer = wm.event_timer_add(0.05, window=context.window)
@@ -366,9 +371,14 @@ class SKEL_OT_knee_flexion_sample(_Operator, bpy.types.Operator):
         try:
             what, done, total = next(self._steps)
         except StopIteration as end:
+            from ..core.pipeline.chains import read_study, write_study
+
             self._stop(context)
             self._before = _datablocks()
-            return _build_study(self, context, end.value)
+            path = Path(self._source(context))
+            path.parent.mkdir(parents=True, exist_ok=True)
+            write_study(path, end.value)
+            return _build_study(self, context, read_study(path))
         except SkelError as exc:
             self._stop(context)
             self.report({'ERROR'}, _one_line(exc))

@@ -33,7 +33,7 @@ def sample_files(name: str, cache, *, overwrite: bool = False) -> tuple[Path, Pa
                         field="scene")
     cache = Path(cache)
     if name == "knee_flexion":
-        path, truth = cache / "knee_flexion_CHAINS.npz", None
+        path, truth = cache / SAMPLE_DATA["chains"], None
         todo = overwrite or not path.is_file()
     else:
         path, truth = cache / f"{name}_SHAPES.npz", cache / f"{name}_TRUTH.npz"
@@ -89,17 +89,18 @@ def write_sample_data(folder, *, overwrite: bool = False) -> dict[str, Path]:
     paths = {role: folder / name for role, name in SAMPLE_DATA.items()}
     for path in paths.values():
         path.parent.mkdir(parents=True, exist_ok=True)
-    scans = ((paths["mri_subject"], "subject", 0), (paths["mri_template_scan"], "template", 1))
-    for path, variant, seed in scans:
-        if overwrite or not path.is_file() or (variant == "template"
-                                               and not paths["mri_template_labels"].is_file()):
-            phantom = knee_phantom(seed=seed, variant=variant, scale=0.5)
-            write_volume(path, phantom.volume, overwrite=True)
-            if variant == "template":
-                write_volume(paths["mri_template_labels"], phantom.labels, overwrite=True)
+    if overwrite or not paths["mri_subject"].is_file():
+        write_volume(paths["mri_subject"], knee_phantom(seed=0, variant="subject",
+                                                        scale=0.5).volume, overwrite=True)
+    if overwrite or not (paths["mri_template_scan"].is_file()
+                         and paths["mri_template_labels"].is_file()):
+        template = knee_phantom(seed=1, variant="template", scale=0.5)
+        write_volume(paths["mri_template_scan"], template.volume, overwrite=True)
+        write_volume(paths["mri_template_labels"], template.labels, overwrite=True)
     if overwrite or not paths["markers"].is_file():
-        write_markers(paths["markers"], knee_flexion_trial(
-            seed=0, rate_hz=30.0, max_flexion_deg=60.0, artefact_mm=15.0, noise_mm=0.3), overwrite=True)
+        trial = knee_flexion_trial(seed=0, rate_hz=30.0, max_flexion_deg=60.0,
+                                   artefact_mm=15.0, noise_mm=0.3)
+        write_markers(paths["markers"], trial, overwrite=True)
     sample_files("knee_flexion", folder, overwrite=overwrite)
     return paths
 

@@ -215,7 +215,6 @@ def panel_and_menus_draw_operators_that_run():
         category, name = idname.split(".")
         op = getattr(getattr(bpy.ops, category), name)
         assert op.poll(), f"{idname} is greyed out in the installed extension"
-    return sorted(set(panel) | set(prefs))
 
 
 @case
@@ -310,8 +309,10 @@ def write_sample_data_then_segment_with_preferences():
 
 @case
 def knee_flexion_sample_then_render_mp4():
+    preferences().sample_folder = str(work / "samples")
     finished(ops.knee_flexion_sample)
     check_chains(["rigid", "pct", "interval", "factor"])
+    assert (work / "samples" / "knee_flexion_CHAINS.npz").is_file()
     scene = bpy.context.scene
     scene.frame_end = scene.frame_start + 9          # ten frames, as a user trims the timeline
     video = work / "knee.mp4"

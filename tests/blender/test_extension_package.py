@@ -150,3 +150,39 @@ def test_disable_and_enable_again_without_errors(bpy, addon):
     assert not hasattr(bpy.types.Scene, "skel")
     bpy.ops.preferences.addon_enable(module=ADDON)
     assert hasattr(bpy.types.Scene, "skel") and bpy.ops.skel.import_chains.poll()
+
+
+# What a Blender has of its own: the bpy wheel's modules and its dependencies (numpy,
+# requests, Cython, zstandard and theirs), by import name.
+BLENDER_SHIPS = {"bpy", "bpy_extras", "mathutils", "bmesh", "gpu", "numpy", "requests",
+                 "certifi", "charset_normalizer", "idna", "urllib3", "zstandard", "Cython"}
+
+
+def test_every_module_in_the_zip_imports_only_what_blender_or_a_bundled_wheel_has(
+        extension_zip):
+    """Read statically, every import in the zip's Python (at the top or inside a function) is
+    the standard library, Blender's own, the add-on itself, or a package of a wheel in the
+    zip: nothing that works only where the project's venv is."""
+    import ast
+    import io
+
+    archive = zipfile.ZipFile(extension_zip)
+    bundled = set()
+    for name in (n for n in archive.namelist() if n.startswith("wheels/")):
+        with zipfile.ZipFile(io.BytesIO(archive.read(name))) as wheel:
+            bundled |= {p.split("/")[0].removesuffix(".py") for p in wheel.namelist()
+                        if not p.split("/")[0].endswith((".dist-info", ".data", ".libs"))}
+    allowed = set(sys.stdlib_module_names) | BLENDER_SHIPS | bundled
+    foreign = []
+    for name in (n for n in archive.namelist() if n.endswith(".py")):
+        for node in ast.walk(ast.parse(archive.read(name))):
+            if isinstance(node, ast.Import):
+                tops = [a.name.split(".")[0] for a in node.names]
+            elif isinstance(node, ast.ImportFrom) and node.level == 0:
+                tops = [node.module.split(".")[0]]
+            else:
+                continue
+            foreign += [f"{name}:{node.lineno} {top}" for top in tops
+                        if top not in allowed and top != "__future__"]
+    assert {"scipy", "skimage", "trimesh", "nibabel", "pydicom", "ezc3d"} <= bundled, bundled
+    assert not foreign, foreign
