@@ -181,7 +181,7 @@ def bare_cameras(bpy, render_mod, study, ortho_scale: float) -> list[tuple]:
 
 
 def bench_render(bpy, batch, tmp: Path) -> list[dict]:
-    from core.pipeline.chains import read_study
+    from skel.pipeline.chains import read_study
 
     chains = batch.sample_chains(tmp)
     out = tmp / "knee.mp4"
@@ -228,7 +228,7 @@ def bench_render(bpy, batch, tmp: Path) -> list[dict]:
 
 def main() -> None:
     sys.path.insert(0, str(ROOT))
-    from core.cli import _addon_package
+    from skel.cli import _addon_package
 
     with tempfile.TemporaryDirectory() as tmp:
         os.environ.setdefault("BLENDER_USER_RESOURCES", str(Path(tmp) / "user"))

@@ -1,12 +1,12 @@
 """Calibrated cameras (issue J): calibration, triangulation, correspondence, Table 4, speed.
 
 1. Calibration of a 4-camera rig (800 x 600, lens distortion) from rendered checkerboard
-   images (`core.synth.cameras`, 20 board poses, frame 0 on the floor): reprojection RMS and
+   images (`skel.synth.cameras`, 20 board poses, frame 0 on the floor): reprojection RMS and
    each camera's pose error against the generator, in the lab frame of the floor board.
    Targets: RMS <= 0.3 px, position <= 0.5 mm, rotation <= 0.1 deg.
 2. Triangulation of the synthetic shoe's points (projected, with distortion) against the truth
    at 0 / 0.5 / 1 px noise, with the true rig and with the calibrated one.
-3. Correspondence: precision and recall of `core.cameras.match` on shuffled tracks (5 % of the
+3. Correspondence: precision and recall of `skel.cameras.match` on shuffled tracks (5 % of the
    entries dropped, self-occlusion), truth = pairs co-visible in >= 10 frames. Targets >= 0.98 /
    0.9.
 4. Table 4 on projected tracks: calibrated rig -> match -> triangulate -> homogeneous
@@ -22,12 +22,12 @@ import time
 import numpy as np
 
 from common import best_of, report
-from core.cameras.calibrate import calibrate_rig, detect, parse_board
-from core.cameras.match import match_quality, match_tracks
-from core.cameras.triangulate import triangulate
-from core.pipeline.study.rig import calibration_rows
-from core.pipeline.study.video import table4_scores
-from core.synth.cameras import BoardSpec, board_images, board_poses, rig, shoe_tracks
+from skel.cameras.calibrate import calibrate_rig, detect, parse_board
+from skel.cameras.match import match_quality, match_tracks
+from skel.cameras.triangulate import triangulate
+from skel_study.study.rig import calibration_rows
+from skel_study.study.video import table4_scores
+from skel.synth.cameras import BoardSpec, board_images, board_poses, rig, shoe_tracks
 
 N_CAMERAS = 4
 BOARD_POSES = 20

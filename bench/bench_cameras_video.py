@@ -1,11 +1,11 @@
 """Calibrated cameras end to end on rendered video (issue J, item 4).
 
 The shoe and a checkerboard rendered by Blender (`skel_addon.rig_render`, Workbench) from the
-cameras of `core.pipeline.study.rig.scene` (3 cameras, 640 x 480), then on the images alone:
+cameras of `skel_study.study.rig.scene` (3 cameras, 640 x 480), then on the images alone:
 
 1. calibration from the board images against the cameras the scene was rendered with
    (targets RMS <= 0.3 px, <= 0.5 mm, <= 0.1 deg);
-2. tracking of each camera's video on its own (`core.pipeline.track`, rank chosen
+2. tracking of each camera's video on its own (`skel.pipeline.track`, rank chosen
    automatically) against the true projections;
 3. automatic correspondence: precision and recall (targets >= 0.98 / 0.9);
 4. Table 4: triangulation with the calibrated rig, homogeneous factorisation K = 1..5 and a
@@ -29,7 +29,7 @@ ROOT = Path(__file__).resolve().parents[1]
 
 def main():
     sys.path.insert(0, str(ROOT))
-    from core.pipeline.study import rig as study_rig
+    from skel_study.study import rig as study_rig
 
     rig = study_rig.scene()
     with tempfile.TemporaryDirectory() as tmp:

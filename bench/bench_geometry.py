@@ -12,7 +12,7 @@ import numpy as np
 from scipy.spatial.transform import Rotation
 
 from common import best_of, report
-from core.geometry import fit_rigid, make_transform, rotation_angle_deg, transform_points
+from skel.geometry import fit_rigid, make_transform, rotation_angle_deg, transform_points
 
 
 def main() -> None:

@@ -14,8 +14,8 @@ from pathlib import Path
 import numpy as np
 
 from common import best_of, report
-from core.io import read_markers, read_volume, read_npz, write_markers, write_npz
-from core.types import Markers
+from skel.io import read_markers, read_volume, read_npz, write_markers, write_npz
+from skel.types import Markers
 
 
 def trial(frames: int, markers: int = 40, seed: int = 0) -> Markers:

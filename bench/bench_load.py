@@ -23,9 +23,9 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
 from common import report  # noqa: E402
-from core.io import write_markers  # noqa: E402
-from core.synth.nrsfm import scene  # noqa: E402
-from core.types import Markers  # noqa: E402
+from skel.io import write_markers  # noqa: E402
+from skel.synth.nrsfm import scene  # noqa: E402
+from skel.types import Markers  # noqa: E402
 
 CORRECT_FRAMES = (25_000, 50_000, 100_000)
 NRSFM_FRAMES = (12_500, 25_000, 50_000)
@@ -67,7 +67,7 @@ def tracks(n: int, path: Path, seed: int = 1) -> None:
 def run(argv: list[str]) -> tuple[float, float]:
     """Wall seconds and peak RSS (GB) of ``skel argv`` as its own process."""
     start = time.perf_counter()
-    proc = subprocess.Popen([sys.executable, "-m", "core.cli", *argv], cwd=ROOT,
+    proc = subprocess.Popen([sys.executable, "-m", "skel.cli", *argv], cwd=ROOT,
                             stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
     _, status, usage = os.wait4(proc.pid, 0)
     seconds = time.perf_counter() - start

@@ -8,7 +8,7 @@ the motion relative to the reference frame, mean over segments; the six Grood & 
 components against the pins' (RMS and max per trial, mean over trials); the time per 1000 frames
 of two segments, and the same on a 1000-frame synthetic gait trial (best of 3).
 
-The global fit's weights are its documented defaults (core.mocap.global_fit); nothing here is
+The global fit's weights are its documented defaults (skel.mocap.global_fit); nothing here is
 fitted to these files. ``python bench/bench_mocap_global.py quick`` leaves out the slowest
 single-segment method (interval poly) while developing.
 """
@@ -23,11 +23,11 @@ import sta
 from bench_mocap_sta import COMPONENTS, METHODS, label, motion_errors
 from common import best_of, report
 
-from core.errors import SkelError
-from core.geometry import invert_transform
-from core.mocap.correct import bone_poses
-from core.mocap.global_fit import global_poses
-from core.mocap.kinematics import knee_angles
+from skel.errors import SkelError
+from skel.geometry import invert_transform
+from skel.mocap.correct import bone_poses
+from skel.mocap.global_fit import global_poses
+from skel.mocap.kinematics import knee_angles
 
 # (label, joint, inner method, inner options)
 GLOBAL = [("global hinge", "hinge", "rigid", {}),
@@ -98,7 +98,7 @@ def knee_errors(T_thigh, T_shank, thigh, shank, ref):
 
 def synthetic_speed():
     """Seconds of the default global fit for a 1000-frame two-segment gait trial."""
-    from core.synth.markers import gait
+    from skel.synth.markers import gait
 
     trial = gait(seed=0, cycles=10, cycle_s=1.0, rate_hz=100.0)
     xyz = [trial.markers.select(list(trial.segments[k])).xyz for k in ("thigh", "shank")]

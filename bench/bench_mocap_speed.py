@@ -8,8 +8,8 @@ from __future__ import annotations
 
 
 from common import best_of, report
-from core.mocap.correct import bone_poses
-from core.synth.markers import gait
+from skel.mocap.correct import bone_poses
+from skel.synth.markers import gait
 
 # The optimisation methods stop at 10x: at 100,000 frames they take minutes each, which
 # `make bench` cannot afford on two cores; 1x -> 10x already shows whether cost is linear.

@@ -16,11 +16,11 @@ import numpy as np
 
 import sta
 from common import report
-from core.errors import SkelError
-from core.mocap.correct import bone_poses
+from skel.errors import SkelError
+from skel.mocap.correct import bone_poses
 # The one definition of these errors (the report's sta_pins section uses it too).
-from core.pipeline.study.markers import KNEE_COMPONENTS, pin_knee_rows
-from core.pipeline.study.markers import pin_errors as motion_errors
+from skel_study.study.markers import KNEE_COMPONENTS, pin_knee_rows
+from skel_study.study.markers import pin_errors as motion_errors
 
 METHODS = [("rigid", {}), ("pct", {}), ("pct-mass", {}),
            ("interval", {"form": "harmonic", "order": 2}),
@@ -37,7 +37,7 @@ def label(method, options):
 
 
 def knee_rows(poses, segments):
-    """Knee angle errors per trial and method (`core.pipeline.study.markers.pin_knee_rows`)."""
+    """Knee angle errors per trial and method (`skel_study.study.markers.pin_knee_rows`)."""
     return pin_knee_rows(poses, segments, [label(m, o) for m, o in METHODS])
 
 

@@ -20,12 +20,12 @@ import time
 import numpy as np
 
 from common import report
-from core.errors import SkelError
-from core.mocap.correct import bone_poses
-from core.mocap.interval import interval_poses
+from skel.errors import SkelError
+from skel.mocap.correct import bone_poses
+from skel.mocap.interval import interval_poses
 # The one definition of the Table 3 errors (the report's table3 section uses it too).
-from core.pipeline.study.markers import table3_errors as errors
-from core.synth.markers import artefact_modes, table3_datasets
+from skel_study.study.markers import table3_errors as errors
+from skel.synth.markers import artefact_modes, table3_datasets
 
 METHODS = [("rigid", {}), ("pct", {}), ("pct-mass", {}),
            ("interval", {"form": "harmonic", "order": 2}),

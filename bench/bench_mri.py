@@ -1,10 +1,10 @@
-"""The MRI pipeline end to end (`core.pipeline.mri.segment_knee`), scored against labels.
+"""The MRI pipeline end to end (`skel.pipeline.mri.segment_knee`), scored against labels.
 
 Cases
 -----
 * semi-synthetic from the shared OAI label maps (real anatomy, DESS-like intensities made by
-  `core.synth.mri.dess_from_labels`): template = one knee, subject = the other, both ways;
-* the synthetic protocol phantom (`core.synth.mri.knee_phantom`): subject and a template of
+  `skel.synth.mri.dess_from_labels`): template = one knee, subject = the other, both ways;
+* the synthetic protocol phantom (`skel.synth.mri.knee_phantom`): subject and a template of
   another shape; also the gadolinium marker centres;
 * the real DESS knee (no manual labels): femoral cartilage volume and mean thickness beside what
   pyKNEEr reported (8716 mm^3, 1.93 mm), and a PNG of sagittal slices with the contours.
@@ -27,12 +27,12 @@ import numpy as np
 from scipy.spatial import cKDTree
 
 from common import RESULTS, report
-from core.io import read_volume
-from core.mri.surface import mesh_from_mask
-from core.pipeline.figures import contours
-from core.pipeline.mri import CARTILAGE_OF, STRUCTURES, segment_knee
-from core.pipeline.study import mri as study_mri
-from core.types import Volume
+from skel.io import read_volume
+from skel.mri.surface import mesh_from_mask
+from skel_study.figures import contours
+from skel.pipeline.mri import CARTILAGE_OF, STRUCTURES, segment_knee
+from skel_study.study import mri as study_mri
+from skel.types import Volume
 
 DATA = Path(os.environ.get("SKEL_DATA", Path(__file__).resolve().parents[2] / "shared" / "data"))
 OAI = DATA / "knee_labels_oai"
@@ -77,7 +77,7 @@ def timed(fn):
 
 
 def semi_synthetic() -> list[dict]:
-    from core.synth.mri import dess_from_labels
+    from skel.synth.mri import dess_from_labels
 
     rows = []
     for template_name, subject_name, seeds in (("9014797_00m", "9099363_00m", (1, 2)),
@@ -93,7 +93,7 @@ def semi_synthetic() -> list[dict]:
 
 
 def phantom() -> tuple[list[dict], list[dict]]:
-    from core.synth.mri import knee_phantom
+    from skel.synth.mri import knee_phantom
 
     subject = knee_phantom(seed=0, variant="subject")
     template = knee_phantom(seed=1, variant="template")
@@ -111,7 +111,7 @@ def phantom() -> tuple[list[dict], list[dict]]:
 
 
 def real_dess() -> list[dict]:
-    from core.synth.mri import dess_from_labels
+    from skel.synth.mri import dess_from_labels
 
     folder = DATA / "knee_mri_dess" / "dicom_echo1"
     subject = read_volume(folder)

@@ -14,7 +14,7 @@ with det +1 the one closest to the identity, because both scans are sagittal kne
 same scanner frame.
 
 Then diffeomorphic demons with the library defaults (4 levels, finest 1 mm, sigmas of one voxel:
-reasoning in core.mri.elastic, nothing chosen for these files), the template labels warped with
+reasoning in skel.mri.elastic, nothing chosen for these files), the template labels warped with
 order 0, and Dice per label before and after. Two cases: another knee (9014797 -> 9099363,
 baseline visits) and the same knee at another visit (9014797, 00m -> 72m).
 """
@@ -30,9 +30,9 @@ import numpy as np
 from scipy import ndimage
 
 from common import report
-from core.io import read_volume
-from core.mri.elastic import jacobian_determinant, register_elastic, resample, warp_volume
-from core.types import Volume
+from skel.io import read_volume
+from skel.mri.elastic import jacobian_determinant, register_elastic, resample, warp_volume
+from skel.types import Volume
 
 DATA = Path(os.environ.get("SKEL_DATA", Path(__file__).resolve().parents[2] / "shared" / "data")
             ) / "knee_labels_oai"

@@ -5,7 +5,7 @@ Accuracy: `find_markers` (n = 8) on `knee_phantom` at the paper's protocol (256 
 (50, 25, 10; 25 is the default, of the order of a 1.5 T knee SPGR), bias +-20 %; error = distance
 of each true centre to the found one nearest it. Target (issue B): every centre within 0.3 mm.
 No parameter of the detector is set from these scans: its scales come from the diameter range
-(4-15 mm) and its thresholds from the half level and the noise (see core.mri.markers).
+(4-15 mm) and its thresholds from the half level and the noise (see skel.mri.markers).
 
 Speed: time to generate the phantom and to make `dess_from_labels` of a full OAI label map
 (160 x 384 x 384) from ../shared/data/knee_labels_oai, if present.
@@ -21,9 +21,9 @@ from pathlib import Path
 import numpy as np
 
 from common import report
-from core.io import read_volume
-from core.mri.markers import find_markers
-from core.synth.mri import dess_from_labels, knee_phantom
+from skel.io import read_volume
+from skel.mri.markers import find_markers
+from skel.synth.mri import dess_from_labels, knee_phantom
 
 DATA = Path(os.environ.get("SKEL_DATA", Path(__file__).resolve().parents[2] / "shared" / "data"))
 

@@ -50,8 +50,8 @@ from scipy.spatial.transform import Rotation  # noqa: E402
 from skimage.measure import marching_cubes  # noqa: E402
 
 from common import report  # noqa: E402
-from core.io import read_volume  # noqa: E402
-from core.mri.rigid import initial_alignment, register_rigid, surface_points  # noqa: E402
+from skel.io import read_volume  # noqa: E402
+from skel.mri.rigid import initial_alignment, register_rigid, surface_points  # noqa: E402
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 DATA = os.environ.get("SKEL_DATA", os.path.join(os.path.dirname(ROOT), "shared", "data"))

@@ -2,12 +2,12 @@
 synthetic scenes, and speed.
 
 1. The four sequences of ../shared/data/nrsfm (Akhter et al.) with the published K: Akhter's
-   error (`core.nrsfm.metrics.shape_error`) for Bregler 2000 (with refinement) and the
+   error (`skel.nrsfm.metrics.shape_error`) for Bregler 2000 (with refinement) and the
    prior-free block-matrix method of Dai, Li & He 2012 (Skel's), and for BMM with K chosen
-   by held-out prediction (`core.nrsfm.select`). Anchor: Dai et al. 2012.
+   by held-out prediction (`skel.nrsfm.select`). Anchor: Dai et al. 2012.
 2. Robustness: Gaussian noise of 0.5% of the image extent per coordinate; 20% of the entries
    missing at random; 20% missing in blocks (contiguous runs of frames for groups of points).
-3. The synthetic shoe, torso and face (`core.synth.nrsfm`), one and two cameras, 0.5 px noise:
+3. The synthetic shoe, torso and face (`skel.synth.nrsfm`), one and two cameras, 0.5 px noise:
    error against K, and against a rigid (K = 1) fit. The estimate is brought to the truth's
    units by the ratio of the first camera's scales (scaled orthographic shapes have no unit).
 4. Speed: drink end to end; the rank-3K factorisation by SVD against the Gram-matrix
@@ -21,16 +21,16 @@ import time
 import numpy as np
 
 from common import best_of, report
-from core.nrsfm.bmm import bmm
-from core.nrsfm.bregler import bregler
-from core.nrsfm.common import low_rank, to_matrix
-from core.nrsfm.metrics import shape_error
-from core.nrsfm.select import choose_k
-from core.pipeline.nrsfm import candidate_ks
-from core.pipeline.study.video import DAI_2012 as SEQUENCES
-from core.pipeline.study.video import load_sequence, scaled_shape_error
-from core.synth.nrsfm import scene
-from core.types import Tracks
+from skel.nrsfm.bmm import bmm
+from skel.nrsfm.bregler import bregler
+from skel.nrsfm.common import low_rank, to_matrix
+from skel.nrsfm.metrics import shape_error
+from skel.nrsfm.select import choose_k
+from skel.pipeline.nrsfm import candidate_ks
+from skel_study.study.video import DAI_2012 as SEQUENCES
+from skel_study.study.video import load_sequence, scaled_shape_error
+from skel.synth.nrsfm import scene
+from skel.types import Tracks
 
 METHODS = {"bregler": lambda uv, vis, k: bregler(uv, vis, k=k),
            "bmm": lambda uv, vis, k: bmm(uv, vis, k=k)}

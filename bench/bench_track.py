@@ -1,9 +1,9 @@
 """Video tracking against ground truth (paper section 3.2, Figure 4), side by side in one run.
 
-The synthetic videos of `core.synth.video` (640 x 480, the shoe, torso and face of
-`core.synth.nrsfm` textured and rendered, large rotations, lighting change, 1 grey level of
+The synthetic videos of `skel.synth.video` (640 x 480, the shoe, torso and face of
+`skel.synth.nrsfm` textured and rendered, large rotations, lighting change, 1 grey level of
 noise), each with 30 reliable (2D texture) and 80 edge (1D texture) features given in the first
-frame with their kinds. Every scene goes through `core.pipeline.track` from a lossless video
+frame with their kinds. Every scene goes through `skel.pipeline.track` from a lossless video
 file (FFV1), the way `skel track` runs it.
 
 1. Accuracy: RMS error (px) over the entries where the feature truly faces the camera, of the
@@ -15,7 +15,7 @@ file (FFV1), the way `skel track` runs it.
    ``*_seen_px`` is the error over the entries the tracker reports as seen (``visible``); the
    others include its low-rank fill of the entries it did not see. Targets: reliable <= 0.3 px,
    edge <= 1 px where plain LK drifts > 3 px.
-2. End to end: the tracks -> `core.pipeline.nrsfm` (BMM, the scene's K) -> Akhter's 3D error
+2. End to end: the tracks -> `skel.pipeline.nrsfm` (BMM, the scene's K) -> Akhter's 3D error
    against the scene's true 3D points, next to the same reconstruction from the true 2D
    positions and from plain LK's tracks. Every entry is used (the tracker's low-rank fill where
    a feature was not seen; the true projection of hidden points): BMM fails on the sparse
@@ -33,13 +33,13 @@ from pathlib import Path
 import numpy as np
 
 from common import report
-from core.pipeline.nrsfm import read_tracks
-from core.pipeline.study.video import tracking_rms_px as rms
-from core.pipeline.study.video import video_3d_error
-from core.pipeline.track import read_video, track, write_tracks
-from core.synth.nrsfm import K_TRUE
-from core.synth.video import video, write_video
-from core.track.lk import pyramidal_lk
+from skel.pipeline.nrsfm import read_tracks
+from skel_study.study.video import tracking_rms_px as rms
+from skel_study.study.video import video_3d_error
+from skel.pipeline.track import read_video, track, write_tracks
+from skel.synth.nrsfm import K_TRUE
+from skel.synth.video import video, write_video
+from skel.track.lk import pyramidal_lk
 
 SCENES = (("shoe", 500, 1), ("torso", 300, 1), ("face", 200, 2))
 

@@ -1,6 +1,6 @@
 """Loader of the ISB soft-tissue-artefact samples (../shared/data/sta_isb; Cereatti et al. 2017).
 
-The loader itself lives in core.pipeline.study.sta_data (the report's ``sta_pins`` section uses
+The loader itself lives in skel_study.study.sta_data (the report's ``sta_pins`` section uses
 it too); this module only says where the benchmarks find the data.
 """
 
@@ -9,7 +9,7 @@ from __future__ import annotations
 import os
 from pathlib import Path
 
-from core.pipeline.study.sta_data import StaSegment, load as _load
+from skel_study.study.sta_data import StaSegment, load as _load
 
 DATA = Path(os.environ.get("SKEL_DATA", Path(__file__).resolve().parents[2] / "shared" / "data"))
 

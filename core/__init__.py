@@ -1,7 +1,7 @@
-"""Skel's core: algorithms, data containers and file formats, with no Blender import.
+"""Skel: algorithms, data containers and file formats, with no Blender import.
 
-Imports inside `core` are relative, so the same files work as the top-level package `core` in a
-checkout and as a sub-package of the installed Blender extension.
+The folder is core/; the installed package is `skel`. Imports inside are relative, so the same
+files work as `skel` in a venv and as a sub-package of the installed Blender extension.
 """
 
 from .errors import SkelError

@@ -1,4 +1,4 @@
-"""The `skel` command: thin, every subcommand calls core.pipeline.
+"""The `skel` command: thin, every subcommand calls skel.pipeline.
 
 Exit codes: 0 success, 2 bad input or usage (one line on stderr; the traceback only with
 --debug), 130 interrupted (SIGINT), 143 terminated (SIGTERM); an interrupted write leaves the
@@ -185,17 +185,6 @@ def _render(args) -> int:
     return _addon_package().run(args)
 
 
-def _demo(args) -> int:
-    # The demo drives Blender and the sample scenes of a checkout: it runs as its own script.
-    import subprocess
-
-    script = Path(__file__).resolve().parents[1] / "sample_scenes" / "demo.py"
-    if not script.is_file():
-        raise SkelError("needs a Skel checkout (installed with pip install -e): "
-                        f"{script} not found", field="demo")
-    return subprocess.run([sys.executable, str(script), "--out", str(args.out)]).returncode
-
-
 def _mri(args) -> int:
     from .io import read_volume
     from .pipeline.mri import STRUCTURES, segment_knee, write_outputs
@@ -362,17 +351,12 @@ def build_parser() -> argparse.ArgumentParser:
     add_render_arguments(render)
     render.set_defaults(func=_render)
 
-    demo = commands.add_parser(
-        "demo", help="the whole study on the sample scenes and real data, with a report",
-        description="Run every stage on the sample scenes and on the real data in "
-                    "../shared/data (or SKEL_DATA): MRI -> meshes, markers -> corrected bone "
-                    "motion and knee angles, video -> tracks -> 3D shapes, Blender videos; "
-                    "write OUT/report.html and OUT/report.md with the paper's Tables 2-4. "
-                    "Stages that are up to date in OUT are reused. Needs a Skel checkout and "
-                    "the bpy module.")
-    demo.add_argument("--out", type=Path, default=Path("out"), metavar="DIR",
-                      help="output folder (default: out)")
-    demo.set_defaults(func=_demo)
+    # Commands of other installed packages (the study's `skel demo`): entry points of the
+    # group "skel.commands", each a function that adds its parser to ``commands``.
+    from importlib.metadata import entry_points
+
+    for command in entry_points(group="skel.commands"):
+        command.load()(commands)
 
     nrsfm = commands.add_parser(
         "nrsfm", help="non-rigid 3D shapes from image tracks",

@@ -1,6 +1,6 @@
 """The whole study end to end: sample scenes, the real data, Blender videos and the report.
 
-    .venv/bin/python sample_scenes/demo.py --out out        (or: make demo, skel demo --out out)
+    skel demo --out out        (or: make demo; python -m skel_study.demo --out out)
 
 Stages, in order, each with a progress line or bar:
 - the knee MRI phantom (sample_scenes/knee_mri) segmented by the installed add-on's *Segment
@@ -15,7 +15,7 @@ Stages, in order, each with a progress line or bar:
   each stage.
 
 A stage whose parameters, inputs and code are unchanged since an earlier run into the same folder
-is reused (`core.pipeline.stages`); the report is always rewritten. The extension is built and
+is reused (`skel_study.stages`); the report is always rewritten. The extension is built and
 installed exactly as a user gets it (build.py zip -> Blender's own installer), into
 out/.blender_user so the user's own Blender set-up is never touched, and only when a Blender stage
 has to run. Real data are read from SKEL_DATA or ../shared/data; a section whose data is absent
@@ -108,13 +108,13 @@ def fresh_scene(bpy) -> None:
 
 
 def generate_trial(recipe: dict, path: Path) -> Path:
-    """Run the recipe's core.synth generator and write its markers to ``path`` (C3D)."""
-    from core.io import write_markers
+    """Run the recipe's skel.synth generator and write its markers to ``path`` (C3D)."""
+    from skel.io import write_markers
 
     dotted = recipe["generator"]
     module_name, _, func_name = dotted.rpartition(".")
-    if not module_name.startswith("core.synth."):
-        raise DemoError(f"generator {dotted!r}: only core.synth generators are allowed")
+    if not module_name.startswith("skel.synth."):
+        raise DemoError(f"generator {dotted!r}: only skel.synth generators are allowed")
     generator = getattr(importlib.import_module(module_name), func_name)
     markers = generator(seed=recipe.get("seed", 0), duration_s=recipe["duration_s"],
                         rate_hz=recipe["rate_hz"])
@@ -238,10 +238,10 @@ def make_figure_video(blender: Blender, say, name: str, out: Path) -> dict:
     video = folder / f"{name}.mp4"
     cache = out / "cache"
     # The sample data come from the checkout's core (the same generators the extension ships).
-    from core.pipeline.samples import sample_files
+    from skel.synth.samples import sample_files
 
-    say("chains of every correction method (core.pipeline.chains)" if name == "knee_flexion"
-        else "reconstruct from tracks (core.pipeline.shapes)")
+    say("chains of every correction method (skel.pipeline.chains)" if name == "knee_flexion"
+        else "reconstruct from tracks (skel.pipeline.shapes)")
     source, truth = sample_files(name, cache, overwrite=True)
     args = SimpleNamespace(scene=str(source), out=video, engine="workbench",
                            views="anterior,lateral", frames=None, size="640x480", method=None,
@@ -267,13 +267,13 @@ def make_figure_video(blender: Blender, say, name: str, out: Path) -> dict:
 
 def make_rig_render(blender: Blender, say, out: Path) -> dict:
     """The shoe and the checkerboard rendered by the installed add-on's rig renderer from the
-    calibrated cameras of `core.pipeline.study.rig.scene` (one PNG folder per camera and pass,
+    calibrated cameras of `skel_study.study.rig.scene` (one PNG folder per camera and pass,
     and the .blend); the report's section works on the images alone."""
     import shutil
 
-    from core.pipeline.study import rig as study_rig
+    from skel_study.study import rig as study_rig
 
-    say("make the scene (core.synth.rig_video)")
+    say("make the scene (skel.synth.rig_video)")
     rig = study_rig.scene()
     folder = out / "rig"
     if folder.exists():                    # the demo's own output of an earlier run
@@ -294,7 +294,7 @@ def make_rig_render(blender: Blender, say, out: Path) -> dict:
 
 def knee_mri_recipe() -> dict:
     recipe = tomllib.loads((HERE / "knee_mri" / "scene.toml").read_text(encoding="utf-8"))
-    if recipe["generator"] != "core.synth.mri.knee_phantom":
+    if recipe["generator"] != "skel.synth.mri.knee_phantom":
         raise DemoError(f"knee_mri: unknown generator {recipe['generator']!r}")
     return recipe
 
@@ -302,16 +302,16 @@ def knee_mri_recipe() -> dict:
 def make_knee_mri(blender: Blender, say, out: Path) -> dict:
     """The MRI stage: the phantom subject and template made by the recipe, segmented through
     the installed add-on's *Segment Knee MRI* operator (core's pipeline), and the .blend with
-    the meshes. The report's section scores it (`core.pipeline.study.mri.phantom`)."""
+    the meshes. The report's section scores it (`skel_study.study.mri.phantom`)."""
     import shutil
 
-    from core.io import write_volume
-    from core.synth.mri import knee_phantom
+    from skel.io import write_volume
+    from skel.synth.mri import knee_phantom
 
     recipe = knee_mri_recipe()
     folder = out / "knee_mri"
     folder.mkdir(parents=True, exist_ok=True)
-    say("generate the phantom subject and template (core.synth.mri)")
+    say("generate the phantom subject and template (skel.synth.mri)")
     subject = knee_phantom(seed=recipe["subject_seed"], variant="subject", scale=recipe["scale"])
     template = knee_phantom(seed=recipe["template_seed"], variant="template",
                             scale=recipe["scale"])
@@ -388,7 +388,7 @@ def make_scene(blender: Blender, say, name: str, out: Path) -> dict:
 
 
 def videos_section(out: Path, stills: dict) -> dict:
-    from core.pipeline.study import section
+    from skel_study.study import section
 
     text = ("One frame (the middle one) of each video the demo rendered headless with the "
             "add-on's Workbench settings, 640x480: the knee flexing in the tibia's frame, from "
@@ -414,22 +414,46 @@ def preface(out: Path, root: Path) -> str:
             f"Every output is under `{out}`.")
 
 
+DESCRIPTION = ("Run every stage on the sample scenes and on the real data in ../shared/data (or "
+               "SKEL_DATA): MRI -> meshes, markers -> corrected bone motion and knee angles, "
+               "video -> tracks -> 3D shapes, Blender videos; write OUT/report.html and "
+               "OUT/report.md with the paper's Tables 2-4. Stages that are up to date in OUT "
+               "are reused. Needs a Skel checkout (it builds the extension with build.py) and "
+               "the bpy module.")
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--out", type=Path, default=Path("out"), metavar="DIR",
+                        help="output folder (default: out)")
+
+
+def add_command(commands) -> None:
+    """`skel demo`: the entry point of group "skel.commands" (pyproject.toml). The demo runs
+    in a Python of its own, which imports bpy only after choosing Blender's user folder."""
+    demo = commands.add_parser("demo", help="the whole study on the sample scenes and real "
+                               "data, with a report", description=DESCRIPTION)
+    add_arguments(demo)
+    demo.set_defaults(func=lambda args: subprocess.run(
+        [sys.executable, "-m", "skel_study.demo", "--out", str(args.out)]).returncode)
+
+
 def main(argv=None) -> int:
-    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    parser.add_argument("--out", type=Path, default=ROOT / "out", help="output folder")
+    parser = argparse.ArgumentParser(prog="skel demo", description=DESCRIPTION)
+    add_arguments(parser)
     args = parser.parse_args(argv)
     out = args.out.resolve()
     out.mkdir(parents=True, exist_ok=True)
-    try:
-        from core.errors import SkelError  # the checkout's core (make venv installs it)
-        from core.pipeline.report import stage_table, write_report
-        from core.pipeline.stages import Stages, code_digest
-        from core.pipeline.study import markers as study_markers
-        from core.pipeline.study import mri as study_mri
-        from core.pipeline.study import video as study_video
-    except ImportError as exc:
-        print(f"demo.py: error: cannot import Skel's core ({exc}); run `make venv`",
-              file=sys.stderr)
+    import skel
+    from skel.errors import SkelError
+    from skel_study.report import stage_table, write_report
+    from skel_study.stages import Stages, code_digest
+    from skel_study.study import markers as study_markers
+    from skel_study.study import mri as study_mri
+    from skel_study.study import video as study_video
+
+    if not (ROOT / "build.py").is_file() or not (ROOT / "skel_addon").is_dir():
+        print(f"skel demo: error: needs a Skel checkout: {ROOT / 'build.py'} builds the Blender "
+              "extension it installs, and it is not there", file=sys.stderr)
         return 2
     clock = time.perf_counter()
 
@@ -440,7 +464,7 @@ def main(argv=None) -> int:
         print(f"           {text}", flush=True)
 
     # A stage is up to date when its parameters, inputs and Skel's code are unchanged.
-    stages = Stages(out, code=code_digest([ROOT / "core", ROOT / "skel_addon", HERE]))
+    stages = Stages(out, code=code_digest([Path(skel.__file__).parent, ROOT / "skel_addon", HERE]))
     blender = Blender(out, sub)
     root = data_root()
     sections, stills, produced = [], {}, []
@@ -489,7 +513,7 @@ def main(argv=None) -> int:
                                 announce=say)
             stills[name] = result["still"]
             produced += result["outputs"]
-        from core.pipeline.study import rig as study_rig
+        from skel_study.study import rig as study_rig
 
         produced += stages.run("rig_render", "shoe and board rendered by Blender from "
                                f"{study_rig.RIG['cameras']} calibrated cameras",
@@ -499,10 +523,10 @@ def main(argv=None) -> int:
               "match, triangulate, factorise", study_rig.table4_rendered,
               inputs=[out / "rig"], folder=out / "rig", **study_rig.RIG)
     except (DemoError, SkelError) as exc:
-        print(f"demo.py: error: {' '.join(str(exc).split())}", file=sys.stderr)
+        print(f"skel demo: error: {' '.join(str(exc).split())}", file=sys.stderr)
         return 2
     sections.append(videos_section(out, {n: stills[n] for n in VIDEOS + SCENES if n in stills}))
-    from core.pipeline.study import section
+    from skel_study.study import section
 
     sections.append(section("stages", "Time of each stage",
                             "Wall-clock seconds on this machine. A stage whose parameters, "

@@ -1,6 +1,6 @@
 """The Blender side of Skel: properties, panels, operators, scene building.
 
-No algorithm lives here: operators call `core.pipeline` and hand its containers to `scene.py`.
+No algorithm lives here: operators call `skel.pipeline` and hand its containers to `scene.py`.
 """
 
 from __future__ import annotations

@@ -8,8 +8,8 @@ SCENE is a sample scene (``knee_flexion``, ``shoe``, ``torso``, ``face``), a CHA
 study: knee flexion in the fixed segment's frame, one view per camera side by side) or a
 SHAPES.npz (a reconstruction; ``--truth SHAPES.npz`` adds its ground truth in red and aligns the
 estimate onto it). The scene is built with the add-on's own scene code, saved next to the video
-(VIDEO.blend) and rendered. Sample data are made by core (`core.pipeline.chains`,
-`core.pipeline.shapes`) and cached in ``--cache`` (default: the video's folder).
+(VIDEO.blend) and rendered. Sample data are made by core (`skel.pipeline.chains`,
+`skel.pipeline.shapes`) and cached in ``--cache`` (default: the video's folder).
 """
 
 from __future__ import annotations
@@ -55,8 +55,8 @@ def _size(text: str) -> tuple[int, int]:
 
 
 def sample_chains(cache: Path, *, overwrite: bool = False) -> Path:
-    """CHAINS.npz of the knee flexion sample, made once into ``cache`` (needs core.synth)."""
-    from ..core.pipeline.samples import sample_files
+    """CHAINS.npz of the knee flexion sample, made once into ``cache`` (needs skel.synth)."""
+    from ..core.synth.samples import sample_files
 
     return sample_files("knee_flexion", cache, overwrite=overwrite)[0]
 
@@ -70,7 +70,7 @@ def build_scene(bpy, args) -> tuple[object, str]:
     source = args.scene
     truth = args.truth
     if source in SAMPLES:
-        from ..core.pipeline.samples import sample_files
+        from ..core.synth.samples import sample_files
 
         source, truth = sample_files(source, cache)
     source = Path(source)

@@ -1,6 +1,6 @@
 """The Table 1 chain in Blender: one keyed empty per link, the meshes children of the last.
 
-A `core.pipeline.chains.ChainStudy` becomes one collection:
+A `skel.pipeline.chains.ChainStudy` becomes one collection:
 
     <study>                                   root empty: the lab (MoCap global), up axis to Z
       <seg>: MoCap bone(t) -> MoCap global(t)       local = T_global_bone(t)       (keyed)
@@ -12,7 +12,7 @@ A `core.pipeline.chains.ChainStudy` becomes one collection:
       <seg>: truth                                  true T_mocapglobal_mrglobal(t), red wire
         <seg> <mesh> (truth) ...                    the same mesh data
 
-The object of link "A -> B" is frame A placed in frame B (`core.mocap.chain`), so its world
+The object of link "A -> B" is frame A placed in frame B (`skel.mocap.chain`), so its world
 matrix is the pose of frame A in the lab, and muting (or clearing) one link's keys shows what
 that stage of the chain does. Each correction method has its own Action holding the keys of
 every link (a slot per empty in Blender 4.4+; an Action per empty and method in 4.2-4.3), kept
@@ -129,7 +129,7 @@ def _mesh_object(name: str, mesh, collection, parent, color) -> bpy.types.Object
 def build_chain_study(scene: bpy.types.Scene, study, *, name: str | None = None,
                       method: str | None = None, up_axis: str = "Z",
                       with_truth: bool = True, progress=None) -> ChainSummary:
-    """Add ``study`` (a core.pipeline.chains.ChainStudy) to ``scene`` as keyed, parented empties.
+    """Add ``study`` (a skel.pipeline.chains.ChainStudy) to ``scene`` as keyed, parented empties.
 
     Sample n is frame ``scene.frame_start + n``. Either everything is added and the scene's
     frame rate and range follow the study, or (on any exception) nothing is left behind.

@@ -1,4 +1,4 @@
-"""Skel's operators: thin adapters that call core.pipeline and hand the result to scene.py.
+"""Skel's operators: thin adapters that call skel.pipeline and hand the result to scene.py.
 
 Every operator is `_guarded`: whatever goes wrong inside it (a bad file, a missing wheel, a
 bug) ends as one report line naming the file and what was expected, and whatever it had added
@@ -305,7 +305,7 @@ class SKEL_OT_knee_flexion_sample(_Operator, bpy.types.Operator):
     _expects = "a folder Skel may write the sample's CHAINS.npz into"
 
     def _source(self, context):
-        from ..core.pipeline.samples import SAMPLE_DATA
+        from ..core.synth.samples import SAMPLE_DATA
 
         return str(sample_folder(context) / SAMPLE_DATA["chains"])
 
@@ -316,28 +316,16 @@ class SKEL_OT_knee_flexion_sample(_Operator, bpy.types.Operator):
     _timer = None
     _steps = None
 
-    @classmethod
-    def poll(cls, context):
-        from ..core.pipeline.samples import _synth_available
-
-        if not _synth_available():
-            # The extension and a checkout ship core.synth; an installation without it can
-            # still render the samples from a checkout with `skel render`.
-            cls.poll_message_set("The sample generators (core.synth) are not installed: use "
-                                 "`skel render knee_flexion` from a Skel checkout")
-            return False
-        return True
-
     def execute(self, context):
         from ..core.pipeline.chains import read_study
-        from ..core.pipeline.samples import sample_files
+        from ..core.synth.samples import sample_files
 
         # Made once into the sample folder, then read back as a user's own file would be.
         path, _ = sample_files("knee_flexion", sample_folder(context))
         return _build_study(self, context, read_study(path))
 
     def invoke(self, context, event):
-        from ..core.pipeline.chains import knee_flexion_steps
+        from ..core.synth.samples import knee_flexion_steps
 
         if Path(self._source(context)).is_file():
             return self.execute(context)         # made before: nothing to wait for
@@ -741,7 +729,7 @@ class SKEL_OT_shapes_sample(_Operator, bpy.types.Operator):
         return SKEL_OT_knee_flexion_sample.poll(context)
 
     def execute(self, context):
-        from ..core.pipeline.samples import sample_files
+        from ..core.synth.samples import sample_files
 
         path, truth = sample_files(self.sample, sample_folder(context))
         return _import_shapes(self, context, path, str(truth))
@@ -766,7 +754,7 @@ class SKEL_OT_write_sample_data(_Operator, bpy.types.Operator):
         return SKEL_OT_knee_flexion_sample.poll(context)
 
     def execute(self, context):
-        from ..core.pipeline.samples import write_sample_data
+        from ..core.synth.samples import write_sample_data
 
         paths = write_sample_data(sample_folder(context))
         settings = context.scene.skel

@@ -1,10 +1,10 @@
-"""Render a calibrated rig scene (`core.synth.rig_video.RigScene`) with Blender: a checkerboard
+"""Render a calibrated rig scene (`skel.synth.rig_video.RigScene`) with Blender: a checkerboard
 pass for calibration and a shoe pass for tracking, one folder of grey PNGs per camera.
 
 The scene is built from the arrays it is given (no algorithm here): the board a textured plane,
 the shoe a textured mesh whose basis shapes are shape keys, both keyframed (location +
 quaternion, shape-key values, written in bulk by `skel_addon.scene`), and one Blender camera
-per rig camera (`core.cameras.rig.blender_camera`). Workbench renders the texture colour (view
+per rig camera (`skel.cameras.rig.blender_camera`). Workbench renders the texture colour (view
 transform Standard, so texture values come out unchanged) with anti-aliasing (`ANTIALIASING`);
 ``light`` "FLAT" shows the albedo alone, "STUDIO" (the default) shades it by Workbench's studio
 light, which turns with each camera.
@@ -111,7 +111,7 @@ def _camera(scene, view: dict) -> bpy.types.Object:
 
 def build(rig_scene, *, light: str = "STUDIO", name: str = "Skel rig") -> bpy.types.Scene:
     """A new Blender scene holding the board, the shoe and the cameras of ``rig_scene``
-    (a `core.synth.rig_video.RigScene`); frame 1 + i shows board pose i and shoe frame i."""
+    (a `skel.synth.rig_video.RigScene`); frame 1 + i shows board pose i and shoe frame i."""
     scene = bpy.data.scenes.new(name)
     linear = _enum_value(bpy.types.Keyframe, "interpolation", "LINEAR")
     keyer = _Keyer(f"{name} | motion")

@@ -133,7 +133,7 @@ def _key_fcurve(new_fcurve, data_path: str, index: int, frames: np.ndarray,
 
 def build_marker_trial(scene: bpy.types.Scene, markers, *, name: str, up_axis: str = "Z",
                        marker_size: float = 0.01, source: str = "") -> TrialSummary:
-    """Add ``markers`` (a core.types.Markers, mm) to ``scene`` as an animated collection.
+    """Add ``markers`` (a skel.types.Markers, mm) to ``scene`` as an animated collection.
 
     Either the whole trial is added and the scene's frame rate and range are set from it, or
     (on any exception) nothing is left behind and the exception propagates.

@@ -60,7 +60,7 @@ def _point_cloud_modifier(obj: bpy.types.Object, radius_m: float) -> None:
 def build_shapes(scene: bpy.types.Scene, shapes, *, name: str, truth: bool = False,
                  collection: bpy.types.Collection | None = None,
                  point_radius_m: float | None = None) -> ShapesSummary:
-    """Add ``shapes`` (core.types.Shapes, mm) as one object with a shape key per basis shape.
+    """Add ``shapes`` (skel.types.Shapes, mm) as one object with a shape key per basis shape.
 
     Frame ``scene.frame_start + f`` shows frame f. Everything is added, or nothing (any
     exception removes what was made and propagates).

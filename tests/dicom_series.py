@@ -51,7 +51,7 @@ def write_series(folder, pixels, row, col, spacing, positions, *, series_uid=Non
 
 
 def write_volume_series(folder, volume) -> str:
-    """``volume`` (a core.types.Volume, RAS mm) as one MR slice per file (LPS), int16 with a
+    """``volume`` (a skel.types.Volume, RAS mm) as one MR slice per file (LPS), int16 with a
     rescale slope, as a scanner writes it. Returns the series UID."""
     lps = np.diag([-1.0, -1.0, 1.0, 1.0]) @ volume.affine
     di, dj = lps[:3, 0], lps[:3, 1]

@@ -2,8 +2,8 @@
 
 import pytest
 
-from core.errors import SkelError
-from core.io.atomic import atomic_path
+from skel.errors import SkelError
+from skel.io.atomic import atomic_path
 
 
 def test_success_renames_into_place_and_leaves_no_temporary(tmp_path):
@@ -62,8 +62,8 @@ def test_output_gets_the_permissions_of_a_new_file(tmp_path):
 def _big_trial(path, frames=60_000):
     import numpy as np
 
-    from core.io import write_markers
-    from core.types import Markers
+    from skel.io import write_markers
+    from skel.types import Markers
 
     rng = np.random.default_rng(0)
     local = rng.normal(0.0, 40.0, (3, 3))
@@ -89,7 +89,7 @@ def test_a_run_killed_while_writing_leaves_the_old_output(tmp_path, signame):
     segments = [arg for i in range(8) for arg in ("--segment", f"s{i}=A,B,C")]
     # A shell that starts this run in the background without job control gives it SIGINT
     # ignored, and Python keeps an ignored SIGINT: give the child the default disposition.
-    proc = subprocess.Popen([sys.executable, "-m", "core.cli", "correct", str(trial),
+    proc = subprocess.Popen([sys.executable, "-m", "skel.cli", "correct", str(trial),
                              *segments, "--out", str(out), "--overwrite"],
                             stderr=subprocess.PIPE, text=True,
                             preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL))

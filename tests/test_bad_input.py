@@ -1,4 +1,4 @@
-"""The bad-input corpus (core.synth.bad_inputs) through the `skel` command line.
+"""The bad-input corpus (bad_inputs) through the `skel` command line.
 
 Every case must end with exit status 2 and one line on stderr, ``skel: error: ...``, naming the
 file or argument and saying what was expected; no traceback (unless --debug), and nothing new
@@ -10,9 +10,9 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from core.cli import main
-from core.errors import SkelError
-from core.synth.bad_inputs import CASES
+from skel.cli import main
+from skel.errors import SkelError
+from bad_inputs import CASES
 
 
 def _files(folder):
@@ -53,8 +53,8 @@ def test_an_existing_output_is_kept_byte_for_byte(tmp_path, capsys):
 
 def test_a_header_larger_than_memory_is_refused_before_reading(tmp_path, monkeypatch):
     """The memory check: a consistent file whose voxels would not fit this machine."""
-    from core.io import nifti, read_volume, write_volume
-    from core.types import Volume
+    from skel.io import nifti, read_volume, write_volume
+    from skel.types import Volume
 
     path = tmp_path / "big.nii"
     write_volume(path, Volume(np.zeros((16, 16, 16), np.float32), np.eye(4)))
@@ -64,8 +64,8 @@ def test_a_header_larger_than_memory_is_refused_before_reading(tmp_path, monkeyp
 
 
 def test_seeds_outside_the_volume_are_an_error_naming_them():
-    from core.mri.segment import grow_region
-    from core.types import Volume
+    from skel.mri.segment import grow_region
+    from skel.types import Volume
 
     volume = Volume(np.random.default_rng(0).normal(size=(10, 10, 10)), np.eye(4))
     with pytest.raises(SkelError, match="seed"):
@@ -74,8 +74,8 @@ def test_seeds_outside_the_volume_are_an_error_naming_them():
 
 def test_gaps_and_a_coplanar_cluster_are_not_errors(tmp_path, capsys):
     """What is not bad input must still work: NaN gaps in some frames, markers in one plane."""
-    from core.io import write_markers
-    from core.types import Markers
+    from skel.io import write_markers
+    from skel.types import Markers
 
     rng = np.random.default_rng(4)
     local = np.c_[rng.normal(0, 40, (5, 2)), np.zeros(5)]          # coplanar cluster

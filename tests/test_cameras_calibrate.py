@@ -5,10 +5,10 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from core.cameras.calibrate import calibrate_rig, detect, parse_board
-from core.errors import SkelError
-from core.geometry import rotation_angle_deg
-from core.synth.cameras import BoardSpec, board_images, board_poses, rig
+from skel.cameras.calibrate import calibrate_rig, detect, parse_board
+from skel.errors import SkelError
+from skel.geometry import rotation_angle_deg
+from skel.synth.cameras import BoardSpec, board_images, board_poses, rig
 
 BOARD = "checkerboard:9x6:60"
 

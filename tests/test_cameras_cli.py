@@ -6,10 +6,10 @@ import cv2
 import numpy as np
 import pytest
 
-from core.cameras.rig import read_rig, write_rig
-from core.cli import main
-from core.geometry import rotation_angle_deg
-from core.synth.cameras import BoardSpec, board_images, board_poses, rig, shoe_tracks
+from skel.cameras.rig import read_rig, write_rig
+from skel.cli import main
+from skel.geometry import rotation_angle_deg
+from skel.synth.cameras import BoardSpec, board_images, board_poses, rig, shoe_tracks
 
 BOARD = "checkerboard:9x6:60"
 

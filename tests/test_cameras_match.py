@@ -5,9 +5,9 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from core.cameras.match import match_quality, match_tracks, reorder
-from core.cameras.triangulate import triangulate
-from core.synth.cameras import rig, shoe_tracks
+from skel.cameras.match import match_quality, match_tracks, reorder
+from skel.cameras.triangulate import triangulate
+from skel.synth.cameras import rig, shoe_tracks
 
 
 @pytest.fixture(scope="module")
@@ -52,7 +52,7 @@ def test_a_track_with_no_partner_is_left_out(cameras):
 
 
 def test_patch_ncc_prefers_the_same_texture():
-    from core.cameras.match import patch_ncc_cost
+    from skel.cameras.match import patch_ncc_cost
 
     rng = np.random.default_rng(5)
     texture = (rng.random((120, 160)) * 255).astype(np.uint8)
@@ -69,7 +69,7 @@ def test_patch_ncc_prefers_the_same_texture():
 def test_match_quality_with_a_different_subset_per_camera():
     """Cameras tracking different points (padding -1): a perfect matching scores 1 / 1, a
     matching with one wrong pair loses precision, one missing pair loses recall."""
-    from core.cameras.match import match_quality
+    from skel.cameras.match import match_quality
 
     order = np.array([[0, 1, 2, 3, -1], [4, 3, 1, 2, 0]])        # camera 1 also sees point 4
     visible = np.ones((2, 30, 5), bool)

@@ -5,9 +5,9 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from core.cameras.rig import Camera, read_rig, write_rig
-from core.errors import SkelError
-from core.synth.cameras import rig
+from skel.cameras.rig import Camera, read_rig, write_rig
+from skel.errors import SkelError
+from skel.synth.cameras import rig
 
 POSE2SIM = """\
 [cam_01]
@@ -101,8 +101,8 @@ def test_projection_matches_the_opencv_model():
 def test_blender_camera_projects_as_the_opencv_camera():
     """Blender's pinhole (look down -Z, +Y up, shift in units of the width, image from the
     corner) lands every point where `Camera.project` does (pixel centres at integers)."""
-    from core.cameras.rig import blender_camera
-    from core.synth.rig_video import studio_rig
+    from skel.cameras.rig import blender_camera
+    from skel.synth.rig_video import studio_rig
 
     rng = np.random.default_rng(4)
     for cam in studio_rig(3, seed=2):
@@ -117,9 +117,9 @@ def test_blender_camera_projects_as_the_opencv_camera():
 
 
 def test_blender_camera_refuses_what_blender_cannot_render():
-    from core.cameras.rig import blender_camera
-    from core.errors import SkelError
-    from core.synth.cameras import rig
+    from skel.cameras.rig import blender_camera
+    from skel.errors import SkelError
+    from skel.synth.cameras import rig
 
     with pytest.raises(SkelError, match="no distortion"):
         blender_camera(rig(1, seed=0)[0])            # with lens distortion

@@ -6,9 +6,9 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from core.cameras.triangulate import triangulate
-from core.errors import SkelError
-from core.synth.cameras import rig, shoe_tracks
+from skel.cameras.triangulate import triangulate
+from skel.errors import SkelError
+from skel.synth.cameras import rig, shoe_tracks
 
 
 @pytest.fixture(scope="module")

@@ -7,7 +7,7 @@ import sys
 import numpy as np
 import pytest
 
-from core.cli import main
+from skel.cli import main
 
 C3D_FILES = ["pyomeca_markers_analogs.c3d", "kinematics_basket_sprint.c3d",
              "kinematics_racing_static.c3d", "kinematics_racing_propulsion.c3d",
@@ -40,8 +40,8 @@ def test_info_on_c3d_matches_the_file_header(capsys, data_dir, name):
 
 
 def test_info_counts_gaps_of_a_marker(capsys, tmp_path):
-    from core.io import write_markers
-    from core.types import Markers
+    from skel.io import write_markers
+    from skel.types import Markers
 
     xyz = np.ones((10, 2, 3))
     xyz[2:4, 0] = np.nan
@@ -66,8 +66,8 @@ def test_info_on_the_dicom_folder(capsys, data_dir):
 
 
 def test_info_on_a_mesh(capsys, tmp_path):
-    from core.io import write_mesh
-    from core.types import Mesh
+    from skel.io import write_mesh
+    from skel.types import Mesh
 
     vertices = np.array([[0, 0, 0], [10, 0, 0], [0, 20, 0], [0, 0, 30.0]])
     faces = np.array([[0, 2, 1], [0, 1, 3], [0, 3, 2], [1, 2, 3]])
@@ -80,7 +80,7 @@ def test_info_on_a_mesh(capsys, tmp_path):
 def test_bad_input_exits_2_with_one_line_naming_the_file(tmp_path):
     bad = tmp_path / "broken.c3d"
     bad.write_bytes(b"\x00" * 100)
-    result = subprocess.run([sys.executable, "-m", "core.cli", "info", str(bad)],
+    result = subprocess.run([sys.executable, "-m", "skel.cli", "info", str(bad)],
                             capture_output=True, text=True)
     assert result.returncode == 2
     lines = result.stderr.strip().splitlines()
@@ -89,7 +89,7 @@ def test_bad_input_exits_2_with_one_line_naming_the_file(tmp_path):
 
 
 def test_debug_shows_the_traceback(tmp_path):
-    result = subprocess.run([sys.executable, "-m", "core.cli", "--debug", "info",
+    result = subprocess.run([sys.executable, "-m", "skel.cli", "--debug", "info",
                              str(tmp_path / "missing.trc")], capture_output=True, text=True)
     assert result.returncode != 0 and "Traceback" in result.stderr
 

@@ -3,10 +3,10 @@
 import numpy as np
 import pytest
 
-from core.cli import main
-from core.geometry import invert_transform
-from core.io import write_markers
-from core.synth.markers import knee_flexion
+from skel.cli import main
+from skel.geometry import invert_transform
+from skel.io import write_markers
+from skel.synth.markers import knee_flexion
 
 THIGH = ",".join(f"thigh_{i}" for i in range(1, 9))
 SHANK = ",".join(f"shank_{i}" for i in range(1, 9))
@@ -52,7 +52,7 @@ def test_frames_with_too_few_markers_are_nan_with_a_warning(tmp_path, trial, cap
     path, truth = trial
     xyz = truth.markers.xyz.copy()
     xyz[10:15, :6] = np.nan  # only 2 thigh markers left in frames 10-14
-    from core.types import Markers
+    from skel.types import Markers
 
     gappy = tmp_path / "gappy.trc"
     write_markers(gappy, Markers(truth.markers.names, truth.markers.time, xyz))

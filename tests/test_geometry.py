@@ -1,12 +1,12 @@
-"""The rigid fit and transform helpers of core.geometry."""
+"""The rigid fit and transform helpers of skel.geometry."""
 
 import numpy as np
 import pytest
 from hypothesis import given, settings, strategies as st
 from scipy.spatial.transform import Rotation
 
-from core.errors import SkelError
-from core.geometry import (fit_rigid, invert_transform, make_transform, quaternion_from_rotation,
+from skel.errors import SkelError
+from skel.geometry import (fit_rigid, invert_transform, make_transform, quaternion_from_rotation,
                            rotation_angle_deg, rotation_from_quaternion, transform_points)
 
 
@@ -171,7 +171,7 @@ def test_fit_rigid_small_cluster_far_from_the_origin():
 
 def test_blocks_of_frames_give_the_one_pass_result():
     # fit_rigid works through long inputs in blocks (for the cache); the answer must not change.
-    from core.geometry import _CHUNK, _fit_rigid_frames
+    from skel.geometry import _CHUNK, _fit_rigid_frames
 
     rng = np.random.default_rng(5)
     n, m = _CHUNK * 2 + 17, 6
@@ -201,7 +201,7 @@ def test_rms_equals_the_residuals_of_the_fit(sigma):
 
 
 def test_nearest_rotation_is_the_polar_factor():
-    from core.geometry import nearest_rotation
+    from skel.geometry import nearest_rotation
 
     R = Rotation.from_rotvec([0.3, -0.2, 0.9]).as_matrix()
     S = np.array([[1.1, 0.05, 0.0], [0.05, 0.95, 0.02], [0.0, 0.02, 1.04]])   # SPD stretch

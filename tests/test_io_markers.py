@@ -8,9 +8,9 @@ import warnings
 import numpy as np
 import pytest
 
-from core.errors import SkelError
-from core.io import read, read_markers, write_markers
-from core.types import Markers
+from skel.errors import SkelError
+from skel.io import read, read_markers, write_markers
+from skel.types import Markers
 
 ezc3d = pytest.importorskip("ezc3d")
 

@@ -9,11 +9,11 @@ import sys
 import numpy as np
 import pytest
 
-import core.io
-from core.errors import SkelError
-from core.io import (SUPPORTED_SUFFIXES, read, read_markers, read_mesh, read_npz, write,
+import skel.io
+from skel.errors import SkelError
+from skel.io import (SUPPORTED_SUFFIXES, read, read_markers, read_mesh, read_npz, write,
                      write_markers, write_mesh, write_npz, write_volume)
-from core.types import Markers, Mesh, Poses, Shapes, Tracks, Volume
+from skel.types import Markers, Mesh, Poses, Shapes, Tracks, Volume
 
 trimesh = pytest.importorskip("trimesh")
 
@@ -216,10 +216,10 @@ def test_read_dispatches_on_suffix_case_insensitively(tmp_path):
 
 
 def test_importing_core_io_loads_no_heavy_library():
-    code = ("import sys, core.io\n"
+    code = ("import sys, skel.io\n"
             "heavy = [m for m in ('ezc3d', 'nibabel', 'pydicom', 'trimesh') if m in sys.modules]\n"
             "assert not heavy, heavy")
-    root = pathlib.Path(core.io.__file__).parents[2]
+    root = pathlib.Path(skel.io.__file__).parents[2]
     subprocess.run([sys.executable, "-c", code], check=True, cwd=root)
 
 

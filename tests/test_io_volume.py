@@ -7,9 +7,9 @@ import gzip
 import numpy as np
 import pytest
 
-from core.errors import SkelError
-from core.io import read, read_volume, write_volume
-from core.types import Volume
+from skel.errors import SkelError
+from skel.io import read, read_volume, write_volume
+from skel.types import Volume
 from dicom_series import write_series
 
 nib = pytest.importorskip("nibabel")

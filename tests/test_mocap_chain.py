@@ -1,15 +1,15 @@
-"""Anatomical frames and the Table 1 chain of core.mocap (anatomy.py, chain.py)."""
+"""Anatomical frames and the Table 1 chain of skel.mocap (anatomy.py, chain.py)."""
 
 import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
 
-from core.errors import SkelError
-from core.geometry import invert_transform, make_transform, transform_points
-from core.mocap.anatomy import femur_frame, tibia_frame
-from core.mocap.chain import (LINKS, SegmentChain, build_segment_chain, read_mri_markers_csv)
-from core.synth.markers import THIGH_LENGTH_MM, gait
-from core.types import Markers
+from skel.errors import SkelError
+from skel.geometry import invert_transform, make_transform, transform_points
+from skel.mocap.anatomy import femur_frame, tibia_frame
+from skel.mocap.chain import (LINKS, SegmentChain, build_segment_chain, read_mri_markers_csv)
+from skel.synth.markers import THIGH_LENGTH_MM, gait
+from skel.types import Markers
 
 
 def random_pose(rng, spread=500.0):
@@ -29,7 +29,7 @@ def assert_rigid(T, atol=1e-9):
 def principal_frame(points):
     """A cluster frame (centre of mass, principal axes) with signs fixed by the shape itself.
 
-    A stand-in for the cluster-frame code of core.mocap: any frame rigidly tied to the markers
+    A stand-in for the cluster-frame code of skel.mocap: any frame rigidly tied to the markers
     will do for the chain.
     """
     points = np.asarray(points, dtype=float)

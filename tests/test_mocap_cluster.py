@@ -11,15 +11,15 @@ import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
 
-from core.errors import SkelError
-from core.geometry import make_transform, transform_points
-from core.mocap.cluster import ClusterFrames, cluster_frames, principal_frame
-from core.mocap.rigid import rigid_poses
+from skel.errors import SkelError
+from skel.geometry import make_transform, transform_points
+from skel.mocap.cluster import ClusterFrames, cluster_frames, principal_frame
+from skel.mocap.rigid import rigid_poses
 
 TOL = 1e-9
 
 
-from core.synth.clusters import limb_cluster, smooth_motion  # noqa: E402
+from skel.synth.clusters import limb_cluster, smooth_motion  # noqa: E402
 
 
 # --- cluster frames -----------------------------------------------------------------------------

@@ -1,4 +1,4 @@
-"""Thigh and shank together with a knee model (core.mocap.global_fit, `skel correct --method
+"""Thigh and shank together with a knee model (skel.mocap.global_fit, `skel correct --method
 global`).
 
 Ground truth: a thigh moved smoothly and a shank hanging from it at an exact hinge knee; marker
@@ -12,19 +12,19 @@ import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
 
-from core.cli import main
-from core.errors import SkelError
-from core.geometry import invert_transform, make_transform, rotation_angle_deg
-from core.io import write_markers
-from core.mocap.correct import bone_poses
-from core.mocap.global_fit import (
+from skel.cli import main
+from skel.errors import SkelError
+from skel.geometry import invert_transform, make_transform, rotation_angle_deg
+from skel.io import write_markers
+from skel.mocap.correct import bone_poses
+from skel.mocap.global_fit import (
     SIGMA_KNEE_MM,
     SIGMA_MM,
     global_poses,
     jacobian_sparsity,
 )
-from core.synth.clusters import smooth_motion
-from core.types import Markers
+from skel.synth.clusters import smooth_motion
+from skel.types import Markers
 
 KNEE_IN_THIGH = np.array([0.0, -420.0, 0.0])   # mm; the shank frame's origin is the knee
 
@@ -114,8 +114,8 @@ def test_jacobian_is_block_diagonal_so_the_work_grows_linearly_with_frames():
 
 
 def test_the_stated_sparsity_holds_for_the_real_residuals():
-    from core.mocap.global_fit import _Problem, _segment
-    from core.mocap.joint import calibrate_joint
+    from skel.mocap.global_fit import _Problem, _segment
+    from skel.mocap.joint import calibrate_joint
 
     xyz_t, xyz_s, _, _ = hinge_trial(n=5, slide_mm=5.0)
     xyz_t, xyz_s = xyz_t[:5], xyz_s[:5]

@@ -1,4 +1,4 @@
-"""Interval deformation (core.mocap.interval; paper eq. 2-8) against known bone motion.
+"""Interval deformation (skel.mocap.interval; paper eq. 2-8) against known bone motion.
 
 Each test builds its own ground truth: a bone moving through a large rotation, a cluster of 8 skin
 markers, and skin artefact that the chosen functional form can represent exactly (every marker
@@ -17,11 +17,11 @@ import pytest
 from numpy.polynomial import legendre
 from scipy.spatial.transform import Rotation
 
-from core.errors import SkelError
-from core.geometry import (fit_rigid, invert_transform, make_transform, rotation_angle_deg,
+from skel.errors import SkelError
+from skel.geometry import (fit_rigid, invert_transform, make_transform, rotation_angle_deg,
                            transform_points)
-from core.mocap.cluster import cluster_frames, principal_frame
-from core.mocap.interval import interval_poses
+from skel.mocap.cluster import cluster_frames, principal_frame
+from skel.mocap.interval import interval_poses
 
 RATE_HZ = 100.0
 
@@ -330,10 +330,10 @@ def test_reference_frame_must_see_all_markers():
 
 @pytest.mark.parametrize("common_fraction", [0.0, 0.4])
 def test_the_generators_own_artefact_modes_recover_the_bone_exactly(common_fraction):
-    # On core.synth's gait trial (sliding, muscle bulge and a common-mode part tied to flexion),
+    # On skel.synth's gait trial (sliding, muscle bulge and a common-mode part tied to flexion),
     # noise-free, the true temporal modes of the artefact as the basis: eq. 8 is zero at the true
     # bone motion and the optimiser finds it, so no bug hides behind the bench's misses.
-    from core.synth.markers import artefact_modes, gait
+    from skel.synth.markers import artefact_modes, gait
 
     trial = gait(seed=3, artefact_mm=15.0, noise_mm=0.0, jiggle_mm=0.0,
                  common_fraction=common_fraction)

@@ -12,10 +12,10 @@ import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
 
-from core.errors import SkelError
-from core.geometry import make_transform
-from core.mocap.joint import calibrate_joint, sara_axis, score_centre
-from core.synth.clusters import smooth_motion
+from skel.errors import SkelError
+from skel.geometry import make_transform
+from skel.mocap.joint import calibrate_joint, sara_axis, score_centre
+from skel.synth.clusters import smooth_motion
 
 C_A = np.array([10.0, -420.0, 5.0])      # knee centre in the thigh frame, mm
 C_B = np.array([-3.0, 8.0, 2.0])         # and in the shank frame

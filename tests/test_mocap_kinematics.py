@@ -1,13 +1,13 @@
-"""Grood & Suntay knee kinematics of core.mocap.kinematics."""
+"""Grood & Suntay knee kinematics of skel.mocap.kinematics."""
 
 import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
 
-from core.errors import SkelError
-from core.geometry import make_transform
-from core.mocap.kinematics import axes_matrix, jcs_transform, knee_angles
-from core.types import Poses
+from skel.errors import SkelError
+from skel.geometry import make_transform
+from skel.mocap.kinematics import axes_matrix, jcs_transform, knee_angles
+from skel.types import Poses
 
 SIGNS = {"right": np.array([-1.0, 1.0, 1.0]), "left": np.array([-1.0, -1.0, -1.0])}
 

@@ -11,15 +11,15 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from core.errors import SkelError
-from core.geometry import rotation_angle_deg, transform_points
-from core.mocap.cluster import cluster_frames, principal_frame
-from core.mocap.pct import pct_poses
-from core.mocap.rigid import rigid_poses
+from skel.errors import SkelError
+from skel.geometry import rotation_angle_deg, transform_points
+from skel.mocap.cluster import cluster_frames, principal_frame
+from skel.mocap.pct import pct_poses
+from skel.mocap.rigid import rigid_poses
 
 
 
-from core.synth.clusters import limb_cluster, smooth_motion
+from skel.synth.clusters import limb_cluster, smooth_motion
 
 
 

@@ -1,12 +1,12 @@
-"""Affine pre-alignment by intensity least squares (core.mri.affine)."""
+"""Affine pre-alignment by intensity least squares (skel.mri.affine)."""
 
 import numpy as np
 from scipy import ndimage
 from scipy.spatial.transform import Rotation
 
-from core.mri.affine import register_affine
-from core.mri.elastic import resample
-from core.types import Volume
+from skel.mri.affine import register_affine
+from skel.mri.elastic import resample
+from skel.types import Volume
 
 
 def phantom(rng):
@@ -47,7 +47,7 @@ def test_recovers_a_known_affine_within_a_fraction_of_a_voxel():
 
 def test_the_mirror_image_of_the_other_side_fits_better():
     """A left knee given as template for a right one: its mirror has the lower cost."""
-    from core.mri.affine import mirrored
+    from skel.mri.affine import mirrored
 
     fixed, _ = phantom(np.random.default_rng(1))
     other_side = mirrored(fixed)

@@ -1,11 +1,11 @@
-"""Cartilage outer surface by the Gaussian prior on edges along normals (core.mri.cartilage)."""
+"""Cartilage outer surface by the Gaussian prior on edges along normals (skel.mri.cartilage)."""
 
 import numpy as np
 import pytest
 
-from core.errors import SkelError
-from core.mri.cartilage import find_outer_surface, shell_mask, thickness_summary
-from core.types import Volume
+from skel.errors import SkelError
+from skel.mri.cartilage import find_outer_surface, shell_mask, thickness_summary
+from skel.types import Volume
 
 SPACING = np.array([0.4, 0.4, 0.6])
 

@@ -12,10 +12,10 @@ import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
 
-from core.errors import SkelError
-from core.mri.elastic import (Deformation, jacobian_determinant, register_elastic, resample,
+from skel.errors import SkelError
+from skel.mri.elastic import (Deformation, jacobian_determinant, register_elastic, resample,
                               warp_normals, warp_points, warp_volume)
-from core.types import Volume
+from skel.types import Volume
 
 SPACING_MM = np.array([1.2, 0.8, 0.8])
 SHAPE = (40, 48, 48)

@@ -1,13 +1,13 @@
-"""Gadolinium marker detection of core.mri.markers."""
+"""Gadolinium marker detection of skel.mri.markers."""
 
 import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
 
-from core.errors import SkelError
-from core.mri.markers import MarkerDetection, detect_markers, find_markers
-from core.synth.mri import knee_phantom
-from core.types import Volume
+from skel.errors import SkelError
+from skel.mri.markers import MarkerDetection, detect_markers, find_markers
+from skel.synth.mri import knee_phantom
+from skel.types import Volume
 
 
 def oblique_affine(spacing, angles_deg=(10.0, -20.0, 30.0), origin=(-20.0, 15.0, 5.0)):

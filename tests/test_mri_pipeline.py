@@ -5,12 +5,12 @@ import json
 import numpy as np
 import pytest
 
-from core.cli import main
-from core.errors import SkelError
-from core.io import write_volume
-from core.pipeline.mri import check_inputs, segment_knee, write_outputs
-from core.synth.mri import knee_phantom
-from core.types import Volume
+from skel.cli import main
+from skel.errors import SkelError
+from skel.io import write_volume
+from skel.pipeline.mri import check_inputs, segment_knee, write_outputs
+from skel.synth.mri import knee_phantom
+from skel.types import Volume
 
 
 @pytest.fixture(scope="module")
@@ -101,7 +101,7 @@ def test_cli_writes_the_folder_and_refuses_bad_input(tmp_path, scans, capsys):
 def test_the_report_section_scores_the_written_outputs(tmp_path, scans, result):
     """The demo's MRI section reads back what write_outputs wrote: its Dice equals the one of
     the in-memory labels, its thickness the pipeline's summary, and its figures are PNGs."""
-    from core.pipeline.study import mri as study_mri
+    from skel_study.study import mri as study_mri
 
     subject, _ = scans
     folder = tmp_path / "knee_mri"
@@ -121,7 +121,7 @@ def test_the_report_section_scores_the_written_outputs(tmp_path, scans, result):
 
 
 def test_the_real_knee_section_says_when_its_data_is_absent(tmp_path):
-    from core.pipeline.study import mri as study_mri
+    from skel_study.study import mri as study_mri
 
     s = study_mri.real_dess(tmp_path, data_root=tmp_path / "nowhere")
     assert s["text"].startswith("Not run:") and "dicom_echo1" in s["text"]

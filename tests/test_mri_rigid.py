@@ -22,8 +22,8 @@ from scipy.spatial import cKDTree
 from scipy.spatial.transform import Rotation
 from skimage.measure import marching_cubes
 
-from core.errors import SkelError
-from core.mri.rigid import (RigidFit, initial_alignment, moment_starts, point_to_plane,
+from skel.errors import SkelError
+from skel.mri.rigid import (RigidFit, initial_alignment, moment_starts, point_to_plane,
                             register_rigid, surface_points)
 
 SHAFT_RADIUS_MM = 8.0

@@ -1,12 +1,12 @@
-"""Seeded region growing and meshing (core.mri.segment, core.mri.surface)."""
+"""Seeded region growing and meshing (skel.mri.segment, skel.mri.surface)."""
 
 import numpy as np
 import pytest
 
-from core.errors import SkelError
-from core.mri.segment import grow_region
-from core.mri.surface import mask_volume_mm3, mesh_from_mask
-from core.types import Volume
+from skel.errors import SkelError
+from skel.mri.segment import grow_region
+from skel.mri.surface import mask_volume_mm3, mesh_from_mask
+from skel.types import Volume
 
 #: An anisotropic, rotated grid with a reversed axis (negative determinant), as scanners give.
 SPACING = np.array([0.7, 0.5, 1.3])
@@ -108,7 +108,7 @@ def test_empty_mask_is_refused():
 def test_fill_holes_is_scipys():
     from scipy import ndimage
 
-    from core.mri.segment import fill_holes
+    from skel.mri.segment import fill_holes
 
     rng = np.random.default_rng(3)
     mask = ndimage.binary_opening(rng.random((30, 40, 20)) < 0.6)

@@ -1,13 +1,13 @@
-"""Dai, Li & He's prior-free block-matrix method (core.nrsfm.bmm)."""
+"""Dai, Li & He's prior-free block-matrix method (skel.nrsfm.bmm)."""
 
 import numpy as np
 import pytest
 import scipy.io
 from scipy.spatial.transform import Rotation
 
-from core.errors import SkelError
-from core.nrsfm.bmm import bmm, max_basis
-from core.nrsfm.metrics import shape_error, stacked_to_points
+from skel.errors import SkelError
+from skel.nrsfm.bmm import bmm, max_basis
+from skel.nrsfm.metrics import shape_error, stacked_to_points
 
 #: Published error of Dai et al. on drink (K = 12), by the comment in their released code.
 DRINK_PUBLISHED = 0.0266
@@ -190,8 +190,8 @@ def test_auto_candidates_stop_at_the_determined_k(data_dir):
     """On yoga (307 frames) the largest determined K is 11 and it reconstructs well (at K = 12
     the depth is lost, 0.46, the reason for the bound); `skel nrsfm --basis auto` compares only
     K <= 11 with BMM (Bregler's rotation step has no such count)."""
-    from core.pipeline.nrsfm import candidate_ks
-    from core.types import Tracks
+    from skel.pipeline.nrsfm import candidate_ks
+    from skel.types import Tracks
 
     data = scipy.io.loadmat(data_dir / "nrsfm" / "yoga.mat")
     W, truth = data["W"], stacked_to_points(data["S"])
@@ -205,7 +205,7 @@ def test_auto_candidates_stop_at_the_determined_k(data_dir):
 def test_a_camera_that_sees_nothing_in_some_frames_is_no_error():
     """Two cameras; the second sees no point in frames 5-9 (its normal equations there are
     empty): the fit runs and fits the images as well as with every entry seen."""
-    from core.synth.nrsfm import scene as make_scene
+    from skel.synth.nrsfm import scene as make_scene
 
     sc = make_scene("torso", frames=40, points=30, cameras=2, noise_px=0.0, seed=3)
     visible = np.array(sc.visible)

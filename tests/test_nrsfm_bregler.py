@@ -1,4 +1,4 @@
-"""Bregler 2000 factorisation with one camera or a fixed rig (core.nrsfm.bregler; eq. 9-14)."""
+"""Bregler 2000 factorisation with one camera or a fixed rig (skel.nrsfm.bregler; eq. 9-14)."""
 
 from __future__ import annotations
 
@@ -6,9 +6,9 @@ import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
 
-from core.errors import SkelError
-from core.nrsfm.bregler import bregler
-from core.nrsfm.metrics import shape_error
+from skel.errors import SkelError
+from skel.nrsfm.bregler import bregler
+from skel.nrsfm.metrics import shape_error
 
 
 def make(k=2, frames=120, points=30, cameras=1, seed=0, noise=0.0, scale=100.0):
@@ -126,7 +126,7 @@ def _scene_error(result, truth):
 def test_the_table_2_trend_on_the_synthetic_torso():
     # The paper's Table 2: the error falls as K approaches the true K (4 for the torso), far
     # below a rigid fit; a second camera of the rig helps where one camera's K is too small.
-    from core.synth.nrsfm import scene
+    from skel.synth.nrsfm import scene
 
     one = scene("torso", cameras=1, noise_px=0.5, frames=100, seed=0)
     two = scene("torso", cameras=2, noise_px=0.5, frames=100, seed=0)

@@ -5,8 +5,8 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from core.cli import main
-from core.synth.nrsfm import scene
+from skel.cli import main
+from skel.synth.nrsfm import scene
 
 
 @pytest.fixture(scope="module")
@@ -39,7 +39,7 @@ def test_writes_shapes_that_reproject_onto_the_tracks(tmp_path, shoe, capsys):
 
 
 def test_reads_a_skel_tracks_container(tmp_path, shoe, capsys):
-    from core.io.npz import write_npz
+    from skel.io.npz import write_npz
 
     tracks = tmp_path / "tracks.npz"
     write_npz(tracks, shoe.tracks)

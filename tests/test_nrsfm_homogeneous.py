@@ -1,14 +1,14 @@
-"""Homogeneous factorisation of calibrated 3D markers (core.nrsfm.homogeneous, eq. 15-21)."""
+"""Homogeneous factorisation of calibrated 3D markers (skel.nrsfm.homogeneous, eq. 15-21)."""
 
 import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
 
-from core.errors import SkelError
-from core.geometry import make_transform, transform_points
-from core.nrsfm.homogeneous import (HomogeneousResult, homogeneous_factorization, rebase,
+from skel.errors import SkelError
+from skel.geometry import make_transform, transform_points
+from skel.nrsfm.homogeneous import (HomogeneousResult, homogeneous_factorization, rebase,
                                     to_shapes)
-from core.types import Poses, Shapes
+from skel.types import Poses, Shapes
 
 
 def generate(rng, n, p, k, *, sigma=0.0, spread=50.0, amp=5.0, rotation_free=True):
@@ -43,7 +43,7 @@ def generate(rng, n, p, k, *, sigma=0.0, spread=50.0, amp=5.0, rotation_free=Tru
 
 def mode_rotation_rad(result):
     """|J^-1 C_k| per mode: the infinitesimal rotation of the average shape in each mode."""
-    from core.nrsfm.homogeneous import _mode_rotation
+    from skel.nrsfm.homogeneous import _mode_rotation
     centred = result.basis[0] - result.basis[0].mean(axis=0)
     inertia = np.sum(centred**2) * np.eye(3) - centred.T @ centred
     C = _mode_rotation(result.coeffs[:, 1:], result.basis)
@@ -131,7 +131,7 @@ def test_k3_noise_free_reconstructs_exactly(init):
 
 
 def test_generator_modes_are_rotation_free():
-    from core.nrsfm.homogeneous import _mode_rotation
+    from skel.nrsfm.homogeneous import _mode_rotation
     rng = np.random.default_rng(11)
     xyz, T, exact, basis = generate(rng, 50, 10, 3)
     coeffs = np.concatenate([np.ones((50, 1)), np.zeros((50, 2))], axis=1)

@@ -1,4 +1,4 @@
-"""The standard NRSfM error (core.nrsfm.metrics): the published numbers and its invariances."""
+"""The standard NRSfM error (skel.nrsfm.metrics): the published numbers and its invariances."""
 
 from __future__ import annotations
 
@@ -7,8 +7,8 @@ import pytest
 from scipy.io import loadmat
 from scipy.spatial.transform import Rotation
 
-from core.errors import SkelError
-from core.nrsfm.metrics import points_to_stacked, shape_error, stacked_to_points
+from skel.errors import SkelError
+from skel.nrsfm.metrics import points_to_stacked, shape_error, stacked_to_points
 
 
 @pytest.mark.parametrize("name, published", [("drink", 0.0250), ("pickup", 0.2369),

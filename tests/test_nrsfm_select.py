@@ -1,14 +1,14 @@
-"""Choosing K by held-out prediction (core.nrsfm.select)."""
+"""Choosing K by held-out prediction (skel.nrsfm.select)."""
 
 from __future__ import annotations
 
 import numpy as np
 import pytest
 
-from core.errors import SkelError
-from core.nrsfm.bregler import bregler
-from core.nrsfm.select import choose_k
-from core.synth.nrsfm import scene
+from skel.errors import SkelError
+from skel.nrsfm.bregler import bregler
+from skel.nrsfm.select import choose_k
+from skel.synth.nrsfm import scene
 
 
 def fit(uv, visible, k):

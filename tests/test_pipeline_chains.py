@@ -1,15 +1,15 @@
-"""core.pipeline.chains and core.pipeline.shapes: what the Blender add-on draws, without Blender."""
+"""skel.pipeline.chains, skel.pipeline.shapes and the samples of skel.synth.samples: what the Blender add-on draws, without Blender."""
 
 from __future__ import annotations
 
 import numpy as np
 import pytest
 
-from core.errors import SkelError
-from core.pipeline.chains import (CHAIN_METHODS, knee_flexion_steps, knee_flexion_study,
-                                  read_study, write_study)
-from core.pipeline.shapes import align_to, read_shapes, write_shapes_npz
-from core.types import Shapes
+from skel.errors import SkelError
+from skel.pipeline.chains import CHAIN_METHODS, read_study, write_study
+from skel.pipeline.shapes import align_to, read_shapes, write_shapes_npz
+from skel.synth.samples import knee_flexion_steps, knee_flexion_study
+from skel.types import Shapes
 
 
 @pytest.fixture(scope="module")

@@ -8,8 +8,8 @@ import pytest
 from hypothesis import HealthCheck, given, settings, strategies as st
 from scipy.spatial.transform import Rotation
 
-from core.errors import SkelError
-from core.geometry import fit_rigid, invert_transform, make_transform, transform_points
+from skel.errors import SkelError
+from skel.geometry import fit_rigid, invert_transform, make_transform, transform_points
 
 seeds = st.integers(min_value=0, max_value=2**32 - 1)
 
@@ -61,7 +61,7 @@ def test_fit_rigid_is_invariant_to_rigid_motion_of_the_model(seed, m):
 @given(seed=seeds, method=st.sampled_from(["rigid", "pct"]))
 def test_bone_poses_move_with_the_lab(seed, method):
     """The whole trial moved by a rigid G (another lab origin): every bone pose is G T."""
-    from core.mocap.correct import bone_poses
+    from skel.mocap.correct import bone_poses
 
     rng = np.random.default_rng(seed)
     while True:          # principal moments at least 10% apart: the cluster frame is defined
@@ -82,7 +82,7 @@ def test_bone_poses_move_with_the_lab(seed, method):
 @settings(max_examples=8, deadline=None, suppress_health_check=[HealthCheck.too_slow])
 @given(seed=seeds, k=st.integers(1, 2))
 def test_homogeneous_factorisation_recovers_noise_free_shapes_and_moves_with_the_lab(seed, k):
-    from core.nrsfm.homogeneous import homogeneous_factorization
+    from skel.nrsfm.homogeneous import homogeneous_factorization
 
     rng = np.random.default_rng(seed)
     n, p = 40, 10
@@ -117,9 +117,9 @@ def test_homogeneous_factorisation_recovers_noise_free_shapes_and_moves_with_the
 @given(seed=seeds, unit=st.sampled_from(["mm", "cm", "dm", "m", "in"]))
 def test_unit_conversion_is_idempotent(tmp_path, seed, unit):
     """A TRC in any unit reads in mm; writing that (mm) and reading again changes nothing."""
-    from core.io import read_markers, write_markers
-    from core.io.trc import UNITS_TO_MM
-    from core.types import Markers
+    from skel.io import read_markers, write_markers
+    from skel.io.trc import UNITS_TO_MM
+    from skel.types import Markers
 
     rng = np.random.default_rng(seed)
     values = rng.uniform(-2.0, 2.0, (5, 3, 3))
@@ -145,7 +145,7 @@ SUFFIXES = [".c3d", ".trc", ".nii", ".nii.gz", ".npz", ".ply", ".stl", ".obj"]
 
 
 def _read_or_refuse(path):
-    from core.io import read
+    from skel.io import read
 
     try:
         read(path)
@@ -164,8 +164,8 @@ def test_readers_fail_only_with_skel_error_on_random_bytes(tmp_path, data, suffi
 
 def _valid_files(folder):
     """One valid small file per format."""
-    from core.io import write_markers, write_mesh, write_npz, write_volume
-    from core.types import Markers, Mesh, Tracks, Volume
+    from skel.io import write_markers, write_mesh, write_npz, write_volume
+    from skel.types import Markers, Mesh, Tracks, Volume
 
     rng = np.random.default_rng(0)
     markers = Markers(["a", "b", "c"], np.arange(20) / 100.0, rng.normal(0, 50, (20, 3, 3)))

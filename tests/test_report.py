@@ -9,10 +9,10 @@ import re
 import numpy as np
 import pytest
 
-from core.errors import SkelError
-from core.pipeline.report import format_number, stage_table, write_report
-from core.pipeline.stages import Stages, code_digest
-from core.pipeline.study import figure_path, save_figure, section
+from skel.errors import SkelError
+from skel_study.report import format_number, stage_table, write_report
+from skel_study.stages import Stages, code_digest
+from skel_study.study import figure_path, save_figure, section
 
 
 def _figure(out, stem):

@@ -1,4 +1,4 @@
-"""The report's skin-marker sections (core.pipeline.study.markers) at small sizes."""
+"""The report's skin-marker sections (skel_study.study.markers) at small sizes."""
 
 from __future__ import annotations
 
@@ -7,9 +7,9 @@ import json
 import numpy as np
 import pytest
 
-from core.geometry import make_transform
-from core.pipeline.study import markers as M
-from core.synth.markers import gait
+from skel.geometry import make_transform
+from skel_study.study import markers as M
+from skel.synth.markers import gait
 
 PNG = b"\x89PNG\r\n\x1a\n"
 

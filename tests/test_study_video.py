@@ -1,4 +1,4 @@
-"""The study's markerless sections (core.pipeline.study.video) at small sizes, and their scores."""
+"""The study's markerless sections (skel_study.study.video) at small sizes, and their scores."""
 
 from __future__ import annotations
 
@@ -8,9 +8,9 @@ import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
 
-from core.pipeline.study import video as study
-from core.synth.nrsfm import scene
-from core.types import Shapes
+from skel_study.study import video as study
+from skel.synth.nrsfm import scene
+from skel.types import Shapes
 
 PNG = b"\x89PNG\r\n\x1a\n"
 

@@ -1,16 +1,16 @@
-"""The synthetic knee flexion and gait generators of core.synth.markers."""
+"""The synthetic knee flexion and gait generators of skel.synth.markers."""
 
 import itertools
 
 import numpy as np
 import pytest
 
-from core.errors import SkelError
-from core.geometry import fit_rigid, invert_transform, transform_points
-from core.mocap.kinematics import knee_angles
-from core.synth.markers import (SyntheticTrial, gait, gait_knee_flexion, knee_flexion,
+from skel.errors import SkelError
+from skel.geometry import fit_rigid, invert_transform, transform_points
+from skel.mocap.kinematics import knee_angles
+from skel.synth.markers import (SyntheticTrial, gait, gait_knee_flexion, knee_flexion,
                                 knee_flexion_trial, table3_datasets)
-from core.types import Markers
+from skel.types import Markers
 
 
 def bone_frame_displacement(trial, segment):

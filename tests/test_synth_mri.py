@@ -1,13 +1,13 @@
-"""The knee MRI generators of core.synth.mri: protocol phantom and DESS from labels."""
+"""The knee MRI generators of skel.synth.mri: protocol phantom and DESS from labels."""
 
 import numpy as np
 import pytest
 from scipy import ndimage as ndi
 
-from core.errors import SkelError
-from core.io import read_volume
-from core.synth.mri import (DESS_WE, KneePhantom, dess_from_labels, knee_phantom)
-from core.types import Volume
+from skel.errors import SkelError
+from skel.io import read_volume
+from skel.synth.mri import (DESS_WE, KneePhantom, dess_from_labels, knee_phantom)
+from skel.types import Volume
 
 
 @pytest.fixture(scope="module")

@@ -1,4 +1,4 @@
-"""The synthetic non-rigid scenes of core.synth.nrsfm: shoe, torso and face seen by one or two
+"""The synthetic non-rigid scenes of skel.synth.nrsfm: shoe, torso and face seen by one or two
 scaled orthographic cameras."""
 
 import dataclasses
@@ -6,11 +6,11 @@ import dataclasses
 import numpy as np
 import pytest
 
-from core.errors import SkelError
-from core.nrsfm.common import check_tracks, project, to_matrix
-from core.synth.nrsfm import (GRAZING_DEG, K_TRUE, SCENES, NrsfmScene, face, scene, shoe,
+from skel.errors import SkelError
+from skel.nrsfm.common import check_tracks, project, to_matrix
+from skel.synth.nrsfm import (GRAZING_DEG, K_TRUE, SCENES, NrsfmScene, face, scene, shoe,
                               torso)
-from core.types import Shapes
+from skel.types import Shapes
 
 FAST = dict(frames=60)
 

@@ -1,12 +1,12 @@
-"""core.synth.rig_video: the rig scene's mesh, its truth and its cameras agree."""
+"""skel.synth.rig_video: the rig scene's mesh, its truth and its cameras agree."""
 
 from __future__ import annotations
 
 import numpy as np
 import pytest
 
-from core.errors import SkelError
-from core.synth.rig_video import rig_scene, studio_rig
+from skel.errors import SkelError
+from skel.synth.rig_video import rig_scene, studio_rig
 
 
 @pytest.fixture(scope="module")

@@ -8,10 +8,10 @@ import cv2
 import numpy as np
 import pytest
 
-from core.cli import main
-from core.pipeline.nrsfm import read_tracks
-from core.pipeline.track import classify
-from core.synth.video import plane, write_video
+from skel.cli import main
+from skel.pipeline.nrsfm import read_tracks
+from skel.pipeline.track import classify
+from skel.synth.video import plane, write_video
 
 
 @pytest.fixture(scope="module")

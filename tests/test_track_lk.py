@@ -1,13 +1,13 @@
-"""Affine Lucas-Kanade (core.track.lk) on images whose motion is known exactly."""
+"""Affine Lucas-Kanade (skel.track.lk) on images whose motion is known exactly."""
 
 from __future__ import annotations
 
 import numpy as np
 import pytest
 
-from core.errors import SkelError
-from core.synth.video import plane
-from core.track.lk import align, check_points, patch_grid, pyramidal_lk, sample, track_affine
+from skel.errors import SkelError
+from skel.synth.video import plane
+from skel.track.lk import align, check_points, patch_grid, pyramidal_lk, sample, track_affine
 
 
 def _texture(shape, shift=(0.0, 0.0), matrix=None, seed=0):

@@ -1,14 +1,14 @@
-"""Rank-constrained multi-frame flow (core.track.rank) on a plane whose motion has rank 3."""
+"""Rank-constrained multi-frame flow (skel.track.rank) on a plane whose motion has rank 3."""
 
 from __future__ import annotations
 
 import numpy as np
 import pytest
 
-from core.errors import SkelError
-from core.synth.video import plane
-from core.track.lk import pyramidal_lk, track_affine
-from core.track.rank import choose_rank, low_rank_fill, rank_flow
+from skel.errors import SkelError
+from skel.synth.video import plane
+from skel.track.lk import pyramidal_lk, track_affine
+from skel.track.rank import choose_rank, low_rank_fill, rank_flow
 
 
 def _rank_tracks(video, rank=3):

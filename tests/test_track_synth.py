@@ -1,11 +1,11 @@
-"""The synthetic videos of core.synth.video: rasterisation, truth and textures."""
+"""The synthetic videos of skel.synth.video: rasterisation, truth and textures."""
 
 from __future__ import annotations
 
 import numpy as np
 
-from core.pipeline.track import classify
-from core.synth.video import rasterize, video
+from skel.pipeline.track import classify
+from skel.synth.video import rasterize, video
 
 
 def test_rasterize_keeps_the_nearest_triangle_and_exact_barycentric_weights():

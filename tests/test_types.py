@@ -1,11 +1,11 @@
-"""Validation of the data containers of core.types."""
+"""Validation of the data containers of skel.types."""
 
 import numpy as np
 import pytest
 
-from core.errors import SkelError
-from core.geometry import make_transform
-from core.types import Markers, Mesh, Poses, Shapes, Tracks, Volume
+from skel.errors import SkelError
+from skel.geometry import make_transform
+from skel.types import Markers, Mesh, Poses, Shapes, Tracks, Volume
 
 
 def test_markers_hold_copies_that_cannot_be_changed():

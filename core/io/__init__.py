@@ -1,4 +1,4 @@
-"""Skel's file formats: read any supported file into a container of ``core.types``, and write one.
+"""Skel's file formats: read any supported file into a container of ``skel.types``, and write one.
 
 | suffix | container | library |
 | --- | --- | --- |
@@ -8,7 +8,7 @@
 | ``.npz`` | any container | numpy (no pickle) |
 
 Units are converted on reading (lengths to mm, times to seconds). Every problem with an input
-raises :class:`core.errors.SkelError` naming the file. Every writer writes a temporary file beside
+raises :class:`skel.errors.SkelError` naming the file. Every writer writes a temporary file beside
 the target and renames it, and replaces an existing file only with ``overwrite=True``.
 The heavy libraries are imported by the functions that need them.
 """
@@ -97,7 +97,7 @@ def read_volume(path, *, series_uid: str | None = None) -> Volume:
     a Volume written by :func:`write_npz`.
 
     ``series_uid`` picks the DICOM series when the folder holds several. World coordinates are
-    RAS mm; see :func:`core.io.nifti.read_nifti` and :func:`core.io.dicom.read_dicom`.
+    RAS mm; see :func:`skel.io.nifti.read_nifti` and :func:`skel.io.dicom.read_dicom`.
     """
     path = _existing(path)
     suffix = suffix_of(path)
@@ -147,7 +147,7 @@ def read_npz(path):
 
 
 def write_npz(path, obj, *, overwrite: bool = False) -> None:
-    """Write any container of ``core.types`` (Volume, Mesh, Markers, Poses, Tracks, Shapes)."""
+    """Write any container of ``skel.types`` (Volume, Mesh, Markers, Poses, Tracks, Shapes)."""
     from .npz import write_npz as _write
     return _sourced(path, _write, Path(path), obj, overwrite=overwrite)
 

@@ -61,7 +61,7 @@ def _arrays(obj) -> dict:
 
 
 def write_npz(path: Path, obj, *, overwrite: bool = False) -> None:
-    """Write any container of ``core.types`` to ``path`` (an uncompressed ``.npz``)."""
+    """Write any container of ``skel.types`` to ``path`` (an uncompressed ``.npz``)."""
     try:
         arrays = _arrays(obj)
     except SkelError as exc:

@@ -13,7 +13,7 @@ import numpy as np
 from ..errors import SkelError
 
 METHODS = ("rigid", "pct", "pct-mass", "interval", "factor")
-# Estimates two segments together (thigh and shank with a knee model): core.mocap.global_fit.
+# Estimates two segments together (thigh and shank with a knee model): skel.mocap.global_fit.
 PAIR_METHODS = ("global",)
 
 
@@ -70,7 +70,7 @@ def bone_poses(xyz, *, reference, method: str = "rigid", time=None, form: str = 
         raise SkelError(f"expected markers of shape (N, M, 3), got {xyz.shape}", field="xyz")
     if method in PAIR_METHODS:
         raise SkelError(f"{method!r} estimates a thigh and a shank together; call "
-                        "core.mocap.global_fit.global_poses with both clusters", field="method")
+                        "skel.mocap.global_fit.global_poses with both clusters", field="method")
     if method not in METHODS:
         raise SkelError(f"unknown method {method!r}, expected one of {', '.join(METHODS)}",
                         field="method")

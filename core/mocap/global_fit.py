@@ -10,7 +10,7 @@ that can see it (Lu & O'Connor 1999).
 Model
 -----
 Per frame n and segment s in {thigh, shank} the unknown bone pose ``T_s(n)`` is the segment's own
-single-segment estimate ``T0_s(n)`` (any method of `core.mocap.correct`, the "inner" method)
+single-segment estimate ``T0_s(n)`` (any method of `skel.mocap.correct`, the "inner" method)
 moved by a small rigid correction about the cluster centroid ``g_s(n)``::
 
     T_s(n) p = exp([w_s]) (T0_s(n) p - g_s(n)) + g_s(n) + d_s           (w_s rad, d_s mm)
@@ -28,7 +28,7 @@ and the fit minimises, over all frames at once,
   (PCT, interval deformation, factorisation) stays inside and the joint model acts outside.
   Unseen markers weigh 0; ``M_s(n)`` is the number seen.
 * The joint: centre ``c`` and flexion axis ``u`` fixed in both bones, calibrated from the inner
-  poses of the trial itself (`core.mocap.joint.calibrate_joint`, SCoRE + SARA).
+  poses of the trial itself (`skel.mocap.joint.calibrate_joint`, SCoRE + SARA).
 
 Weights (stated, not fitted to any data)
 ----------------------------------------
@@ -221,10 +221,10 @@ def global_poses(xyz_thigh, xyz_shank, *, reference_thigh, reference_shank, inne
     xyz_thigh, xyz_shank : ndarray of shape (N, M, 3)
         The two clusters' markers in the lab, mm, NaN where unseen, same frames.
     reference_thigh, reference_shank : int or ndarray of shape (M, 3)
-        Each segment's reference posture (see `core.mocap.correct.bone_poses`).
+        Each segment's reference posture (see `skel.mocap.correct.bone_poses`).
     inner : str
         The single-segment method giving each segment's own best fit (any of
-        `core.mocap.correct.METHODS`); its options (``form``, ``order``, ``basis``, ...) go in
+        `skel.mocap.correct.METHODS`); its options (``form``, ``order``, ``basis``, ...) go in
         ``inner_options``.
     joint : {"hinge", "spherical"}
         Knee model: a centre with laxity ``sigma_knee_mm``, plus for "hinge" a flexion axis with

@@ -19,7 +19,7 @@ the reference posture evaluated with the same masses. So, for masses ``m = m(n)`
 which is exact for any rigid motion and any masses, and reduces to ``T_world_cluster(n)`` for unit
 masses with all markers seen. Principal axes are defined up to sign; of the four proper sign
 combinations of ``E(n; m) diag(s) E(ref; m)^T`` the one closest to the least-squares rigid fit of
-the same frame (`core.geometry.fit_rigid`, no sign ambiguity) is taken. The candidates differ by
+the same frame (`skel.geometry.fit_rigid`, no sign ambiguity) is taken. The candidates differ by
 180-degree turns, so this choice is unambiguous whenever the fit is within 90 degrees of the PCT
 estimate. It needs no continuity over time, and so survives gaps and changing marker subsets.
 

@@ -1,7 +1,7 @@
 """Rigid-body baseline: the least-squares fit of Spoor & Veldpaus (1980) per frame.
 
 The markers are assumed fixed to the bone. In every frame the rigid transform that best carries
-the reference posture's markers onto the observed ones (`core.geometry.fit_rigid`, SVD of the
+the reference posture's markers onto the observed ones (`skel.geometry.fit_rigid`, SVD of the
 weighted cross-covariance, reflection-safe) moves the bone. The bone frame itself is defined as in
 the paper (section 2.3, eq. 3): coincident with the cluster frame (C, E) of eq. 2 when the subject
 is at rest in the reference posture. So::

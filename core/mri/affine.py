@@ -1,6 +1,6 @@
 """Affine pre-alignment of two scans by intensity least squares, coarse to fine.
 
-The elastic registration (`core.mri.elastic`) captures displacements up to about its coarsest
+The elastic registration (`skel.mri.elastic`) captures displacements up to about its coarsest
 voxel (8 mm); two knees in two scanners differ by more: position in the field of view, size
 (5-10% between adults) and a few degrees of flexion and rotation. This step removes that part.
 
@@ -18,7 +18,7 @@ over a grid of the level's spacing on the fixed foreground grown by 10 mm, rho a
 of scale 1 (robust to tissue that one scan has and the other lacks), by
 `scipy.optimize.least_squares` ("trf", finite-difference Jacobian: 6 or 12 parameters). Levels:
 rigid at 6 mm then 3 mm, affine at 3 mm. The result is ``T_fixed_moving``, the inverse map
-(moving world -> fixed world), as `core.mri.elastic.resample` expects.
+(moving world -> fixed world), as `skel.mri.elastic.resample` expects.
 """
 
 from __future__ import annotations

@@ -126,7 +126,7 @@ def _validate(data, light, affine, spacing, peak_ijk, d_range, noise):
 
 def _check(volume, n, diameter_mm):
     if not isinstance(volume, Volume):
-        raise SkelError(f"expected a core.types.Volume, got {type(volume).__name__}",
+        raise SkelError(f"expected a skel.types.Volume, got {type(volume).__name__}",
                         field="volume")
     if min(volume.shape) < 3:
         raise SkelError(f"expected a 3D volume of at least 3 voxels per axis, got {volume.shape}",

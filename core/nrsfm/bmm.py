@@ -5,7 +5,7 @@ Reference
 Y. Dai, H. Li, M. He, "A simple prior-free method for non-rigid structure-from-motion
 factorization", CVPR 2012, pp. 2018-2025 (extended: IJCV 107(2), 2014).
 
-The model (conventions of `core.nrsfm.common`)
+The model (conventions of `skel.nrsfm.common`)
 ----------------------------------------------
 Each frame's shape is a combination of K basis shapes, ``S_f = sum_k l_fk B_k`` (3 x P), seen by
 scaled orthographic cameras, ``uv[c, f] ~ R_cf S_f + t_cf``. The centred measurement matrix W

@@ -41,7 +41,7 @@ It stops when the RMS residual improves by less than ``tol`` (relative) in an it
 
 The gauge: the object frame is the frame of R_f (any constant rotation can move between R_f and
 the basis), and the basis is returned in the canonical form of `common.basis_from_points`.
-Orthographic cameras cannot tell the shape from its mirror image; `core.nrsfm.metrics` allows
+Orthographic cameras cannot tell the shape from its mirror image; `skel.nrsfm.metrics` allows
 for it.
 """
 

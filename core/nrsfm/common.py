@@ -12,7 +12,7 @@ Tracks are ``uv`` (C, F, P, 2): pixel x, y of P points in F frames of C cameras,
 orthographic camera), ``points[f] = sum_k coeffs[f, k] basis[k]`` lives in the object's own frame
 (a rigid object gives the same points in every frame). Orthographic projection cannot tell a shape
 from its mirror image (depth flip, z -> -z with the cameras' third columns negated): a method
-returns one of the two, and `core.nrsfm.metrics` aligns with an orthogonal matrix that allows the
+returns one of the two, and `skel.nrsfm.metrics` aligns with an orthogonal matrix that allows the
 reflection, as the standard error does.
 
 The measurement matrix ``W`` (2CF x P) stacks, per frame, the x and y rows of every camera:

@@ -96,7 +96,7 @@ Rotation-free modes (what T(t) means for K >= 2)
 (i)-(iv) are exact symmetries. A mode equal to an infinitesimal rotation of the mean shape,
 ``w x B_1``, is not one, but it trades against R(t) to first order: the cost is nearly flat
 along it, so without a further condition the split of the motion between T(t) and the modes is
-weakly determined. On the synthetic gait clusters (`core.synth.markers.gait`, 8 markers, 300
+weakly determined. On the synthetic gait clusters (`skel.synth.markers.gait`, 8 markers, 300
 frames) the unconstrained refinement wanders along that valley for up to 100 evaluations and
 ends with thigh and shank rotations 4-6.5 deg off (K = 2..5) where the rigid fit is 1.2 and 0.7
 deg off, at the same residual. So by default (``rotation_free_modes=True``) the modes must carry
@@ -883,7 +883,7 @@ def homogeneous_factorization(xyz, *, k: int, mask=None, refine: bool = True,
 
 
 def to_shapes(result: HomogeneousResult, time, *, child: str = "object") -> Shapes:
-    """The result as `core.types.Shapes`: object-frame shapes, basis, coefficients and poses.
+    """The result as `skel.types.Shapes`: object-frame shapes, basis, coefficients and poses.
 
     ``Shapes.points[t] = sum_k coeffs[t, k] basis[k]`` (object frame) and ``Shapes.poses`` holds
     ``T_world_<child>``. Frames left out of the fit (NaN) are not allowed by Shapes: drop them

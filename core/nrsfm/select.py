@@ -87,7 +87,7 @@ def choose_k(fit: Callable[..., Reconstruction], uv, visible=None, *, ks=None,
     fit : callable
         ``fit(uv, visible, k) -> Reconstruction``, e.g. ``lambda u, v, k: bmm(u, v, k=k)``.
     uv, visible
-        Tracks as for every factorisation (`core.nrsfm.common.check_tracks`).
+        Tracks as for every factorisation (`skel.nrsfm.common.check_tracks`).
     ks : iterable of int, optional
         Candidates; default 1 to min(8, P // 3).
     folds, share, seed

@@ -4,7 +4,7 @@ triangulation -> homogeneous factorisation with K basis shapes, in the lab frame
 
 Files
 -----
-* rig.toml: the Pose2Sim camera TOML (`core.cameras.rig`), translation in metres.
+* rig.toml: the Pose2Sim camera TOML (`skel.cameras.rig`), translation in metres.
 * TRACKS.npz: as `skel nrsfm` reads it (``uv`` (C, F, P, 2) px, ``visible`` (C, F, P)); or
   one such file per camera (C = 1 each, its own features), stacked by `stack_tracks`.
 * MATCHED.npz (`skel match`): ``uv`` and ``visible`` re-ordered so that point g is column g in
@@ -49,7 +49,7 @@ def read_frames(source) -> list[np.ndarray]:
 def calibrate_sources(sources, board_spec: str, *, origin_frame: int | None = None,
                       refine_intrinsics: bool = True, progress=None) -> Calibration:
     """Calibrate a rig from one image folder or video per camera (frame f of each taken at the
-    same instant) showing the board ``board_spec`` (see `core.cameras.calibrate.parse_board`)."""
+    same instant) showing the board ``board_spec`` (see `skel.cameras.calibrate.parse_board`)."""
     board = parse_board(board_spec)
     if len(sources) < 1:
         raise SkelError("expected at least one camera's images or video", field="sources")
@@ -217,7 +217,7 @@ def calibrated_pipeline(cameras, uv, visible, *, k: int, matched: bool = False,
 
 def rigid_reconstruction(xyz) -> np.ndarray:
     """Spoor & Veldpaus rigid baseline: the shape of the frame with the most triangulated points
-    fitted (`core.geometry.fit_rigid`) to every frame; points missing in that frame stay NaN."""
+    fitted (`skel.geometry.fit_rigid`) to every frame; points missing in that frame stay NaN."""
     seen = np.isfinite(xyz[..., 0])
     ref = xyz[int(np.argmax(seen.sum(axis=1)))]
     T, _ = fit_rigid(ref, xyz)

@@ -1,7 +1,7 @@
 """Chains stage: a trial and what the MRI gave -> the Table 1 chain of every segment, per method.
 
 This is what the Blender add-on keys as parented empties (`skel_addon.scene.build_chain_study`):
-for each correction method the five links of every segment (`core.mocap.chain`), on one time
+for each correction method the five links of every segment (`skel.mocap.chain`), on one time
 base, and the segment's meshes in MR global coordinates (mm). CHAINS.npz holds it all:
 
 =====================================  ==========================================================
@@ -23,12 +23,11 @@ from pathlib import Path
 import numpy as np
 
 from ..errors import SkelError
-from ..geometry import invert_transform, make_transform, transform_points
 from ..io.npz import write_arrays
 from ..mocap.chain import LINKS, SegmentChain, frame_name
 from ..types import Markers, Mesh, Poses
 
-# The correction methods the add-on offers (core.mocap.correct.METHODS minus the variant).
+# The correction methods the add-on offers (skel.mocap.correct.METHODS minus the variant).
 CHAIN_METHODS = ("rigid", "pct", "interval", "factor")
 
 
@@ -36,7 +35,7 @@ CHAIN_METHODS = ("rigid", "pct", "interval", "factor")
 class Registration:
     """What the MRI tells about one segment: its anatomical frame and its marker centres.
 
-    ``T_mrglobal_mranat`` (4, 4) mm, e.g. `core.mocap.anatomy.femur_frame` of MRI landmarks;
+    ``T_mrglobal_mranat`` (4, 4) mm, e.g. `skel.mocap.anatomy.femur_frame` of MRI landmarks;
     ``mri_markers`` name -> (3,) mm, marker centres in the scanner frame.
     """
 
@@ -69,7 +68,7 @@ def segment_chains(markers: Markers, segments: dict, registrations: dict, *,
     """The Table 1 chain of each segment with the bone poses of ``method``.
 
     The static trial is frame ``reference`` of ``markers`` (the reference posture), so the
-    bone frame there is the cluster frame of that posture, as `core.mocap.correct` defines it.
+    bone frame there is the cluster frame of that posture, as `skel.mocap.correct` defines it.
 
     Parameters
     ----------
@@ -80,7 +79,7 @@ def segment_chains(markers: Markers, segments: dict, registrations: dict, *,
     registrations : dict of str to Registration
         For each segment, the MRI side of the chain.
     method : str
-        A correction method of `core.pipeline.correct.correct`; ``options`` go to it.
+        A correction method of `skel.pipeline.correct.correct`; ``options`` go to it.
     reference : int
         Frame of the reference posture.
 
@@ -110,97 +109,6 @@ def segment_chains(markers: Markers, segments: dict, registrations: dict, *,
             reg.T_mrglobal_mranat, reg.mri_markers, dict(zip(labels, posture)),
             T_static_bone=T_static_bone)
     return chains
-
-
-# -- the knee flexion sample study (Figure 3) ------------------------------------------------------
-
-# The knee frame of core.synth.mri (x right, y anterior, z proximal) -> ISB (x anterior,
-# y proximal, z right): R_knee_isb, columns are the ISB axes in knee coordinates.
-_R_KNEE_ISB = np.array([[0.0, 0.0, 1.0], [1.0, 0.0, 0.0], [0.0, 1.0, 0.0]])
-
-
-def knee_flexion_study(**options) -> ChainStudy:
-    """`knee_flexion_steps` run to the end: the study."""
-    steps = knee_flexion_steps(**options)
-    while True:
-        try:
-            next(steps)
-        except StopIteration as done:
-            return done.value
-
-
-def knee_flexion_steps(*, seed: int = 0, duration_s: float = 4.0, rate_hz: float = 30.0,
-                       max_flexion_deg: float = 60.0, artefact_mm: float = 15.0,
-                       noise_mm: float = 0.3, mri_scale: float = 0.5,
-                       methods=CHAIN_METHODS):
-    """A right knee flexing, seen by skin markers, with bone meshes from a synthetic MRI.
-
-    The meshes are the phantom's labels (`core.synth.mri.knee_phantom`) meshed by
-    `core.mri.surface.mesh_from_mask`: femur with its cartilage and the patella ride the thigh,
-    tibia with its cartilage the shank. The true bone frames sit in the scanner so that both
-    bones turn about the femoral condyles' centre; the MRI marker centres are the cluster
-    markers where the true bone puts them (as if the scan had covered the clusters), and the
-    anatomical frames come from landmarks on the true bones. The truth of every segment is
-    ``T_world_true(t) inv(T_mrglobal_true)``.
-
-    A generator, so that a user interface can show progress and stop between steps: it yields
-    ``(what is next, steps done, steps in all)`` and returns the `ChainStudy`.
-    """
-    from ..mocap.anatomy import femur_frame, tibia_frame
-    from ..mri.surface import mesh_from_mask
-    from ..synth.markers import SHANK_LENGTH_MM, THIGH_LENGTH_MM, knee_flexion
-    from ..synth.mri import knee_phantom
-
-    for m in methods:
-        if m not in CHAIN_METHODS:
-            raise SkelError(f"expected methods among {CHAIN_METHODS}, got {m!r}",
-                            field="methods")
-    total = 3 + len(methods)
-    yield "skin-marker trial", 0, total
-    trial = knee_flexion(seed=seed, duration_s=duration_s, rate_hz=rate_hz,
-                         max_flexion_deg=max_flexion_deg, artefact_mm=artefact_mm,
-                         noise_mm=noise_mm)
-    yield "knee MRI phantom", 1, total
-    phantom = knee_phantom(seed=seed, scale=mri_scale, markers=0)
-    a = phantom.params["anatomy"]
-    T_mrglobal_knee = np.asarray(phantom.params["T_world_knee"], dtype=float)
-    # The condyles' centre in the knee frame: the thigh's knee point and the shank origin.
-    cz = a["thickness"][0] + 0.3 + a["condyle_semi"][2]
-    centre = np.array([0.0, a["condyle_y"], cz])
-    T_knee_shank = make_transform(_R_KNEE_ISB, centre)
-    T_knee_thigh = make_transform(_R_KNEE_ISB, centre - _R_KNEE_ISB @ [0.0, -THIGH_LENGTH_MM,
-                                                                         0.0])
-    T_mrglobal_true = {"thigh": T_mrglobal_knee @ T_knee_thigh,
-                       "shank": T_mrglobal_knee @ T_knee_shank}
-
-    def in_mri(segment, points):
-        return transform_points(T_mrglobal_true[segment], np.asarray(points, dtype=float))
-
-    # Right leg, ISB: z to the right = lateral.
-    femur = femur_frame(*in_mri("thigh", [[0, 0, 0], [0, -THIGH_LENGTH_MM, -40.0],
-                                          [0, -THIGH_LENGTH_MM, 40.0]]), side="right")
-    tibia = tibia_frame(*in_mri("shank", [[0, -SHANK_LENGTH_MM, -35.0],
-                                          [0, -SHANK_LENGTH_MM, 35.0], [0, 0, -40.0],
-                                          [0, 0, 40.0]]), side="right")
-    registrations = {
-        seg: Registration(frame, dict(zip(trial.segments[seg], in_mri(seg, trial.local[seg]))))
-        for seg, frame in (("thigh", femur), ("shank", tibia))}
-    segments = {seg: list(trial.segments[seg]) for seg in ("thigh", "shank")}
-    chains = {}
-    for i, m in enumerate(methods):
-        yield f"correction: {m}", 2 + i, total
-        chains[m] = segment_chains(trial.markers, segments, registrations, method=m)
-    yield "bone and cartilage meshes", 2 + len(methods), total
-
-    labels = phantom.labels
-    parts = {"thigh": ((1, "femur"), (2, "femoral cartilage"), (5, "patella"),
-                       (6, "patellar cartilage")),
-             "shank": ((3, "tibia"), (4, "tibial cartilage"))}
-    meshes = {seg: [mesh_from_mask(labels.data == code, labels.affine, name=name)
-                    for code, name in items] for seg, items in parts.items()}
-    truth = {seg: getattr(trial, f"T_world_{seg}").matrix @ invert_transform(T_mrglobal_true[seg])
-             for seg in segments}
-    return ChainStudy("knee_flexion", trial.markers.time, chains, meshes, truth, fixed="shank")
 
 
 # -- CHAINS.npz ------------------------------------------------------------------------------------
@@ -273,5 +181,5 @@ def read_study(path) -> ChainStudy:
     return ChainStudy(str(arrays["name"]), time, chains, meshes, truth, str(arrays["fixed"]))
 
 
-__all__ = ["CHAIN_METHODS", "Registration", "ChainStudy", "segment_chains",
-           "knee_flexion_study", "knee_flexion_steps", "write_study", "read_study"]
+__all__ = ["CHAIN_METHODS", "Registration", "ChainStudy", "segment_chains", "write_study",
+           "read_study"]

@@ -134,13 +134,13 @@ def knee_from_reference(T_world_thigh, T_world_shank, ref: int, *, side: str,
 def correct(markers: Markers, segments: dict[str, list[str]], *, reference="0",
             method: str = "rigid", side: str = "right", lab_axes: str = "x,z,-y",
             **options) -> Correction:
-    """Bone poses of every segment of ``markers`` by ``method`` (see core.mocap.correct).
+    """Bone poses of every segment of ``markers`` by ``method`` (see skel.mocap.correct).
 
     When a thigh (femur) and a shank (tibia) are both given and the reference is a frame of the
     trial, knee angles are added (see `knee_from_reference`).
 
     ``method="global"`` estimates the thigh and the shank together with a knee model
-    (`core.mocap.global_fit.global_poses`; options ``inner`` (a single-segment method for each
+    (`skel.mocap.global_fit.global_poses`; options ``inner`` (a single-segment method for each
     segment's own fit, default rigid), ``joint`` ("hinge" or "spherical"), and the inner
     method's options). It needs a thigh (or femur) and a shank (or tibia) segment; any other
     segment gets the inner method alone. The knee translations are then reported about the

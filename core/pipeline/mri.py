@@ -2,23 +2,23 @@
 
 The template is another knee: a scan with manual labels in the OAI codes (1 femur, 2 femoral
 cartilage, 3 tibia, 4 tibial cartilage, 5 patella, 6 patellar cartilage). The steps, each in
-`core.mri`:
+`skel.mri`:
 
 1. pre-alignment: an affine registration of the template scan to the subject's by intensity
-   least squares, coarse to fine (`core.mri.affine`), which takes out position, size and a few
+   least squares, coarse to fine (`skel.mri.affine`), which takes out position, size and a few
    degrees of rotation (a template of the other side is mirrored first, on request);
-2. elastic registration of the template scan to the subject's (`core.mri.elastic`), and the
+2. elastic registration of the template scan to the subject's (`skel.mri.elastic`), and the
    template's labels warped with it;
-3. each bone by region growing in the subject (`core.mri.segment`): seeds are the warped bone
+3. each bone by region growing in the subject (`skel.mri.segment`): seeds are the warped bone
    eroded by ``SEED_DEPTH_MM``, growth is confined to the warped bone dilated by ``MARGIN_MM``
    (the registration's expected error), and the dark cortex is added up to ``CORTEX_MM``;
-4. each bone's surface by marching cubes (`core.mri.surface`) and a rigid point-to-plane
-   registration of the template's bone surface onto it (`core.mri.rigid`), whose residual says
+4. each bone's surface by marching cubes (`skel.mri.surface`) and a rigid point-to-plane
+   registration of the template's bone surface onto it (`skel.mri.rigid`), whose residual says
    how well the two bones agree;
-5. cartilage (`core.mri.cartilage`): the template's bone-cartilage interface and its thickness
+5. cartilage (`skel.mri.cartilage`): the template's bone-cartilage interface and its thickness
    are carried through the registration onto the subject's bone surface; along each normal the
    Gaussian prior picks the outer edge; the shell between is the cartilage;
-6. gadolinium skin markers (`core.mri.markers`) when the scan has them.
+6. gadolinium skin markers (`skel.mri.markers`) when the scan has them.
 """
 
 from __future__ import annotations

@@ -24,7 +24,7 @@ METHODS = ("bmm", "bregler")
 
 
 def read_tracks(path) -> Tracks:
-    """Read TRACKS.npz (see the module notes), plain arrays or a `core.io.write_npz` Tracks
+    """Read TRACKS.npz (see the module notes), plain arrays or a `skel.io.write_npz` Tracks
     container; never unpickles."""
     path = Path(path)
     data = load_arrays(path)
@@ -82,7 +82,7 @@ def parse_basis(value) -> int | None:
 
 def candidate_ks(method: str, tracks: Tracks, upper: int) -> range:
     """The K that ``--basis auto`` compares: 1 to ``upper``, at most P / 3, and for BMM at most
-    the K its rotation step can determine (`core.nrsfm.bmm.max_basis`)."""
+    the K its rotation step can determine (`skel.nrsfm.bmm.max_basis`)."""
     top = min(upper, tracks.n_points // 3)
     if method == "bmm":
         from ..nrsfm.bmm import max_basis

@@ -42,7 +42,7 @@ def write_shapes_npz(path, shapes: Shapes, *, method: str, overwrite: bool = Fal
 
 
 def align_to(estimate: Shapes, truth: Shapes) -> Shapes:
-    """The estimate in the truth's frame: Akhter's orthogonal alignment (`core.nrsfm.metrics.
+    """The estimate in the truth's frame: Akhter's orthogonal alignment (`skel.nrsfm.metrics.
     align`, reflection allowed, as the depth ambiguity needs), then the least-squares scale
     (the truth is centred on its centroid, so is the result). The basis moves with the points,
     so ``points = coeffs @ basis`` still holds with the same coefficients."""
@@ -62,20 +62,4 @@ def align_to(estimate: Shapes, truth: Shapes) -> Shapes:
     return Shapes(points, basis, estimate.coeffs)
 
 
-def sample_reconstruction(name: str, *, frames: int = 120, seed: int = 0,
-                          method: str = "bmm") -> tuple[Shapes, Shapes, float]:
-    """The sample scene ``name`` ("shoe", "torso", "face") reconstructed from its tracks with
-    the true K, aligned onto its truth: ``(estimate, truth, error)`` with Akhter's normalised
-    3D error."""
-    from ..nrsfm.metrics import shape_error
-    from ..synth.nrsfm import K_TRUE, scene
-    from .nrsfm import reconstruct
-
-    synthetic = scene(name, frames=frames, seed=seed)
-    result, _ = reconstruct(synthetic.tracks, basis=K_TRUE[name], method=method)
-    truth = synthetic.shapes
-    estimate = align_to(result.shapes, truth)
-    return estimate, truth, float(shape_error(result.shapes.points, truth.points))
-
-
-__all__ = ["read_shapes", "write_shapes_npz", "align_to", "sample_reconstruction"]
+__all__ = ["read_shapes", "write_shapes_npz", "align_to"]

@@ -4,8 +4,8 @@ Features are given in the first frame (FILE.csv with a header ``x,y``, one row a
 and optionally a column ``kind`` of ``reliable`` or ``edge``; one file per video, row i being
 the same physical feature in every video) or found automatically in a single video
 (`auto_features`). Without a ``kind`` column, a feature is reliable when its patch has 2D texture
-(`classify`). Reliable features are tracked with affine Lucas-Kanade (`core.track.lk`), then
-every feature with the rank-constrained multi-frame flow (`core.track.rank`).
+(`classify`). Reliable features are tracked with affine Lucas-Kanade (`skel.track.lk`), then
+every feature with the rank-constrained multi-frame flow (`skel.track.rank`).
 
 TRACKS.npz holds what `skel nrsfm` reads: ``uv`` (C, F, P, 2) pixels, finite everywhere (the
 tracked positions where seen and the low-rank model's elsewhere), ``visible`` (C, F, P) where
@@ -204,8 +204,8 @@ def track(videos, features, *, rank: int | None, kind=None, window: int = 15,
     features : sequence of ndarray of shape (P, 2)
         Each video's feature positions in its first frame, row i the same feature in all.
     rank : int or None
-        Rank of the trajectory space (`core.track.rank.rank_flow`); None chooses it by
-        held-out prediction of the reliable tracks (`core.track.rank.choose_rank`).
+        Rank of the trajectory space (`skel.track.rank.rank_flow`); None chooses it by
+        held-out prediction of the reliable tracks (`skel.track.rank.choose_rank`).
     kind : ndarray of str, shape (P,), optional
         "reliable" or "edge" per feature; by default `classify` on the first video.
     window : int

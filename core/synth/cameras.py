@@ -1,5 +1,5 @@
 """Synthetic calibrated rigs: the cameras, the images of a checkerboard they would film, and
-multi-camera tracks of the deforming shoe of `core.synth.nrsfm` (issue J).
+multi-camera tracks of the deforming shoe of `skel.synth.nrsfm` (issue J).
 
 The lab frame is Z up, mm. The cameras stand on a circle of ``radius_mm`` around the lab origin,
 ``height_mm`` above the floor, evenly spread over ``spread_deg`` of azimuth, each looking at a
@@ -185,7 +185,7 @@ class RigTracks:
 def shoe_tracks(cameras, *, frames: int = 200, points: int = 60, seed: int = 0,
                 noise_px: float = 0.0, missing: float = 0.0, self_occlusion: bool = True,
                 shuffle: bool = True, height_mm: float = 150.0) -> RigTracks:
-    """The synthetic shoe (`core.synth.nrsfm.shoe`) placed in the lab and projected through
+    """The synthetic shoe (`skel.synth.nrsfm.shoe`) placed in the lab and projected through
     ``cameras`` with distortion; per camera a point is unseen when its surface faces away
     (more than 80 deg from the ray) or at random (``missing``); seeded Gaussian pixel noise; the
     tracks of cameras 1.. are in a random order."""

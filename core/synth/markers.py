@@ -7,7 +7,7 @@ y proximal, z to the subject's right. The thigh frame has its origin at the hip 
 knee centre at ``(0, -THIGH_LENGTH_MM, 0)``; the shank frame has its origin at the knee (the
 tibial reference point). The knee is driven in the Grood & Suntay joint coordinate system
 (``R_thigh_shank = R_z(-flexion) R_x(+-adduction) R_y(+-internal rotation)``, the signs of
-`core.mocap.kinematics`), with small translations, so the true knee angles are known exactly.
+`skel.mocap.kinematics`), with small translations, so the true knee angles are known exactly.
 
 Skin artefact, in each bone frame, has four parts (all optional, all seeded):
 
@@ -70,7 +70,7 @@ class SyntheticTrial:
         The flexion signal that drove the knee (equal to ``knee["flexion_deg"]``).
     knee : dict of str to ndarray (N,)
         The true Grood & Suntay knee angles and translations, keyed like
-        `core.mocap.kinematics.KneeAngles.as_dict`, with the reference points
+        `skel.mocap.kinematics.KneeAngles.as_dict`, with the reference points
         ``params["femur_point"]`` (the knee centre in the thigh frame) and
         ``params["tibia_point"]`` (the shank origin).
     segments : dict of str to tuple of str

@@ -18,7 +18,7 @@ intensity varies by +-b), plus complex white Gaussian noise of sigma ``cartilage
 channel; the magnitude makes the noise Rician (Gudbjartsson & Patz 1995). Intensities are in
 arbitrary units with cartilage at 1.0 (SPGR) or 0.7 (DESS, where fluid is 1.0).
 
-Units: mm. World frame RAS+ (x right, y anterior, z superior), as `core.types.Volume`.
+Units: mm. World frame RAS+ (x right, y anterior, z superior), as `skel.types.Volume`.
 """
 
 from __future__ import annotations
@@ -199,7 +199,7 @@ def _acquire(signal: np.ndarray, spacing_mm, *, snr: float, bias: float, psf_mm,
 
 def _integer_labels(labels: Volume) -> np.ndarray:
     if not isinstance(labels, Volume):
-        raise SkelError(f"expected a core.types.Volume of OAI label codes, got "
+        raise SkelError(f"expected a skel.types.Volume of OAI label codes, got "
                         f"{type(labels).__name__}", field="labels")
     data = labels.data
     if data.dtype.kind not in "iub":

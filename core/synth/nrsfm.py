@@ -1,5 +1,5 @@
 """Synthetic non-rigid scenes with known ground truth for the image-based factorisations
-(`core.nrsfm`): a shoe, a torso and a face, as in the paper's Table 2.
+(`skel.nrsfm`): a shoe, a torso and a face, as in the paper's Table 2.
 
 Each scene is a surface sampled at P points that deforms in a K-dimensional linear space,
 ``points[f] = sum_k coeffs[f, k] basis[k]`` exactly (``basis[0]`` the rest shape,
@@ -8,7 +8,7 @@ orthographic cameras::
 
     uv[c, f, p] = rotations[c, f] @ points[f, p] + translations[c, f]
 
-the conventions of `core.nrsfm.common`. So the centred, noise-free measurement matrix of one
+the conventions of `skel.nrsfm.common`. So the centred, noise-free measurement matrix of one
 camera has rank 3K exactly.
 
 Object frame
@@ -130,7 +130,7 @@ class NrsfmScene:
         ``R_camera_world`` (C, 3, 3), the object's rotations ``R_world_object`` (F, 3, 3) and
         positions ``position_mm`` (F, 3), ``distance_mm``, ``focal_px``, the occlusion blocks,
         the visible fraction and ``surface_uv`` (P, 3): each point's patch index and surface
-        parameters (u, v), from which `core.synth.video` textures and renders the surface.
+        parameters (u, v), from which `skel.synth.video` textures and renders the surface.
     """
 
     name: str
@@ -148,12 +148,12 @@ class NrsfmScene:
 
     @property
     def tracks(self) -> Tracks:
-        """The observed tracks as a `core.types.Tracks` (its sizes: ``n_cameras``, ...)."""
+        """The observed tracks as a `skel.types.Tracks` (its sizes: ``n_cameras``, ...)."""
         return Tracks(self.uv, self.visible)
 
     @property
     def shapes(self) -> Shapes:
-        """The true shapes as a `core.types.Shapes`."""
+        """The true shapes as a `skel.types.Shapes`."""
         return Shapes(self.points, self.basis, self.coeffs)
 
     def reproject(self) -> np.ndarray:

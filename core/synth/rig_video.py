@@ -8,13 +8,13 @@ The scene
 ---------
 * Cameras (`studio_rig`): pinholes without lens distortion (Blender's cameras have none), square
   pixels, on an arc in front of the lab origin, looking down at the shoe;
-  `core.cameras.rig.blender_camera` converts one to Blender's terms (lens, sensor, shift,
+  `skel.cameras.rig.blender_camera` converts one to Blender's terms (lens, sensor, shift,
   ``matrix_world`` in metres).
-* The board: a checkerboard (`core.synth.cameras.BoardSpec`) as a textured plane at the poses of
-  `core.synth.cameras.board_poses`, pose 0 flat on the floor at the origin (the lab frame).
-* The shoe: the deforming shoe of `core.synth.nrsfm` with the textured grid mesh and atlas of
-  `core.synth.video` (blob patterns on the reliable features, straight edges on the others),
-  placed in the lab as `core.synth.cameras.shoe_tracks` places it. Its mesh is linear in the
+* The board: a checkerboard (`skel.synth.cameras.BoardSpec`) as a textured plane at the poses of
+  `skel.synth.cameras.board_poses`, pose 0 flat on the floor at the origin (the lab frame).
+* The shoe: the deforming shoe of `skel.synth.nrsfm` with the textured grid mesh and atlas of
+  `skel.synth.video` (blob patterns on the reliable features, straight edges on the others),
+  placed in the lab as `skel.synth.cameras.shoe_tracks` places it. Its mesh is linear in the
   coefficients (``coeffs[:, 0] = 1``): Blender's shape keys reproduce it exactly.
 
 Features and truth
@@ -22,12 +22,12 @@ Features and truth
 Surface points facing at least two cameras in the first frame (within `FACING_DEG` of their
 normal) are thinned by farthest-point sampling to ``reliable + edge`` features. Camera c tracks
 those that face it in the first frame (``tracked[c]``). A feature is visible in a frame when its
-surface faces the camera within `core.synth.nrsfm.GRAZING_DEG`; ``uv`` are the exact
+surface faces the camera within `skel.synth.nrsfm.GRAZING_DEG`; ``uv`` are the exact
 projections of the true lab points ``xyz``.
 
 Image conventions
 -----------------
-Pixel centres at integer coordinates (OpenCV's), as `core.cameras.rig.Camera.project`. Texture
+Pixel centres at integer coordinates (OpenCV's), as `skel.cameras.rig.Camera.project`. Texture
 row 0 is stored as the bottom row of the Blender image, so a texture pixel (x, y) is at UV
 ``((x + 0.5) / width, (y + 0.5) / height)``.
 """
@@ -65,7 +65,7 @@ class RigScene:
     uv_map : ndarray (V, 2)
         Texture coordinates of the vertices (Blender's UV, v up).
     atlas : ndarray of float32 (h, w)
-        The shoe's albedo, 0-1 (`core.synth.video`'s atlas scaled by `ALBEDO_SCALE` so that its
+        The shoe's albedo, 0-1 (`skel.synth.video`'s atlas scaled by `ALBEDO_SCALE` so that its
         brightest patterns stay below white).
     coeffs : ndarray (F, K)
     T_lab_object : ndarray (F, 4, 4)
@@ -100,7 +100,7 @@ class RigScene:
     fps: float = 30.0
 
     def blender_cameras(self) -> list[dict]:
-        """The cameras in Blender's terms (`core.cameras.rig.blender_camera`)."""
+        """The cameras in Blender's terms (`skel.cameras.rig.blender_camera`)."""
         return [dict(blender_camera(c), name=c.name) for c in self.cameras]
 
     def features(self, camera: int):

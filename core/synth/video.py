@@ -1,7 +1,7 @@
 """Synthetic videos of the deforming shoe, torso and face, with the true 2D position of every
-feature, for the trackers of `core.track` (paper section 3.2, Figure 4).
+feature, for the trackers of `skel.track` (paper section 3.2, Figure 4).
 
-The surfaces, their deformation and the cameras are those of `core.synth.nrsfm` (same shapes,
+The surfaces, their deformation and the cameras are those of `skel.synth.nrsfm` (same shapes,
 same ground-truth 3D points); this module textures the surface and renders it.
 
 Features
@@ -52,7 +52,7 @@ FACING_DEG = 60.0  # a feature must face every camera at least this well in the 
 TEXELS_PER_PX = 2.5
 GLYPHS = "SKELTRACKMOTIONBIOMECH0123456789"
 
-# parameter domains (u0, u1, v0, v1) of each patch, as the models of core.synth.nrsfm sample them
+# parameter domains (u0, u1, v0, v1) of each patch, as the models of skel.synth.nrsfm sample them
 _DOMAINS = {"shoe": ((0.003, 0.997, 0.0, np.pi), (0.003, 0.997, -0.995, 0.995)),
             "torso": ((-np.pi, np.pi, 15.0, 435.0),),
             "face": ((-80.0, 80.0, -110.0, 90.0),)}
@@ -71,7 +71,7 @@ class VideoScene:
     uv : ndarray of shape (C, F, P, 2)
         True pixel positions of the P features in every frame, seen or not.
     visible : ndarray of bool, shape (C, F, P)
-        The feature faces the camera (self-occlusion as in `core.synth.nrsfm`).
+        The feature faces the camera (self-occlusion as in `skel.synth.nrsfm`).
     kind : ndarray of str, shape (P,)
         "reliable" (2D texture) or "edge" (1D texture).
     points : ndarray of shape (F, P, 3)
@@ -333,7 +333,7 @@ def video(name: str, *, frames: int = 300, cameras: int = 1, reliable: int = 30,
     reliable, edge : int
         Numbers of well-textured and of 1D-textured features.
     seed : int
-        Seed of the scene (`core.synth.nrsfm.scene`), the textures and the noise.
+        Seed of the scene (`skel.synth.nrsfm.scene`), the textures and the noise.
     lighting : float
         Relative amplitude of the light's dimming, in [0, 0.5]; the light also turns by
         ``60 * lighting / 0.25`` degrees.
@@ -347,7 +347,7 @@ def video(name: str, *, frames: int = 300, cameras: int = 1, reliable: int = 30,
         With two cameras, the turn of camera 1 from camera 0 about the vertical (the features
         must face both cameras in the first frame).
     **options
-        Passed to `core.synth.nrsfm.scene` (rotation_deg, tilt_deg, the scene's own).
+        Passed to `skel.synth.nrsfm.scene` (rotation_deg, tilt_deg, the scene's own).
 
     Returns
     -------

@@ -246,7 +246,7 @@ def _pyramid(frames: np.ndarray, levels: int) -> list:
 
 def _samples(images, x, A, half):
     """Samples (C, F, P, n) of images (C, F, h, w) at x (C, F, P, 2) + A (C, F, P, 2, 2) @ d
-    for the offsets d of a (2 half + 1)^2 patch (x fastest, as `core.track.lk.patch_grid`)."""
+    for the offsets d of a (2 half + 1)^2 patch (x fastest, as `skel.track.lk.patch_grid`)."""
     C, F, P = x.shape[:3]
     # x + A @ d, the grid being separable: a term per row of the patch plus one per column
     # (a broadcast matmul of 2 x 2 matrices is slow; `_terms` passes a few frames at a time,

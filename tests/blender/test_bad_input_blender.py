@@ -5,7 +5,7 @@ from __future__ import annotations
 
 import pytest
 
-from core.synth.bad_inputs import CASES
+from bad_inputs import CASES
 
 
 def _counts(bpy):
@@ -43,8 +43,8 @@ def test_blender_still_imports_after_the_bad_files(bpy, tmp_path):
         case = CASES[name](folder)
         with pytest.raises(RuntimeError):
             bpy.ops.skel.import_markers(filepath=str(case.marker_file))
-    from core.io import write_markers
-    from core.synth.bad_inputs import _trial
+    from skel.io import write_markers
+    from bad_inputs import _trial
 
     good = tmp_path / "good.trc"
     write_markers(good, _trial())

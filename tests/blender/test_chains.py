@@ -10,7 +10,8 @@ TOL_M = 2e-6   # keys are float32: ~1e-7 m per link, five links and a mesh at ~0
 
 @pytest.fixture(scope="module")
 def chains_npz(tmp_path_factory):
-    from core.pipeline.chains import knee_flexion_study, write_study
+    from skel.pipeline.chains import write_study
+    from skel.synth.samples import knee_flexion_study
 
     study = knee_flexion_study(duration_s=1.0, rate_hz=20.0, mri_scale=0.3)
     path = tmp_path_factory.mktemp("chains") / "knee_CHAINS.npz"
@@ -135,8 +136,8 @@ def test_failure_while_building_leaves_no_half_chain(bpy, chains_npz, monkeypatc
 
 
 def test_meshes_import_in_metres(bpy, tmp_path):
-    from core.io.mesh import write_mesh
-    from core.types import Mesh
+    from skel.io.mesh import write_mesh
+    from skel.types import Mesh
 
     mesh = Mesh(np.array([[0, 0, 0], [100.0, 0, 0], [0, 200.0, 0], [0, 0, 300.0]]),
                 np.array([[0, 2, 1], [0, 1, 3], [0, 3, 2], [1, 2, 3]]), name="tet")
@@ -150,7 +151,7 @@ def test_meshes_import_in_metres(bpy, tmp_path):
 
 
 def test_the_sample_operators_are_on_in_the_installed_extension(bpy, extension_zip):
-    # The zip ships core.synth (the generators), so a user's Blender can make the samples;
+    # The zip ships skel.synth (the generators), so a user's Blender can make the samples;
     # test_isolated_operators.py runs them there.
     import zipfile
 

@@ -24,7 +24,7 @@ def read_c3d_m(path):
 
 
 def write_c3d_mm(path, labels, xyz_mm, rate):
-    """A C3D written with ezc3d (NaN = not seen), independent of core.io's writer."""
+    """A C3D written with ezc3d (NaN = not seen), independent of skel.io's writer."""
     import ezc3d
 
     c3d = ezc3d.c3d()

@@ -87,13 +87,15 @@ def blender_python(tmp_path_factory) -> Path:
 @pytest.fixture(scope="session")
 def user_files(tmp_path_factory, data_dir) -> Path:
     """A user's own files on disk, written with the project's writers, and what each holds."""
-    from core.io import read_markers, read_mesh, read_volume, write_markers, write_mesh
-    from core.io import write_volume
-    from core.mri.surface import mesh_from_mask
-    from core.pipeline.chains import knee_flexion_study, write_study
-    from core.pipeline.shapes import sample_reconstruction, write_shapes_npz
-    from core.synth.markers import knee_flexion_trial
-    from core.synth.mri import knee_phantom
+    from skel.io import read_markers, read_mesh, read_volume, write_markers, write_mesh
+    from skel.io import write_volume
+    from skel.mri.surface import mesh_from_mask
+    from skel.pipeline.chains import write_study
+    from skel.synth.samples import knee_flexion_study
+    from skel.pipeline.shapes import write_shapes_npz
+    from skel.synth.samples import sample_reconstruction
+    from skel.synth.markers import knee_flexion_trial
+    from skel.synth.mri import knee_phantom
     from dicom_series import write_volume_series
 
     folder = tmp_path_factory.mktemp("user_files")

@@ -8,8 +8,8 @@ import pytest
 @pytest.fixture(scope="module")
 def scans(tmp_path_factory):
     """A subject and a template of another shape at half the paper's resolution, as NIfTI."""
-    from core.io import write_volume
-    from core.synth.mri import knee_phantom
+    from skel.io import write_volume
+    from skel.synth.mri import knee_phantom
 
     folder = tmp_path_factory.mktemp("mri")
     subject = knee_phantom(seed=0, variant="subject", scale=0.5)
@@ -46,8 +46,8 @@ def test_run_mri_writes_the_outputs_and_imports_every_structure(bpy, scans, tmp_
 
 
 def test_run_mri_on_bad_input_reports_and_leaves_nothing(bpy, scans, tmp_path):
-    from core.io import write_volume
-    from core.types import Volume
+    from skel.io import write_volume
+    from skel.types import Volume
     import numpy as np
 
     constant = tmp_path / "constant.nii.gz"

@@ -22,8 +22,8 @@ def one_line(error) -> str:
 
 
 def test_a_bug_half_way_through_import_meshes_leaves_nothing(bpy, addon, tmp_path, monkeypatch):
-    from core.io.mesh import write_mesh
-    from core.types import Mesh
+    from skel.io.mesh import write_mesh
+    from skel.types import Mesh
 
     tet = Mesh(np.array([[0, 0, 0], [10.0, 0, 0], [0, 10.0, 0], [0, 0, 10.0]]),
                np.array([[0, 2, 1], [0, 1, 3], [0, 3, 2], [1, 2, 3]]), name="tet")
@@ -75,7 +75,8 @@ def test_a_missing_file_is_named_in_one_line(bpy, tmp_path):
 def test_set_method_on_a_chain_whose_action_is_gone_reports_it(bpy, tmp_path):
     """The switch runs in the operator, not only in the property's update (whose exceptions
     Blender prints and swallows): a renamed Action is one report line, not a success."""
-    from core.pipeline.chains import knee_flexion_study, write_study
+    from skel.pipeline.chains import write_study
+    from skel.synth.samples import knee_flexion_study
 
     path = tmp_path / "tiny_CHAINS.npz"
     write_study(path, knee_flexion_study(duration_s=0.5, rate_hz=20.0, mri_scale=0.3,

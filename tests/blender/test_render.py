@@ -30,7 +30,8 @@ def blue_fraction(frame):
 
 @pytest.fixture(scope="module")
 def tiny_chains(tmp_path_factory):
-    from core.pipeline.chains import knee_flexion_study, write_study
+    from skel.pipeline.chains import write_study
+    from skel.synth.samples import knee_flexion_study
 
     path = tmp_path_factory.mktemp("render") / "tiny_CHAINS.npz"
     write_study(path, knee_flexion_study(duration_s=1.0, rate_hz=20.0, mri_scale=0.3,
@@ -102,9 +103,9 @@ def test_render_operator_writes_the_video_of_the_scene(bpy, tiny_chains, tmp_pat
 
 
 def test_skel_render_from_the_command_line(bpy, addon, tiny_chains, tmp_path, capsys):
-    """`skel render` (core.cli, which never imports bpy itself) drives the add-on's batch
+    """`skel render` (skel.cli, which never imports bpy itself) drives the add-on's batch
     renderer and writes the video and its .blend."""
-    from core.cli import main
+    from skel.cli import main
 
     out = tmp_path / "cli.mp4"
     assert main(["render", str(tiny_chains), "--out", str(out), "--frames", "1-3",

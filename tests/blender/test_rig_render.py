@@ -14,8 +14,8 @@ FRAMES = 4
 
 @pytest.fixture(scope="module")
 def rig():
-    from core.synth.cameras import BoardSpec
-    from core.synth.rig_video import rig_scene, studio_rig
+    from skel.synth.cameras import BoardSpec
+    from skel.synth.rig_video import rig_scene, studio_rig
 
     return rig_scene(studio_rig(2, seed=3, spread_deg=40.0), frames=FRAMES, reliable=10, edge=10,
                      board=BoardSpec(9, 6, 30.0), board_images=BOARD_IMAGES, seed=3)
@@ -34,12 +34,12 @@ def rendered(bpy, addon, rig, tmp_path_factory):
 
 
 def test_board_corners_land_on_the_true_projections(rig, rendered):
-    """The camera conversion (`core.cameras.rig.blender_camera`): detected corners within
+    """The camera conversion (`skel.cameras.rig.blender_camera`): detected corners within
     0.25 px of the projections, half-pixel convention included (a half-pixel slip is 0.7 px
     RMS)."""
     import cv2
 
-    from core.cameras.calibrate import detect, parse_board
+    from skel.cameras.calibrate import detect, parse_board
 
     board = parse_board("checkerboard:9x6:30")
     errors = []
@@ -60,8 +60,8 @@ def test_board_corners_land_on_the_true_projections(rig, rendered):
 
 
 def test_calibration_from_the_rendered_boards_finds_the_cameras(rig, rendered):
-    from core.geometry import rotation_angle_deg
-    from core.pipeline.cameras import calibrate_sources
+    from skel.geometry import rotation_angle_deg
+    from skel.pipeline.cameras import calibrate_sources
 
     cal = calibrate_sources(rendered["board"], "checkerboard:9x6:30", origin_frame=0)
     assert cal.rms_px < 0.3

@@ -8,9 +8,9 @@ import pytest
 
 @pytest.fixture(scope="module")
 def shapes_files(tmp_path_factory):
-    from core.pipeline.shapes import write_shapes_npz
-    from core.synth.nrsfm import face
-    from core.types import Shapes
+    from skel.pipeline.shapes import write_shapes_npz
+    from skel.synth.nrsfm import face
+    from skel.types import Shapes
 
     truth = face(frames=12, seed=1).shapes
     rng = np.random.default_rng(0)

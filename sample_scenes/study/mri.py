@@ -16,8 +16,8 @@ from pathlib import Path
 
 import numpy as np
 
-from ...errors import SkelError
-from ...types import Mesh, Volume
+from skel.errors import SkelError
+from skel.types import Mesh, Volume
 from . import figure_path, pyplot, save_figure, section
 
 #: What pyKNEEr reported for the real DESS knee's femoral cartilage (../shared/data README).
@@ -28,8 +28,8 @@ DESS_TEMPLATE = ("9014797_00m", 5)
 
 def oai_labels(data_root, name: str) -> Volume:
     """An OAI label map, lesion codes (7-9, inside bones) given to the nearest structure."""
-    from ...io import read_volume
-    from ..mri import structure_codes
+    from skel.io import read_volume
+    from skel.pipeline.mri import structure_codes
 
     return structure_codes(read_volume(Path(data_root) / "knee_labels_oai"
                                        / f"{name}_labels.nii.gz"))
@@ -51,8 +51,8 @@ def surface_distance(a: Mesh, b: Mesh) -> float:
 
 def true_thickness(labels: Volume, bone: int, cartilage: int) -> float:
     """Mean cartilage thickness of a label map, mm, measured as the pipeline measures it."""
-    from ...mri.surface import mesh_from_mask
-    from ..mri import interface
+    from skel.mri.surface import mesh_from_mask
+    from skel.pipeline.mri import interface
 
     data = np.asarray(labels.data)
     mesh = mesh_from_mask(data == bone, labels.affine)
@@ -62,8 +62,8 @@ def true_thickness(labels: Volume, bone: int, cartilage: int) -> float:
 
 def score(labels: Volume, meshes: dict, thickness: dict, truth: Volume) -> list[dict]:
     """Per structure: Dice, surface distance (bones), thickness and its error (cartilage)."""
-    from ...mri.surface import mesh_from_mask
-    from ..mri import CARTILAGE_OF, STRUCTURES
+    from skel.mri.surface import mesh_from_mask
+    from skel.pipeline.mri import CARTILAGE_OF, STRUCTURES
 
     estimate, expected = np.asarray(labels.data), np.asarray(truth.data)
     rows = []
@@ -84,10 +84,10 @@ def score(labels: Volume, meshes: dict, thickness: dict, truth: Volume) -> list[
 
 
 def read_segmentation(folder) -> tuple[Volume, dict, dict, dict]:
-    """A folder written by `core.pipeline.mri.write_outputs` -> (labels, bone meshes,
+    """A folder written by `skel.pipeline.mri.write_outputs` -> (labels, bone meshes,
     thickness summaries, thickness maps ``name -> (points (N, 3) mm, thickness (N,) mm)``)."""
-    from ...io import read_mesh, read_volume
-    from ..mri import CARTILAGE_OF, STRUCTURES
+    from skel.io import read_mesh, read_volume
+    from skel.pipeline.mri import CARTILAGE_OF, STRUCTURES
 
     folder = Path(folder)
     labels = read_volume(folder / "labels.nii.gz")
@@ -145,7 +145,7 @@ def phantom(out, *, folder, progress=None) -> dict:
     """Section "mri_phantom": the segmentation the demo made of the protocol phantom
     (``folder``: subject.nii.gz, truth_labels.nii.gz, segmentation/) scored against the
     phantom's labels, with contours over sagittal slices and the thickness maps."""
-    from ...io import read_volume
+    from skel.io import read_volume
     from ..figures import contours
 
     out, folder = Path(out), Path(folder)
@@ -191,10 +191,10 @@ def phantom(out, *, folder, progress=None) -> dict:
 def real_dess(out, *, data_root, progress=None) -> dict:
     """Section "mri_dess": the real DESS knee (no manual labels) segmented with a template made
     from a manual OAI label map; femoral cartilage beside pyKNEEr's report."""
-    from ...io import read_volume
-    from ...synth.mri import dess_from_labels
+    from skel.io import read_volume
+    from skel.synth.mri import dess_from_labels
     from ..figures import contours
-    from ..mri import segment_knee, write_outputs
+    from skel.pipeline.mri import segment_knee, write_outputs
 
     out, root = Path(out), Path(data_root)
     scan = root / "knee_mri_dess" / "dicom_echo1"
@@ -235,7 +235,7 @@ def real_dess(out, *, data_root, progress=None) -> dict:
     text = (
         f"`{scan.relative_to(root)}` (sagittal 3D DESS, {subject.shape[0]}x{subject.shape[1]}x"
         f"{subject.shape[2]} voxels) segmented with a template whose intensities are made from the "
-        f"manual labels of OAI knee {name} (`core.synth.mri.dess_from_labels`). There are no "
+        f"manual labels of OAI knee {name} (`skel.synth.mri.dess_from_labels`). There are no "
         "manual labels of this knee; pyKNEEr's report of its femoral cartilage is the only "
         f"reference. Skel's femoral cartilage volume differs from it by "
         f"{100 * (volume / PYKNEER['volume_mm3'] - 1):+.0f}% and its mean thickness by "

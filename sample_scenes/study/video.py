@@ -5,13 +5,13 @@ sequences of ../shared/data beside the published results of Dai, Li & He (CVPR 2
 
 Errors (shared with bench/bench_nrsfm.py, bench/bench_cameras.py and bench/bench_track.py):
 
-* `percent_of_size`: the estimate brought onto the truth (`core.pipeline.shapes.align_to`: one
+* `percent_of_size`: the estimate brought onto the truth (`skel.pipeline.shapes.align_to`: one
   orthogonal alignment for the whole sequence, reflection allowed, and the least-squares
   scale, both shapes centred per frame; then the least-squares scale of each frame, which a
   scaled orthographic camera cannot observe), the RMS over every point of every frame of the
   3D distance, divided by the object's size (`object_size_mm`: the largest distance between
   two points of the truth's mean shape), in %.
-* `scaled_shape_error`: Akhter's normalised error (`core.nrsfm.metrics.shape_error`) after
+* `scaled_shape_error`: Akhter's normalised error (`skel.nrsfm.metrics.shape_error`) after
   bringing the estimate to the truth's units by the ratio of the first camera's scales (how the
   benches have always scored the synthetic scenes).
 * `tracking_rms_px`: RMS image distance (px) between tracked and true positions over a mask.
@@ -76,14 +76,14 @@ def object_size_mm(points: np.ndarray) -> float:
 
 def rms_error_mm(estimate, truth) -> float:
     """RMS 3D distance (truth's units, mm) per point per frame of ``estimate`` (`Shapes`) after
-    `core.pipeline.shapes.align_to` onto ``truth`` (`Shapes`: one orthogonal alignment and
+    `skel.pipeline.shapes.align_to` onto ``truth`` (`Shapes`: one orthogonal alignment and
     scale for the sequence), then the least-squares scale of each frame.
 
     Why per frame: a scaled orthographic camera sees ``s_f R_f X_f``, so the size of each
     frame's shape trades freely against that frame's camera scale (the factorisations put
     the depth changes of the weak perspective into the shape's coefficients); only the shape
     is observable, not its size in each frame."""
-    from ..shapes import align_to
+    from skel.pipeline.shapes import align_to
 
     aligned = align_to(estimate, truth).points
     centred = truth.points - truth.points.mean(axis=1, keepdims=True)
@@ -99,10 +99,10 @@ def percent_of_size(estimate, truth) -> float:
 
 
 def scaled_shape_error(result, true_rotations, true_points, *, per_frame: bool = False):
-    """Akhter's error (`core.nrsfm.metrics.shape_error`) of a `Reconstruction` against the true
+    """Akhter's error (`skel.nrsfm.metrics.shape_error`) of a `Reconstruction` against the true
     points (F, P, 3), the estimate first brought to the truth's units by the ratio of the first
     camera's scales (mean row norm of ``rotations[0]``, pixels per unit)."""
-    from ...nrsfm.metrics import shape_error
+    from skel.nrsfm.metrics import shape_error
 
     true_scale = np.linalg.norm(true_rotations[0], axis=-1).mean()
     own = np.linalg.norm(result.rotations[0], axis=-1).mean()
@@ -119,7 +119,7 @@ def load_sequence(name: str, data_root=None):
     """A standard NRSfM sequence: ``(uv (1, F, P, 2), true points (F, P, 3))``."""
     from scipy.io import loadmat
 
-    from ...nrsfm.metrics import stacked_to_points
+    from skel.nrsfm.metrics import stacked_to_points
 
     root = default_data_root() if data_root is None else Path(data_root)
     data = loadmat(root / "nrsfm" / f"{name}.mat")
@@ -128,10 +128,10 @@ def load_sequence(name: str, data_root=None):
 
 
 def video_3d_error(uv, scene, k: int, *, per_frame: bool = False):
-    """`scaled_shape_error` of BMM (`core.pipeline.nrsfm.reconstruct`, K = ``k``) on every entry
-    of ``uv`` (C, F, P, 2) of a `core.synth.video.VideoScene`; raises if the fit fails."""
-    from ...types import Tracks
-    from ..nrsfm import reconstruct
+    """`scaled_shape_error` of BMM (`skel.pipeline.nrsfm.reconstruct`, K = ``k``) on every entry
+    of ``uv`` (C, F, P, 2) of a `skel.synth.video.VideoScene`; raises if the fit fails."""
+    from skel.types import Tracks
+    from skel.pipeline.nrsfm import reconstruct
 
     result, _ = reconstruct(Tracks(uv, np.ones(uv.shape[:3], bool)), basis=k)
     return scaled_shape_error(result, scene.scene.rotations, scene.points, per_frame=per_frame)
@@ -139,21 +139,21 @@ def video_3d_error(uv, scene, k: int, *, per_frame: bool = False):
 
 def table4_scores(cameras, *, frames: int, points: int, seed: int = 0,
                   noise_px: float = NOISE_PX, missing: float = TABLE4_MISSING, progress=None):
-    """Table 4 on projected tracks: the synthetic shoe in ``cameras`` (`core.synth.cameras.
+    """Table 4 on projected tracks: the synthetic shoe in ``cameras`` (`skel.synth.cameras.
     shoe_tracks`: true projections + noise, self-occlusion, random losses, shuffled track
     order) -> automatic matching -> triangulation -> homogeneous factorisation with K = 1..5
-    (`core.pipeline.cameras.calibrated_pipeline`), and a Spoor & Veldpaus rigid fit of the
+    (`skel.pipeline.cameras.calibrated_pipeline`), and a Spoor & Veldpaus rigid fit of the
     triangulated points (`rigid_reconstruction`).
 
     Returns ``(rows, quality)``: one dict per model with ``skel_mm`` (RMS 3D distance, mm, in
     the lab frame, over every matched point of every frame, the occluded ones filled by the
     model), ``skel_seen_mm`` (the same over the triangulated entries), ``paper_mm``,
     ``fit_rms_mm``, ``n_fev``, ``converged``, ``seconds``; and ``quality`` = (precision,
-    recall) of the matching (`core.cameras.match.match_quality`, pairs co-visible >= 10
+    recall) of the matching (`skel.cameras.match.match_quality`, pairs co-visible >= 10
     frames).
     """
-    from ...cameras.match import match_quality
-    from ...synth.cameras import shoe_tracks
+    from skel.cameras.match import match_quality
+    from skel.synth.cameras import shoe_tracks
 
     rt = shoe_tracks(cameras, frames=frames, points=points, seed=seed, noise_px=noise_px,
                      missing=missing)
@@ -169,14 +169,14 @@ def table4_scores(cameras, *, frames: int, points: int, seed: int = 0,
 def table4_models(cameras, uv, visible, truth_of, *, progress=None):
     """The models of Table 4 on a rig's tracks (each camera's in its own order): automatic
     matching (once), then per K the triangulation and homogeneous factorisation of the matched
-    points (`core.pipeline.cameras.calibrated_pipeline`), a Spoor & Veldpaus rigid fit of the
+    points (`skel.pipeline.cameras.calibrated_pipeline`), a Spoor & Veldpaus rigid fit of the
     triangulated points (`rigid_reconstruction`) and the triangulated points themselves.
 
     ``truth_of(matching)`` gives the true lab positions (F, G, 3) of the matched points.
     Returns ``(rows, matching)``; the rows as `table4_scores` describes them.
     """
-    from ...cameras.match import match_tracks, reorder
-    from ..cameras import calibrated_pipeline, rigid_reconstruction
+    from skel.cameras.match import match_tracks, reorder
+    from skel.pipeline.cameras import calibrated_pipeline, rigid_reconstruction
 
     m = match_tracks(cameras, uv, visible)
     uv_m, vis_m = reorder(uv, visible, m.index)
@@ -208,16 +208,16 @@ def table4_models(cameras, uv, visible, truth_of, *, progress=None):
 
 
 def _fit(method: str):
-    """The full fit of a method (`core.pipeline.nrsfm.fitter`, with Bregler's joint polish)."""
-    from ..nrsfm import fitter
+    """The full fit of a method (`skel.pipeline.nrsfm.fitter`, with Bregler's joint polish)."""
+    from skel.pipeline.nrsfm import fitter
 
     return fitter(method)
 
 
 def _rigid_factorisation(uv, visible):
     """Tomasi & Kanade's rigid factorisation (one rigid shape, K = 1) from the rigid start of
-    `core.nrsfm.bregler`, refined with the rig held constant."""
-    from ...nrsfm.bregler import bregler
+    `skel.nrsfm.bregler`, refined with the rig held constant."""
+    from skel.nrsfm.bregler import bregler
 
     return bregler(uv, visible, k=1, init="rigid")
 
@@ -245,8 +245,8 @@ def _against_paper(path, skel, label, lines, paper, *, ylabel: str, title: str) 
 def table2(out, *, frames: int = 300, progress=None) -> dict:
     """Table 2: the synthetic face seen by two uncalibrated cameras (0.5 px noise), BMM with
     K = 1..5 and a rigid factorisation, RMS 3D error as % of face size beside the paper's."""
-    from ...synth.nrsfm import scene
-    from ..samples import SAMPLE_NRSFM
+    from skel.synth.nrsfm import scene
+    from skel.synth.samples import SAMPLE_NRSFM
 
     method = SAMPLE_NRSFM["face"]
     sc = scene("face", cameras=2, noise_px=NOISE_PX, frames=frames, seed=0)
@@ -273,12 +273,12 @@ def table2(out, *, frames: int = 300, progress=None) -> dict:
     true_k = sc.k
     falls = all(errors[a] >= errors[b] - 1e-9 for a, b in zip(KS[:true_k - 1], KS[1:true_k]))
     text = (
-        f"Skel's synthetic face (`core.synth.nrsfm`, {sc.points.shape[1]} points, {frames} "
+        f"Skel's synthetic face (`skel.synth.nrsfm`, {sc.points.shape[1]} points, {frames} "
         f"frames, true K = {true_k}, face size {size_mm:.0f} mm) seen by two uncalibrated "
         f"scaled-orthographic cameras on a fixed rig, with {NOISE_PX} px Gaussian noise per "
         f"coordinate, reconstructed by the multi-camera factorisation ({method}, "
-        "`core.nrsfm`) with K = 1..5 basis shapes. *Rigid* is the rigid factorisation of "
-        "Tomasi & Kanade (one rigid shape for all frames, `core.nrsfm.bregler` with K = 1 from "
+        "`skel.nrsfm`) with K = 1..5 basis shapes. *Rigid* is the rigid factorisation of "
+        "Tomasi & Kanade (one rigid shape for all frames, `skel.nrsfm.bregler` with K = 1 from "
         "its rigid start, then refined): a Spoor & Veldpaus fit needs 3D markers in every "
         "frame, which uncalibrated cameras do not give, so this is its analogue here; it is "
         "the same model as K = 1, fitted by another algorithm. Error: each estimate aligned "
@@ -313,11 +313,11 @@ def table2(out, *, frames: int = 300, progress=None) -> dict:
 
 def k_curves(out, *, frames: int = 60, data_root=None, progress=None) -> dict:
     """Error against K for the synthetic shoe, torso and face with one and two cameras (the
-    method of `core.pipeline.samples.SAMPLE_NRSFM` per scene), and BMM on the standard
+    method of `skel.synth.samples.SAMPLE_NRSFM` per scene), and BMM on the standard
     sequences of ``data_root``/nrsfm at the published K beside Dai et al. 2012."""
-    from ...nrsfm.metrics import shape_error
-    from ...synth.nrsfm import K_TRUE, SCENES, scene
-    from ..samples import SAMPLE_NRSFM
+    from skel.nrsfm.metrics import shape_error
+    from skel.synth.nrsfm import K_TRUE, SCENES, scene
+    from skel.synth.samples import SAMPLE_NRSFM
 
     root = default_data_root() if data_root is None else Path(data_root)
     have_sequences = all((root / "nrsfm" / f"{n}.mat").is_file() for n in DAI_2012)
@@ -366,7 +366,7 @@ def k_curves(out, *, frames: int = 60, data_root=None, progress=None) -> dict:
               f"{_fmt(curves[n, c][K_TRUE[n] - 1])} % at the true K against "
               f"{_fmt(curves[n, c][0])} % rigid)"
               for n in SCENES for c in (1, 2) if not curves[n, c][K_TRUE[n] - 1] < curves[n, c][0]]
-    text = (f"Each synthetic scene (`core.synth.nrsfm`, {frames} frames, {NOISE_PX} px noise) "
+    text = (f"Each synthetic scene (`skel.synth.nrsfm`, {frames} frames, {NOISE_PX} px noise) "
             "from one camera and from two uncalibrated cameras on a fixed rig, reconstructed "
             "with K = 1..5 by the method Skel's sample reconstructions use for it "
             "(`SAMPLE_NRSFM`: Bregler's factorisation with its joint refinement for the shoe "
@@ -419,7 +419,7 @@ def k_curves(out, *, frames: int = 60, data_root=None, progress=None) -> dict:
 def table4(out, *, points: int = 30, frames: int = 60, progress=None) -> dict:
     """Table 4: the synthetic shoe in a calibrated 4-camera rig, homogeneous factorisation with
     K = 1..5 and a Spoor & Veldpaus rigid fit, RMS 3D error (mm) beside the paper's."""
-    from ...synth.cameras import rig
+    from skel.synth.cameras import rig
 
     cameras = rig(4, seed=0)
     rows, (precision, recall) = table4_scores(cameras, frames=frames, points=points,
@@ -443,15 +443,15 @@ def table4(out, *, points: int = 30, frames: int = 60, progress=None) -> dict:
     falls = all(seen_mm[f"K = {a}"] > seen_mm[f"K = {a + 1}"] for a in KS[:-1])
     text = (
         f"The synthetic shoe (K = 3, {points} points, {frames} frames) in Skel's 4-camera "
-        "rig (`core.synth.cameras.rig`, with lens distortion; the generator's calibration is "
+        "rig (`skel.synth.cameras.rig`, with lens distortion; the generator's calibration is "
         "used, not one estimated from board images). The tracks are the true projections "
         f"with {NOISE_PX} px Gaussian noise, self-occlusion and {TABLE4_MISSING:.0%} of the "
         "entries lost at random, in a shuffled order per camera: projected ground truth, not "
         "tracks of a video. Correspondence between the cameras was found automatically "
-        f"(`core.cameras.match`, geometry only: precision {precision:.3f}, recall "
+        f"(`skel.cameras.match`, geometry only: precision {precision:.3f}, recall "
         f"{recall:.3f} over the pairs co-visible in at least 10 frames); the matched points "
         "are triangulated and factorised with K homogeneous basis shapes "
-        "(`core.pipeline.cameras.calibrated_pipeline`); *rigid* is a Spoor & Veldpaus fit of "
+        "(`skel.pipeline.cameras.calibrated_pipeline`); *rigid* is a Spoor & Veldpaus fit of "
         "the triangulated shape of the frame with most points to every frame. Error: RMS over "
         "points and frames of the 3D distance (mm) to the true lab position, no alignment "
         "(the rig fixes position, orientation and scale): over the entries that were "
@@ -487,7 +487,7 @@ def table4(out, *, points: int = 30, frames: int = 60, progress=None) -> dict:
 # -- video -> shapes ------------------------------------------------------------------------------
 
 def _overlay_figure(frame, uv, visible, kind, path, title):
-    """One frame with its tracks drawn as `core.pipeline.track.write_overlay` draws them (the
+    """One frame with its tracks drawn as `skel.pipeline.track.write_overlay` draws them (the
     paper's Figure 4): reliable features hollow blue circles, edge features filled red ones,
     unseen entries left out."""
     plt = pyplot()
@@ -510,12 +510,12 @@ def _overlay_figure(frame, uv, visible, kind, path, title):
 
 def video_to_shapes(out, *, frames: int = 200, progress=None) -> dict:
     """The markerless chain end to end on the rendered shoe video: render -> track (affine LK
-    + rank-constrained flow, `core.pipeline.track`) -> BMM (`core.pipeline.nrsfm`) -> 3D error
+    + rank-constrained flow, `skel.pipeline.track`) -> BMM (`skel.pipeline.nrsfm`) -> 3D error
     against the scene's truth; plain pyramidal Lucas-Kanade as the baseline."""
-    from ...synth.nrsfm import K_TRUE
-    from ...synth.video import video
-    from ...track.lk import pyramidal_lk
-    from ..track import track, write_overlay
+    from skel.synth.nrsfm import K_TRUE
+    from skel.synth.video import video
+    from skel.track.lk import pyramidal_lk
+    from skel.pipeline.track import track, write_overlay
 
     total = 5
     sc = video("shoe", frames=frames, cameras=1, seed=0)
@@ -577,18 +577,18 @@ def video_to_shapes(out, *, frames: int = 200, progress=None) -> dict:
     skel_rel, skel_edge = track_rows[1][1], track_rows[1][2]
     plain_edge = track_rows[0][2]
     text = (
-        f"The shoe rendered as a 640 x 480 grey video (`core.synth.video`, {frames} frames, "
+        f"The shoe rendered as a 640 x 480 grey video (`skel.synth.video`, {frames} frames, "
         "one camera, large rotations, lighting change, 1 grey level of noise) with "
         f"{int(reliable.sum())} reliable (2D texture) and {int((~reliable).sum())} edge (1D "
         "texture) features given in the first frame with their kinds. Skel's tracker "
-        "(`core.pipeline.track`: affine Lucas-Kanade for the reliable features, then the "
+        "(`skel.pipeline.track`: affine Lucas-Kanade for the reliable features, then the "
         "rank-constrained flow for all, rank chosen by held-out prediction) against plain "
         "pyramidal Lucas-Kanade; tracking error: RMS image distance (px) to the true "
         "positions over the entries where the feature truly faces the camera (last row: "
         "only where Skel also reports it seen; the others include its low-rank fill). "
         f"Skel: {_fmt(skel_rel)} px reliable, {_fmt(skel_edge)} px edge; plain LK "
         f"{_fmt(plain_edge)} px on the edge features. The tracks then go to BMM "
-        f"(`core.pipeline.nrsfm.reconstruct`) with the true K = {k}, every entry used (the "
+        f"(`skel.pipeline.nrsfm.reconstruct`) with the true K = {k}, every entry used (the "
         "tracker's low-rank fill where it lost a feature; for the true 2D positions, the true "
         "projection of hidden points), scored with Akhter's normalised 3D error after "
         "bringing the estimate to the truth's units by the ratio of the camera scales: "

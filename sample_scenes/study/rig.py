@@ -1,15 +1,15 @@
 """Table 4 end to end on rendered video (issue J, item 4): the shoe and a checkerboard rendered
-by Blender from a rig of calibrated cameras (`core.synth.rig_video`, `skel_addon.rig_render`),
+by Blender from a rig of calibrated cameras (`skel.synth.rig_video`, `skel_addon.rig_render`),
 then every step a lab would run on its own footage:
 
-1. calibration from the board images (`core.pipeline.cameras.calibrate_sources`, board pose 0
+1. calibration from the board images (`skel.pipeline.cameras.calibrate_sources`, board pose 0
    on the floor = the lab frame), scored against the cameras the scene was rendered with;
-2. tracking in each camera's video on its own (`core.pipeline.track.track`, rank chosen
+2. tracking in each camera's video on its own (`skel.pipeline.track.track`, rank chosen
    automatically) from the features that camera sees in the first frame (given, as a lab
    would click or list them), in a shuffled order per camera;
-3. automatic correspondence between the cameras (`core.cameras.match`), scored against the
+3. automatic correspondence between the cameras (`skel.cameras.match`), scored against the
    truth; triangulation with the *calibrated* rig; homogeneous factorisation with K = 1..5 and
-   a Spoor & Veldpaus rigid fit (`core.pipeline.study.video.table4_models`);
+   a Spoor & Veldpaus rigid fit (`skel_study.study.video.table4_models`);
 4. the RMS 3D error (mm) in the lab frame against the scene's true feature positions, with no
    alignment (the calibration fixes position, orientation and scale).
 
@@ -22,8 +22,8 @@ import time
 
 import numpy as np
 
-from ...errors import SkelError
-from ...geometry import rotation_angle_deg
+from skel.errors import SkelError
+from skel.geometry import rotation_angle_deg
 from . import figure_path, plain, pyplot, save_figure, section
 from .video import KS, PAPER_TABLE4_MM, TABLE4_NAMES, _against_paper, _tick
 
@@ -35,8 +35,8 @@ RIG = dict(cameras=3, frames=100, motion_frames=300, reliable=30, edge=80, board
 
 def scene(**overrides):
     """The study's rig scene (`RIG`, with ``overrides``)."""
-    from ...synth.cameras import BoardSpec
-    from ...synth.rig_video import rig_scene, studio_rig
+    from skel.synth.cameras import BoardSpec
+    from skel.synth.rig_video import rig_scene, studio_rig
 
     p = dict(RIG, **overrides)
     return rig_scene(studio_rig(p["cameras"], seed=p["seed"]), frames=p["frames"],
@@ -68,7 +68,7 @@ def track_cameras(rig, shoe_folders, *, seed: int = 0, progress=None):
     (C, P), rows)`` with ``order[c, j]`` the true feature of track j of camera c (-1 for
     padding) and one row of tracking errors (px, against the true projections where the
     feature is visible and tracked) per camera."""
-    from ..track import read_video, track
+    from skel.pipeline.track import read_video, track
 
     rng = np.random.default_rng(seed + 29)
     n_cam, n_frames = len(rig.cameras), len(rig.coeffs)
@@ -109,8 +109,8 @@ def track_cameras(rig, shoe_folders, *, seed: int = 0, progress=None):
 def scores(rig, folders: dict, *, progress=None) -> dict:
     """The whole study on rendered ``folders`` (``{"board": [...], "shoe": [...]}``, one folder
     per camera in the rig's order): calibration, tracking, matching and Table 4 rows."""
-    from ...cameras.match import match_quality
-    from ..cameras import calibrate_sources
+    from skel.cameras.match import match_quality
+    from skel.pipeline.cameras import calibrate_sources
     from .video import table4_models
 
     start = time.perf_counter()
@@ -141,7 +141,7 @@ def _frames_figure(folders, rig, path) -> None:
     """The first shoe frame of every camera with its tracked features' true positions."""
     import cv2
 
-    from ..track import IMAGE_SUFFIXES
+    from skel.pipeline.track import IMAGE_SUFFIXES
 
     plt = pyplot()
     n = len(folders)
@@ -178,7 +178,7 @@ def report_section(out, rig, folders: dict, result: dict) -> dict:
     text = (
         f"The synthetic shoe and a {BOARD_SPEC.split(':', 1)[1]} checkerboard rendered by "
         f"Blender (Workbench, {rig.cameras[0].size[0]} x {rig.cameras[0].size[1]}) from "
-        f"{len(rig.cameras)} cameras (`core.synth.rig_video`, `skel_addon.rig_render`): "
+        f"{len(rig.cameras)} cameras (`skel.synth.rig_video`, `skel_addon.rig_render`): "
         f"{len(rig.T_lab_board)} board images per camera, {len(rig.coeffs)} frames of the "
         "shoe. Everything after the render uses the images alone: the rig is calibrated from "
         f"the board images (reprojection RMS {every['rms_px']:.3f} px; worst camera "

@@ -6,9 +6,9 @@ from pathlib import Path
 
 import numpy as np
 
-from ..io.atomic import atomic_path
-from ..types import Volume
-from .mri import STRUCTURES
+from skel.io.atomic import atomic_path
+from skel.types import Volume
+from skel.pipeline.mri import STRUCTURES
 
 #: Colours of the OAI structures in every figure.
 COLOURS = {1: "tab:blue", 2: "tab:red", 3: "tab:green", 4: "tab:orange", 5: "tab:purple",

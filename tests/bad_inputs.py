@@ -9,7 +9,7 @@ bytes come from a seeded generator.
         case = make(folder)        # -> BadInput(argv, names, expect)
 
 Used by the tests (the CLI and the Blender extension must both refuse each case cleanly) and by
-anyone who wants to see the messages (``python -m core.synth.bad_inputs``).
+anyone who wants to see the messages (``python -m bad_inputs``).
 """
 
 from __future__ import annotations
@@ -21,8 +21,8 @@ from typing import Callable
 
 import numpy as np
 
-from ..io import write_markers, write_mesh, write_npz, write_volume
-from ..types import Markers, Mesh, Volume
+from skel.io import write_markers, write_mesh, write_npz, write_volume
+from skel.types import Markers, Mesh, Volume
 
 
 @dataclass(frozen=True)
@@ -475,7 +475,7 @@ def npz_unknown_kind(folder):
 
 
 def _video(path: Path, frames: int = 12) -> Path:
-    from .video import plane, write_video
+    from skel.synth.video import plane, write_video
 
     write_video(path, plane(frames=frames).frames)
     return path
@@ -540,7 +540,7 @@ def main() -> None:
     import io
     import tempfile
 
-    from ..cli import main as skel
+    from skel.cli import main as skel
 
     for name, make in CASES.items():
         with tempfile.TemporaryDirectory() as tmp:

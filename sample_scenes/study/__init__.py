@@ -2,7 +2,7 @@
 recomputed on Skel's scenes and on the real data in ../shared/data, one function per section.
 
 Every section function has the form ``fn(out: Path, *, progress=None, **sizes) -> dict`` and
-returns a *section*, a plain JSON-able dict that `core.pipeline.report` turns into Markdown and
+returns a *section*, a plain JSON-able dict that `skel_study.report` turns into Markdown and
 HTML and that the demo's stage cache stores:
 
     {"id": "table3",                          # unique, a file-name stem
@@ -23,7 +23,7 @@ from __future__ import annotations
 import math
 from pathlib import Path
 
-from ...io.atomic import atomic_path
+from skel.io.atomic import atomic_path
 
 #: Where, under the demo's output folder, the report's figures go.
 FIGURES = "report"

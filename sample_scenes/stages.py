@@ -16,7 +16,7 @@ import time
 from dataclasses import dataclass, field
 from pathlib import Path
 
-from ..io.atomic import atomic_path
+from skel.io.atomic import atomic_path
 
 
 def _digest_file(h, path: Path) -> None:

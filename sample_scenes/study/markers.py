@@ -1,7 +1,7 @@
 """The report's skin-marker sections: the paper's Table 3 on Skel's gait generator, every
 correction method on the real bone-pin data, and knee angles over a gait cycle.
 
-Three section functions (see `core.pipeline.study` for the section dict):
+Three section functions (see `skel_study.study` for the section dict):
 
 * `table3` — 20 simulated gait data sets with systematic and random skin artefact, the RMS 3D
   reconstruction error per marker per time step (mm) of each method beside the paper's Table 3;
@@ -12,8 +12,8 @@ Three section functions (see `core.pipeline.study` for the section dict):
 
 The scoring functions (`table3_errors`, `pin_errors`, `pin_knee_rows`) are the one definition of
 these errors; bench/bench_mocap_table3.py and bench/bench_mocap_sta.py import them.
-No algorithm lives here: the methods are `core.mocap.correct.bone_poses` and
-`core.pipeline.chains.segment_chains`.
+No algorithm lives here: the methods are `skel.mocap.correct.bone_poses` and
+`skel.pipeline.chains.segment_chains`.
 """
 
 from __future__ import annotations
@@ -22,8 +22,8 @@ from pathlib import Path
 
 import numpy as np
 
-from ...errors import SkelError
-from ...geometry import invert_transform, rotation_angle_deg, transform_points
+from skel.errors import SkelError
+from skel.geometry import invert_transform, rotation_angle_deg, transform_points
 from . import figure_path, plain, pyplot, save_figure, section
 
 # The paper's Table 3 (mm): Spoor & Veldpaus, then homogeneous factorisation with K = 1..5.
@@ -33,7 +33,7 @@ PAPER_TABLE3_FACTOR_MM = {1: 7.2, 2: 6.7, 3: 6.4, 4: 6.3, 5: 6.2}
 SEGMENTS = ("thigh", "shank")
 
 # Every method under the name a clinician reads, the same in all three sections:
-# (name, core.mocap.correct method, its options).
+# (name, skel.mocap.correct method, its options).
 RIGID = ("rigid (Spoor & Veldpaus)", "rigid", {})
 PCT = ("point cluster technique", "pct", {})
 INTERVAL = ("interval deformation (harmonic)", "interval", {"form": "harmonic", "order": 2})
@@ -120,7 +120,7 @@ def pin_knee_rows(poses: dict, segments, methods) -> list[dict]:
         ``{"trial", "method", "<component>_rms"}`` with the RMS over frames (deg or mm) of each
         of `KNEE_COMPONENTS` (unit dropped from the key: ``flexion_rms``), NaN if no frame.
     """
-    from ...mocap.kinematics import knee_angles
+    from skel.mocap.kinematics import knee_angles
 
     by_trial = {}
     for seg in segments:
@@ -177,7 +177,7 @@ def score_trials(trials, methods, progress=None) -> dict:
     dict of (segment, method name) to ndarray (n_trials, 3)
         Rows of ``(marker_rms_mm, orientation_deg, origin_mm)``.
     """
-    from ...mocap.correct import bone_poses
+    from skel.mocap.correct import bone_poses
 
     scores = {}
     total, done = len(trials) * len(SEGMENTS), 0
@@ -206,7 +206,7 @@ def score_trials(trials, methods, progress=None) -> dict:
 
 
 def table3(out: Path, *, n_datasets: int = 20, seed: int = 0, progress=None) -> dict:
-    """The paper's Table 3 on Skel's generator (`core.synth.markers.table3_datasets`).
+    """The paper's Table 3 on Skel's generator (`skel.synth.markers.table3_datasets`).
 
     ``n_datasets`` gait trials of three cycles (thigh and shank clusters of 8 markers, thigh
     artefact 10-25 mm, jiggle, noise) drawn from ``seed``; every method of `table3_methods` on
@@ -216,7 +216,7 @@ def table3(out: Path, *, n_datasets: int = 20, seed: int = 0, progress=None) -> 
     """
     plt = pyplot()
 
-    from ...synth.markers import table3_datasets
+    from skel.synth.markers import table3_datasets
 
     trials = table3_datasets(n_datasets, seed=seed)
     methods = table3_methods()
@@ -293,12 +293,12 @@ def table3(out: Path, *, n_datasets: int = 20, seed: int = 0, progress=None) -> 
     trend = ("does not reproduce the paper's trend" if factor_means[5] > 0.97 * rigid_mean
              else "follows the paper's trend")
     text = (
-        f"{n_datasets} simulated gait data sets (`core.synth.markers.table3_datasets`, seed "
+        f"{n_datasets} simulated gait data sets (`skel.synth.markers.table3_datasets`, seed "
         f"{seed}) as in the paper's section 3.4: thigh and shank clusters of 8 markers "
         "contaminated with skin sliding, muscle bulging, a common-mode cluster motion, jiggle "
         "after heel strike and white noise, with the true bone motion known. Every method "
         "estimates each segment's bone motion from its markers with frame 0 as the reference "
-        "posture (`core.mocap.correct.bone_poses`); the harmonic interval deformation (order 2) "
+        "posture (`skel.mocap.correct.bone_poses`); the harmonic interval deformation (order 2) "
         "is given the stride time as its period. The error is the paper's RMS 3D reconstruction "
         "error per marker per time step, read here as the error of the bone-fixed markers the "
         "estimated motion carries (the paper does not say whether its 'known, generated data' "
@@ -314,7 +314,7 @@ def table3(out: Path, *, n_datasets: int = 20, seed: int = 0, progress=None) -> 
         f"{compare(both(PCT[0]), rigid_mean)} rigid and the harmonic interval deformation "
         f"{compare(both(INTERVAL[0]), rigid_mean)} rigid ({both(INTERVAL[0]):.1f} mm): on these "
         "data a common rotation of the cluster over the bone is only weakly fixed by its fit "
-        "(see `core.mocap.interval`, 'the gauge'). The PCT with mass redistribution and the "
+        "(see `skel.mocap.interval`, 'the gauge'). The PCT with mass redistribution and the "
         "interval deformation given the generator's own artefact (the 'oracle' of "
         "bench/bench_mocap_table3.py) are left out of the report for time.")
     return section("table3", f"Table 3: skin-marker correction on {n_datasets} simulated gait "
@@ -344,7 +344,7 @@ def sta_pins(out: Path, *, data_root, progress=None) -> dict:
     orientation (deg) and origin (mm) errors, and the orientation error relative to rigid on the
     same segments. Knee angles (Grood & Suntay, `pin_knee_rows`) where a trial has both segments.
     """
-    from ...mocap.correct import bone_poses
+    from skel.mocap.correct import bone_poses
     from .sta_data import load
 
     folder = Path(data_root) / "sta_isb"
@@ -454,7 +454,7 @@ def sta_pins(out: Path, *, data_root, progress=None) -> dict:
         f"Real skin markers with the bone's true motion from intracortical pins or fluoroscopy: "
         f"the ISB soft tissue artefact samples in {folder} ({', '.join(files)}). Each method "
         "estimates each segment's bone motion from its skin markers alone "
-        "(`core.mocap.correct.bone_poses`; the harmonic interval deformation, order 2, takes the "
+        "(`skel.mocap.correct.bone_poses`; the harmonic interval deformation, order 2, takes the "
         "trial's duration as its period, since not all these trials are periodic), and its "
         "motion since the reference frame is compared with the pins'. Orientation error against "
         f"the rigid fit on the same segments: thigh {against_rigid('thigh')}; shank "
@@ -490,9 +490,9 @@ def gait_registrations(trial) -> dict:
     The scan is taken in the posture of frame 0 with the scanner frame on the true thigh frame
     there; the MR anatomical frame of each segment is its true ISB bone frame (exact landmarks)
     and the MRI marker centres are the bone-fixed markers where the true bone puts them (as if
-    the scan had covered the clusters), as `core.pipeline.chains.knee_flexion_steps` does.
+    the scan had covered the clusters), as `skel.pipeline.chains.knee_flexion_steps` does.
     """
-    from ..chains import Registration
+    from skel.pipeline.chains import Registration
 
     T_thigh0_world = invert_transform(trial.T_world_thigh.matrix[0])
     registrations = {}
@@ -507,13 +507,13 @@ def gait_registrations(trial) -> dict:
 def chain_knee_angles(trial, name, method, options) -> dict:
     """Grood & Suntay knee angles (deg) of ``trial`` through the Table 1 chain of ``method``.
 
-    `core.pipeline.chains.segment_chains` builds each segment's five links; their product (MR
+    `skel.pipeline.chains.segment_chains` builds each segment's five links; their product (MR
     global -> lab) times the MR anatomical frame is the anatomical frame in the lab, and
-    `core.mocap.kinematics.knee_angles` of thigh and shank gives the angles. Keys of
+    `skel.mocap.kinematics.knee_angles` of thigh and shank gives the angles. Keys of
     `KNEE_ANGLES`.
     """
-    from ...mocap.kinematics import knee_angles as jcs_angles
-    from ..chains import segment_chains
+    from skel.mocap.kinematics import knee_angles as jcs_angles
+    from skel.pipeline.chains import segment_chains
 
     registrations = gait_registrations(trial)
     options = dict(options)
@@ -530,7 +530,7 @@ def chain_knee_angles(trial, name, method, options) -> dict:
 def knee_angles(out: Path, *, seed: int = 0, cycles: int = 3, progress=None) -> dict:
     """Knee angles over the gait cycle, truth and every method, through the Table 1 chain.
 
-    A right-leg gait trial (`core.synth.markers.gait`, ``cycles`` strides of 1 s at 100 Hz, thigh
+    A right-leg gait trial (`skel.synth.markers.gait`, ``cycles`` strides of 1 s at 100 Hz, thigh
     artefact 15 mm, jiggle 3 mm, noise 0.5 mm) with known knee kinematics. Figure: flexion,
     ab/adduction and rotation (deg) against percent of the gait cycle (mean over strides), truth
     black, methods in colour. Table: RMS error per method and angle (deg, over all frames), and
@@ -538,7 +538,7 @@ def knee_angles(out: Path, *, seed: int = 0, cycles: int = 3, progress=None) -> 
     """
     plt = pyplot()
 
-    from ...synth.markers import gait
+    from skel.synth.markers import gait
 
     trial = gait(seed=seed, cycles=cycles)
     truth = {key: np.asarray(trial.knee[key]) for key, _ in KNEE_ANGLES}
@@ -597,10 +597,10 @@ def knee_angles(out: Path, *, seed: int = 0, cycles: int = 3, progress=None) -> 
     worst = max((r for r in rows[1:] if r[1] is not None), key=lambda r: r[1], default=None)
     rigid = by_name[RIGID[0]]
     text = (
-        f"A synthetic right-leg gait trial (`core.synth.markers.gait`, seed {seed}, {cycles} "
+        f"A synthetic right-leg gait trial (`skel.synth.markers.gait`, seed {seed}, {cycles} "
         "strides of 1 s at 100 Hz; thigh artefact 15 mm peak, shank 6 mm, jiggle after heel "
         "strike, 0.5 mm noise) whose knee kinematics are known. For each method the Table 1 "
-        "chain of thigh and shank is built (`core.pipeline.chains.segment_chains`, reference "
+        "chain of thigh and shank is built (`skel.pipeline.chains.segment_chains`, reference "
         "posture frame 0, an MRI taken in that posture with exact anatomical landmarks); the "
         "chain's product gives each bone's anatomical frame in the lab and the Grood & Suntay "
         "joint coordinate system gives flexion/extension, ab/adduction and internal/external "

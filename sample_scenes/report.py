@@ -1,7 +1,7 @@
-"""The study's report: the sections of `core.pipeline.study` as ``report.md`` (figures linked)
+"""The study's report: the sections of `skel_study.study` as ``report.md`` (figures linked)
 and ``report.html`` (one self-contained file: styles inline, figures embedded as PNG data).
 
-A section is the plain dict described in `core.pipeline.study`; the report formats its numbers
+A section is the plain dict described in `skel_study.study`; the report formats its numbers
 (three significant figures, ``-`` for an undefined value) and adds a table of stage times.
 """
 
@@ -13,8 +13,8 @@ import math
 import re
 from pathlib import Path
 
-from ..errors import SkelError
-from ..io.atomic import atomic_path
+from skel.errors import SkelError
+from skel.io.atomic import atomic_path
 
 
 def format_number(value) -> str:

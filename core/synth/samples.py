@@ -1,0 +1,210 @@
+"""The samples as files a user's own would be: the knee flexion study (CHAINS.npz), the shoe,
+torso and face reconstructions (SHAPES.npz with their truth), and the knee MRI and marker trial
+of the panel (`write_sample_data`). Generators, so the library never imports this module; the
+`skel render` samples, the add-on's sample operators, the study, tests and benches do.
+"""
+
+from __future__ import annotations
+
+import sys
+from pathlib import Path
+
+import numpy as np
+
+from ..errors import SkelError
+from ..geometry import invert_transform, make_transform, transform_points
+from ..pipeline.chains import CHAIN_METHODS, ChainStudy, Registration, segment_chains
+from ..pipeline.render_args import SAMPLES
+from ..types import Shapes
+
+# The sample reconstructions' method: the one that recovers each best on its sample scene
+# (normalised 3D error at 120 frames: shoe 0.39 with Bregler against 1.15 with BMM).
+SAMPLE_NRSFM = {"shoe": "bregler", "torso": "bregler", "face": "bmm"}
+
+
+def sample_files(name: str, cache, *, overwrite: bool = False) -> tuple[Path, Path | None]:
+    """``(file to render, ground truth or None)`` of sample ``name``, made into ``cache`` unless
+    it is there already."""
+    if name not in SAMPLES:
+        raise SkelError(f"unknown sample {name!r}; expected one of {', '.join(SAMPLES)}",
+                        field="scene")
+    cache = Path(cache)
+    if name == "knee_flexion":
+        path, truth = cache / SAMPLE_DATA["chains"], None
+        todo = overwrite or not path.is_file()
+    else:
+        path, truth = cache / f"{name}_SHAPES.npz", cache / f"{name}_TRUTH.npz"
+        todo = overwrite or not (path.is_file() and truth.is_file())
+    if not todo:
+        return path, truth
+    cache.mkdir(parents=True, exist_ok=True)
+    if name == "knee_flexion":
+        from ..pipeline.chains import write_study
+
+        write_study(path, knee_flexion_study(), overwrite=True)
+        return path, None
+    from ..pipeline.shapes import write_shapes_npz
+
+    method = SAMPLE_NRSFM[name]
+    estimate, true_shapes, error = sample_reconstruction(name, method=method)
+    write_shapes_npz(path, estimate, method=method, overwrite=True)
+    write_shapes_npz(truth, true_shapes, method="truth", overwrite=True)
+    print(f"{name}: reconstructed with {method}, normalised 3D error {error:.3f}",
+          file=sys.stderr)
+    return path, truth
+
+
+# What `write_sample_data` writes, relative to its folder: the inputs of every panel stage.
+SAMPLE_DATA = {
+    "mri_subject": "knee_mri/subject.nii.gz",
+    "mri_template_scan": "knee_mri/template.nii.gz",
+    "mri_template_labels": "knee_mri/template_labels.nii.gz",
+    "markers": "knee_flexion/markers.c3d",
+    "chains": "knee_flexion_CHAINS.npz",
+}
+
+
+def write_sample_data(folder, *, overwrite: bool = False) -> dict[str, Path]:
+    """Write the bundled sample data into ``folder`` as a user's own files would be: a knee
+    MRI (subject, and a template of another shape with its labels; NIfTI at half the paper's
+    in-plane resolution), the knee flexion skin-marker trial (C3D) and its chains (CHAINS.npz).
+
+    Files already there are kept unless ``overwrite``. Returns ``{role: path}`` (SAMPLE_DATA).
+    """
+    from ..io import write_markers, write_volume
+    from .markers import knee_flexion_trial
+    from .mri import knee_phantom
+
+    folder = Path(folder)
+    paths = {role: folder / name for role, name in SAMPLE_DATA.items()}
+    for path in paths.values():
+        path.parent.mkdir(parents=True, exist_ok=True)
+    if overwrite or not paths["mri_subject"].is_file():
+        write_volume(paths["mri_subject"], knee_phantom(seed=0, variant="subject",
+                                                        scale=0.5).volume, overwrite=True)
+    if overwrite or not (paths["mri_template_scan"].is_file()
+                         and paths["mri_template_labels"].is_file()):
+        template = knee_phantom(seed=1, variant="template", scale=0.5)
+        write_volume(paths["mri_template_scan"], template.volume, overwrite=True)
+        write_volume(paths["mri_template_labels"], template.labels, overwrite=True)
+    if overwrite or not paths["markers"].is_file():
+        trial = knee_flexion_trial(seed=0, rate_hz=30.0, max_flexion_deg=60.0,
+                                   artefact_mm=15.0, noise_mm=0.3)
+        write_markers(paths["markers"], trial, overwrite=True)
+    sample_files("knee_flexion", folder, overwrite=overwrite)
+    return paths
+
+
+# -- the knee flexion sample study (Figure 3) ---------------------------------------------------------
+
+# The knee frame of skel.synth.mri (x right, y anterior, z proximal) -> ISB (x anterior,
+# y proximal, z right): R_knee_isb, columns are the ISB axes in knee coordinates.
+_R_KNEE_ISB = np.array([[0.0, 0.0, 1.0], [1.0, 0.0, 0.0], [0.0, 1.0, 0.0]])
+
+
+def knee_flexion_study(**options) -> ChainStudy:
+    """`knee_flexion_steps` run to the end: the study."""
+    steps = knee_flexion_steps(**options)
+    while True:
+        try:
+            next(steps)
+        except StopIteration as done:
+            return done.value
+
+
+def knee_flexion_steps(*, seed: int = 0, duration_s: float = 4.0, rate_hz: float = 30.0,
+                       max_flexion_deg: float = 60.0, artefact_mm: float = 15.0,
+                       noise_mm: float = 0.3, mri_scale: float = 0.5,
+                       methods=CHAIN_METHODS):
+    """A right knee flexing, seen by skin markers, with bone meshes from a synthetic MRI.
+
+    The meshes are the phantom's labels (`skel.synth.mri.knee_phantom`) meshed by
+    `skel.mri.surface.mesh_from_mask`: femur with its cartilage and the patella ride the thigh,
+    tibia with its cartilage the shank. The true bone frames sit in the scanner so that both
+    bones turn about the femoral condyles' centre; the MRI marker centres are the cluster
+    markers where the true bone puts them (as if the scan had covered the clusters), and the
+    anatomical frames come from landmarks on the true bones. The truth of every segment is
+    ``T_world_true(t) inv(T_mrglobal_true)``.
+
+    A generator, so that a user interface can show progress and stop between steps: it yields
+    ``(what is next, steps done, steps in all)`` and returns the `ChainStudy`.
+    """
+    from ..mocap.anatomy import femur_frame, tibia_frame
+    from ..mri.surface import mesh_from_mask
+    from .markers import SHANK_LENGTH_MM, THIGH_LENGTH_MM, knee_flexion
+    from .mri import knee_phantom
+
+    for m in methods:
+        if m not in CHAIN_METHODS:
+            raise SkelError(f"expected methods among {CHAIN_METHODS}, got {m!r}",
+                            field="methods")
+    total = 3 + len(methods)
+    yield "skin-marker trial", 0, total
+    trial = knee_flexion(seed=seed, duration_s=duration_s, rate_hz=rate_hz,
+                         max_flexion_deg=max_flexion_deg, artefact_mm=artefact_mm,
+                         noise_mm=noise_mm)
+    yield "knee MRI phantom", 1, total
+    phantom = knee_phantom(seed=seed, scale=mri_scale, markers=0)
+    a = phantom.params["anatomy"]
+    T_mrglobal_knee = np.asarray(phantom.params["T_world_knee"], dtype=float)
+    # The condyles' centre in the knee frame: the thigh's knee point and the shank origin.
+    cz = a["thickness"][0] + 0.3 + a["condyle_semi"][2]
+    centre = np.array([0.0, a["condyle_y"], cz])
+    T_knee_shank = make_transform(_R_KNEE_ISB, centre)
+    T_knee_thigh = make_transform(_R_KNEE_ISB, centre - _R_KNEE_ISB @ [0.0, -THIGH_LENGTH_MM,
+                                                                         0.0])
+    T_mrglobal_true = {"thigh": T_mrglobal_knee @ T_knee_thigh,
+                       "shank": T_mrglobal_knee @ T_knee_shank}
+
+    def in_mri(segment, points):
+        return transform_points(T_mrglobal_true[segment], np.asarray(points, dtype=float))
+
+    # Right leg, ISB: z to the right = lateral.
+    femur = femur_frame(*in_mri("thigh", [[0, 0, 0], [0, -THIGH_LENGTH_MM, -40.0],
+                                          [0, -THIGH_LENGTH_MM, 40.0]]), side="right")
+    tibia = tibia_frame(*in_mri("shank", [[0, -SHANK_LENGTH_MM, -35.0],
+                                          [0, -SHANK_LENGTH_MM, 35.0], [0, 0, -40.0],
+                                          [0, 0, 40.0]]), side="right")
+    registrations = {
+        seg: Registration(frame, dict(zip(trial.segments[seg], in_mri(seg, trial.local[seg]))))
+        for seg, frame in (("thigh", femur), ("shank", tibia))}
+    segments = {seg: list(trial.segments[seg]) for seg in ("thigh", "shank")}
+    chains = {}
+    for i, m in enumerate(methods):
+        yield f"correction: {m}", 2 + i, total
+        chains[m] = segment_chains(trial.markers, segments, registrations, method=m)
+    yield "bone and cartilage meshes", 2 + len(methods), total
+
+    labels = phantom.labels
+    parts = {"thigh": ((1, "femur"), (2, "femoral cartilage"), (5, "patella"),
+                       (6, "patellar cartilage")),
+             "shank": ((3, "tibia"), (4, "tibial cartilage"))}
+    meshes = {seg: [mesh_from_mask(labels.data == code, labels.affine, name=name)
+                    for code, name in items] for seg, items in parts.items()}
+    truth = {seg: getattr(trial, f"T_world_{seg}").matrix @ invert_transform(T_mrglobal_true[seg])
+             for seg in segments}
+    return ChainStudy("knee_flexion", trial.markers.time, chains, meshes, truth, fixed="shank")
+
+
+
+# -- the shape samples ----------------------------------------------------------------------------
+
+def sample_reconstruction(name: str, *, frames: int = 120, seed: int = 0,
+                          method: str = "bmm") -> tuple[Shapes, Shapes, float]:
+    """The sample scene ``name`` ("shoe", "torso", "face") reconstructed from its tracks with
+    the true K, aligned onto its truth: ``(estimate, truth, error)`` with Akhter's normalised
+    3D error."""
+    from ..nrsfm.metrics import shape_error
+    from .nrsfm import K_TRUE, scene
+    from ..pipeline.nrsfm import reconstruct
+    from ..pipeline.shapes import align_to
+
+    synthetic = scene(name, frames=frames, seed=seed)
+    result, _ = reconstruct(synthetic.tracks, basis=K_TRUE[name], method=method)
+    truth = synthetic.shapes
+    estimate = align_to(result.shapes, truth)
+    return estimate, truth, float(shape_error(result.shapes.points, truth.points))
+
+
+__all__ = ["sample_files", "write_sample_data", "knee_flexion_steps", "knee_flexion_study",
+           "sample_reconstruction", "SAMPLE_DATA", "SAMPLE_NRSFM"]
