@@ -724,10 +724,6 @@ class SKEL_OT_shapes_sample(_Operator, bpy.types.Operator):
 
     sample: EnumProperty(name="Sample", items=SHAPES_SAMPLES, default='shoe')
 
-    @classmethod
-    def poll(cls, context):
-        return SKEL_OT_knee_flexion_sample.poll(context)
-
     def execute(self, context):
         from ..core.synth.samples import sample_files
 
@@ -748,10 +744,6 @@ class SKEL_OT_write_sample_data(_Operator, bpy.types.Operator):
 
     def _source(self, context):
         return str(sample_folder(context))
-
-    @classmethod
-    def poll(cls, context):
-        return SKEL_OT_knee_flexion_sample.poll(context)
 
     def execute(self, context):
         from ..core.synth.samples import write_sample_data
