@@ -93,6 +93,15 @@ def nearest_rotation(A) -> np.ndarray:
     return U @ np.diag([1.0, 1.0, np.sign(np.linalg.det(U @ Vt)) or 1.0]) @ Vt
 
 
+def skew(v) -> np.ndarray:
+    """Skew matrices [v]x ``(..., 3, 3)`` of vectors ``(..., 3)``: ``skew(a) @ b = a x b``."""
+    v = np.asarray(v, dtype=float)
+    z = np.zeros(v.shape[:-1])
+    return np.stack([np.stack([z, -v[..., 2], v[..., 1]], -1),
+                     np.stack([v[..., 2], z, -v[..., 0]], -1),
+                     np.stack([-v[..., 1], v[..., 0], z], -1)], -2)
+
+
 def _horn_quaternions(H, e0):
     """Optimal rotations as unit quaternions (w, x, y, z), and the largest eigenvalue, per frame.
 
@@ -280,4 +289,4 @@ def _fit_rigid_frames(source, target, w, min_points):
 
 __all__ = ["make_transform", "invert_transform", "transform_points", "fit_rigid",
            "rotation_from_quaternion", "quaternion_from_rotation", "rotation_angle_deg",
-           "nearest_rotation"]
+           "nearest_rotation", "skew"]

@@ -208,3 +208,13 @@ def test_nearest_rotation_is_the_polar_factor():
     np.testing.assert_allclose(nearest_rotation(R @ S), R, atol=1e-12)
     flip = nearest_rotation(-np.eye(3))                  # a reflection maps to a proper rotation
     assert np.linalg.det(flip) == pytest.approx(1.0)
+
+
+def test_skew_is_the_cross_product_for_one_vector_and_a_stack():
+    from skel.geometry import skew
+
+    rng = np.random.default_rng(7)
+    a, b = rng.normal(size=(2, 5, 4, 3))
+    np.testing.assert_allclose(skew(a) @ b[..., None], np.cross(a, b)[..., None], atol=1e-12)
+    np.testing.assert_allclose(skew(a[0, 0]) @ b[0, 0], np.cross(a[0, 0], b[0, 0]), atol=1e-12)
+    np.testing.assert_array_equal(skew(a), -np.swapaxes(skew(a), -1, -2))

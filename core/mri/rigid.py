@@ -37,6 +37,7 @@ from scipy.spatial import cKDTree
 from scipy.spatial.transform import Rotation
 
 from ..errors import SkelError
+from ..geometry import skew
 
 # Six parameters need at least six independent point-to-plane equations.
 MIN_POINTS = 6
@@ -160,17 +161,13 @@ def _check_transform(T) -> np.ndarray:
 
 # --- rotations ----------------------------------------------------------------------------------
 
-def _skew(v: np.ndarray) -> np.ndarray:
-    return np.array([[0.0, -v[2], v[1]], [v[2], 0.0, -v[0]], [-v[1], v[0], 0.0]])
-
-
 def _left_jacobian(w: np.ndarray) -> np.ndarray:
     """Left Jacobian of SO(3): R(w + d) ~ exp(J_l(w) d) R(w) for small d.
 
     J_l(w) = I + (1 - cos t) / t^2 [w]x + (t - sin t) / t^3 [w]x^2, t = |w| (series near 0).
     """
     t = np.linalg.norm(w)
-    K = _skew(w)
+    K = skew(w)
     if t < 1e-6:
         return np.eye(3) + 0.5 * K + K @ K / 6.0
     return np.eye(3) + (1 - np.cos(t)) / t**2 * K + (t - np.sin(t)) / t**3 * K @ K

@@ -26,6 +26,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from ..errors import SkelError
+from ..geometry import skew  # noqa: F401  (re-exported: the one copy lives in geometry)
 from ..types import Shapes
 
 
@@ -213,14 +214,6 @@ def centre(uv: np.ndarray, visible: np.ndarray, rank: int):
     t = W.mean(axis=1)
     translations = np.transpose(t.reshape(-1, n_cameras, 2), (1, 0, 2))
     return translations, W - t[:, None]
-
-
-def skew(v: np.ndarray) -> np.ndarray:
-    """Skew matrices [v]x (..., 3, 3) of vectors (..., 3): ``skew(a) @ b = a x b``."""
-    z = np.zeros(v.shape[:-1])
-    return np.stack([np.stack([z, -v[..., 2], v[..., 1]], -1),
-                     np.stack([v[..., 2], z, -v[..., 0]], -1),
-                     np.stack([-v[..., 1], v[..., 0], z], -1)], -2)
 
 
 def complete_rotation(rows: np.ndarray) -> np.ndarray:
