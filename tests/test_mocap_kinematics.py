@@ -181,3 +181,37 @@ def test_unknown_frames_give_nan_and_bad_input_is_named():
         knee_angles(T, T, "right", axes="x,y,-z")
     with pytest.raises(SkelError, match="three signed axes"):
         knee_angles(T, T, "right", axes="x,y")
+
+
+def _old_angles(R):
+    """The hand-written Z-X'-Y'' decomposition that scipy's intrinsic "ZXY" replaced (radians)."""
+    a = np.arctan2(-R[:, 0, 1], R[:, 1, 1])
+    b = np.arctan2(R[:, 2, 1], np.hypot(R[:, 2, 0], R[:, 2, 2]))
+    c = np.arctan2(-R[:, 2, 0], R[:, 2, 2])
+    return np.stack([a, b, c], axis=1)
+
+
+def test_scipys_intrinsic_zxy_equals_the_hand_written_cardan_products_and_angles():
+    rng = np.random.default_rng(11)
+    abc = np.column_stack([rng.uniform(-np.pi, np.pi, 2000), rng.uniform(-1.55, 1.55, 2000),
+                           rng.uniform(-np.pi, np.pi, 2000)])
+    by_hand = np.array([cardan(*row) for row in abc])
+    library = Rotation.from_euler("ZXY", abc).as_matrix()
+    np.testing.assert_allclose(library, by_hand, atol=1e-14)
+    np.testing.assert_allclose(Rotation.from_matrix(by_hand).as_euler("ZXY"), _old_angles(by_hand),
+                               atol=1e-9)
+    R = Rotation.random(2000, random_state=3).as_matrix()       # any rotation, b in [-90, 90]
+    np.testing.assert_allclose(Rotation.from_matrix(R).as_euler("ZXY"), _old_angles(R), atol=1e-9)
+
+
+@pytest.mark.parametrize("side", ["right", "left"])
+def test_knee_angles_equal_the_hand_written_decomposition_on_random_poses(side):
+    rng = np.random.default_rng(12)
+    Tf, Tt = random_femur(rng, 300), random_femur(rng, 300)
+    Tt[5] = np.nan
+    out = knee_angles(Tf, Tt, side)
+    R = np.swapaxes(Tf[:, :3, :3], 1, 2) @ Tt[:, :3, :3]
+    old = np.degrees(_old_angles(R)) * SIGNS[side]
+    got = np.column_stack([out.flexion, out.adduction, out.internal_rotation])
+    np.testing.assert_allclose(got, old, atol=1e-8)
+    assert np.isnan(got[5]).all() and np.isfinite(np.delete(got, 5, axis=0)).all()

@@ -1,54 +1,13 @@
 """Knee kinematics in the joint coordinate system of Grood & Suntay (1983).
 
-Input frames
-------------
-The femur and tibia poses are ``T_world_femur`` and ``T_world_tibia`` of shape (N, 4, 4) (or
-(4, 4), or `Poses`), in mm. By default their axes are the ISB anatomical axes (Wu et al. 2002),
-the same for both sides of the body:
-
-* x anterior,
-* y proximal (superior, along the long axis of the bone),
-* z to the subject's right (lateral for a right leg, medial for a left leg).
-
-Frames with another axis layout are accepted through ``axes``: the input axes (with sign) that
-point anterior, proximal and right, e.g. ``axes="x,z,-y"`` for a frame with z proximal and y to
-the left.
-
-Joint coordinate system
------------------------
-* ``e1``, fixed in the femur: the femur's z axis (mediolateral). Flexion-extension is about it.
-* ``e3``, fixed in the tibia: the tibia's y axis (long axis). Internal-external rotation is about
-  it.
-* ``e2 = e3 x e1 / |e3 x e1|``, the floating axis, perpendicular to both (anterior when the knee
-  is straight). Ab-adduction is about it.
-
-With ``R_femur_tibia = R_z(a) R_x(b) R_y(c)`` (the intrinsic Cardan sequence Z-X'-Y'', which is
-exactly this joint coordinate system) the clinical angles, in degrees, are
-
-=====================  ============  ============
-angle                  right knee    left knee
-=====================  ============  ============
-flexion                ``-a``        ``-a``
-adduction (varus)      ``+b``        ``-b``
-internal rotation      ``+c``        ``-c``
-=====================  ============  ============
-
-so flexion, adduction (varus: the distal tibia moves toward the midline) and internal rotation
-(the tibial tuberosity turns toward the midline) are positive for both knees; the left knee is
-the mirror image of the right (a reflection of z).
-
-Translations (Grood & Suntay) are the components of the vector ``H`` from the femoral reference
-point to the tibial reference point along the three (non-orthogonal) joint axes,
-``H = q1 e1 + q2 e2 + q3 e3``, reported in mm with signs of clinical meaning:
-
-* ``medial_shift``: the tibia moves medially (``-q1`` right, ``+q1`` left);
-* ``anterior_drawer``: the tibia moves anteriorly (``+q2`` for both);
-* ``distraction``: the tibia moves away from the femur along its long axis (``-q3``; compression is
-  negative).
-
-The reference points default to the frame origins. They matter: with the ISB femur origin at the
-hip centre, pass the knee centre in femur coordinates (``femur_point=(0, -L, 0)``), otherwise the
-"drawer" is the thigh length times the sine of the flexion angle.
+Femur and tibia poses ``T_world_femur``, ``T_world_tibia`` (N, 4, 4), mm, with ISB anatomical axes
+(x anterior, y proximal, z to the subject's right) or another layout given by ``axes``. The
+flexion axis ``e1`` is the femur's z, the rotation axis ``e3`` the tibia's y, the floating axis
+``e2 = e3 x e1 / |e3 x e1|``; ``R_femur_tibia = R_z(a) R_x(b) R_y(c)`` (scipy's intrinsic "ZXY").
+Flexion, adduction (varus) and internal rotation are positive for both knees (the left knee is
+the right one mirrored in z); translations are the components of the vector between the femoral
+and tibial reference points along the joint axes (medial shift, anterior drawer, distraction).
+Sign tables and derivations: docs/kinematics.md.
 """
 
 from __future__ import annotations
@@ -56,6 +15,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
+from scipy.spatial.transform import Rotation
 
 from ..errors import SkelError
 from ..geometry import make_transform
@@ -209,12 +169,12 @@ def knee_angles(T_world_femur, T_world_tibia, side: str, *, femur_point=None, ti
     R_world_tibia = Tt[:, :3, :3] @ M
     R = np.swapaxes(R_world_femur, 1, 2) @ R_world_tibia  # R_femur_tibia, ISB axes
 
-    # R = Rz(a) Rx(b) Ry(c): R[:, 1] = (-sin a cos b, cos a cos b, sin b) is the tibia's long axis
-    # and R[2] = (-cos b sin c, sin b, cos b cos c); atan2 with a hypot keeps b accurate near 90.
-    a = np.arctan2(-R[:, 0, 1], R[:, 1, 1])
-    b = np.arctan2(R[:, 2, 1], np.hypot(R[:, 2, 0], R[:, 2, 2]))
-    c = np.arctan2(-R[:, 2, 0], R[:, 2, 2])
-    angles = np.degrees(np.stack([a, b, c], axis=1)) * _ANGLE_SIGNS[side]
+    # R = Rz(a) Rx(b) Ry(c): scipy's intrinsic "ZXY" sequence, b in [-90, 90] degrees.
+    abc = np.full((len(R), 3), np.nan)
+    known = np.isfinite(R).all(axis=(1, 2))
+    if known.any():
+        abc[known] = Rotation.from_matrix(R[known]).as_euler("ZXY")
+    angles = np.degrees(abc) * _ANGLE_SIGNS[side]
 
     # H in femur (ISB) coordinates, decomposed on the oblique basis (e1, e2, e3).
     p_femur = Tf[:, :3, :3] @ femur_point + Tf[:, :3, 3]
@@ -265,9 +225,8 @@ def jcs_transform(flexion, adduction, internal_rotation, translation=None, *, si
         *(np.atleast_1d(np.asarray(v, dtype=float)) for v in (flexion, adduction,
                                                               internal_rotation)))
     n = len(flexion)
-    a, b, c = np.radians(np.stack([flexion, adduction, internal_rotation], axis=1)
-                         * _ANGLE_SIGNS[side]).T
-    R = _rot_z(a) @ _rot_x(b) @ _rot_y(c)
+    abc = np.stack([flexion, adduction, internal_rotation], axis=1) * _ANGLE_SIGNS[side]
+    R = Rotation.from_euler("ZXY", abc, degrees=True).as_matrix()    # Rz(a) Rx(b) Ry(c)
     translation = np.zeros((n, 3)) if translation is None else np.broadcast_to(
         np.asarray(translation, dtype=float), (n, 3))
     q = translation * _TRANSLATION_SIGNS[side]
@@ -277,21 +236,6 @@ def jcs_transform(flexion, adduction, internal_rotation, translation=None, *, si
     # p_tibia_origin = femur_point + H - R tibia_point, all in femur coordinates.
     origin = femur_point + H - R @ tibia_point
     return make_transform(R, origin)
-
-
-def _rot_x(t):
-    c, s, o, z = np.cos(t), np.sin(t), np.ones_like(t), np.zeros_like(t)
-    return np.stack([o, z, z, z, c, -s, z, s, c], axis=-1).reshape(-1, 3, 3)
-
-
-def _rot_y(t):
-    c, s, o, z = np.cos(t), np.sin(t), np.ones_like(t), np.zeros_like(t)
-    return np.stack([c, z, s, z, o, z, -s, z, c], axis=-1).reshape(-1, 3, 3)
-
-
-def _rot_z(t):
-    c, s, o, z = np.cos(t), np.sin(t), np.ones_like(t), np.zeros_like(t)
-    return np.stack([c, -s, z, s, c, z, z, z, o], axis=-1).reshape(-1, 3, 3)
 
 
 __all__ = ["KneeAngles", "knee_angles", "jcs_transform", "axes_matrix", "SIDES",
