@@ -218,3 +218,37 @@ def test_skew_is_the_cross_product_for_one_vector_and_a_stack():
     np.testing.assert_allclose(skew(a) @ b[..., None], np.cross(a, b)[..., None], atol=1e-12)
     np.testing.assert_allclose(skew(a[0, 0]) @ b[0, 0], np.cross(a[0, 0], b[0, 0]), atol=1e-12)
     np.testing.assert_array_equal(skew(a), -np.swapaxes(skew(a), -1, -2))
+
+
+def test_nearest_rotation_of_a_stack_is_the_svd_polar_factor_with_the_reflection_fixed():
+    from skel.geometry import _rotation_svd, nearest_rotation
+
+    A = np.random.default_rng(8).normal(size=(200, 3, 3))
+    U, _, Vt = np.linalg.svd(A)
+    by_hand = np.array([u @ np.diag([1.0, 1.0, np.sign(np.linalg.det(u @ v))]) @ v
+                        for u, v in zip(U, Vt)])
+    np.testing.assert_allclose(nearest_rotation(A), by_hand, atol=1e-13)
+    np.testing.assert_allclose(np.linalg.det(nearest_rotation(A)), 1.0, atol=1e-12)
+    # the Kabsch fallback of fit_rigid: V diag(1, 1, det) U^T of H = U S V^T
+    V, Ut = np.swapaxes(Vt, 1, 2), np.swapaxes(U, 1, 2)
+    kabsch = np.array([v @ np.diag([1.0, 1.0, np.sign(np.linalg.det(v @ u))]) @ u
+                       for v, u in zip(V, Ut)])
+    np.testing.assert_allclose(_rotation_svd(A), kabsch, atol=1e-12)
+
+
+def test_the_inner_quaternion_matrix_of_fit_rigid_is_scipys_scalar_first_conversion():
+    from skel.geometry import _matrix_from_wxyz
+
+    q = Rotation.random(500, random_state=9).as_quat(scalar_first=True)
+    np.testing.assert_allclose(_matrix_from_wxyz(q),
+                               Rotation.from_quat(q, scalar_first=True).as_matrix(), atol=1e-15)
+
+
+def test_quaternion_orders_are_the_scalar_last_quaternion_rolled():
+    R = Rotation.random(50, random_state=10).as_matrix()
+    last = quaternion_from_rotation(R, scalar_first=False)
+    np.testing.assert_array_equal(quaternion_from_rotation(R, scalar_first=True),
+                                  np.roll(last, 1, axis=-1))
+    np.testing.assert_allclose(rotation_from_quaternion(np.roll(last, 1, axis=-1),
+                                                        scalar_first=True), R, atol=1e-15)
+    np.testing.assert_allclose(rotation_from_quaternion(last, scalar_first=False), R, atol=1e-15)
