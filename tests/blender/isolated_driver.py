@@ -190,7 +190,8 @@ def set_mri(subject, out, *, template=True):
 def isolation():
     """Nothing of the project's venv is importable; the bundled modules come from the
     extension's own site-packages in the Blender user folder."""
-    for name in ("pytest", "cv2", "matplotlib", "core", "skel_addon", "hypothesis", "PIL"):
+    for name in ("pytest", "cv2", "matplotlib", "core", "skel", "skel_study", "skel_addon",
+                 "hypothesis", "PIL"):
         try:
             __import__(name)
         except ImportError:
