@@ -25,6 +25,39 @@ def _refuse_existing(path: Path, overwrite: bool) -> None:
         raise SkelError("exists already; pass --overwrite to replace it", source=path)
 
 
+class _Bar:
+    """A tqdm bar on stderr for a progress callback ``(*step, done, total)``; ``describe(*step)``
+    names the step. A new total starts a new bar; leaving the ``with`` block ends its line, so
+    an error message that follows has a line of its own."""
+
+    def __init__(self, describe):
+        from tqdm import tqdm
+
+        self.tqdm, self.describe, self.bar = tqdm, describe, None
+
+    def __call__(self, *args):
+        *step, done, total = args
+        what = self.describe(*step)
+        if self.bar is None or self.bar.total != total:
+            self.close()
+            self.bar = self.tqdm(total=total, desc=what, file=sys.stderr, dynamic_ncols=True)
+        self.bar.set_description_str(what, refresh=False)
+        self.bar.update(done - self.bar.n)
+        if done >= total:
+            self.close()
+
+    def close(self):
+        if self.bar is not None:
+            self.bar.close()
+            self.bar = None
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc):
+        self.close()
+
+
 def _info(args) -> int:
     from .pipeline.info import describe, format_description
 
@@ -59,12 +92,10 @@ def _calibrate(args) -> int:
 
     _refuse_existing(args.out, args.overwrite)       # before the work, not after it
 
-    def progress(camera, done, total):
-        print(f"\rcalibrate: camera {camera + 1}/{len(args.sources)}, frame {done}/{total}",
-              end="" if done < total else "\n", file=sys.stderr, flush=True)
-
-    cal = calibrate_sources(args.sources, args.board, origin_frame=args.origin_frame,
-                            refine_intrinsics=not args.fixed_intrinsics, progress=progress)
+    with _Bar(lambda camera: f"calibrate: camera {camera + 1}/{len(args.sources)}, frame") \
+            as progress:
+        cal = calibrate_sources(args.sources, args.board, origin_frame=args.origin_frame,
+                                refine_intrinsics=not args.fixed_intrinsics, progress=progress)
     write_calibration(args.out, cal, board_spec=args.board, overwrite=args.overwrite)
     views = ", ".join(f"{c.name} {n}" for c, n in zip(cal.cameras, cal.n_views))
     print(f"wrote {args.out}: {len(cal.cameras)} cameras (boards found: {views}), "
@@ -137,12 +168,10 @@ def _nrsfm(args) -> int:
     _refuse_existing(args.out, args.overwrite)       # before the work, not after it
     tracks = read_tracks(args.tracks)
 
-    def progress(done, total):
-        print(f"\rchoosing K: fit {done}/{total}", end="" if done < total else "\n",
-              file=sys.stderr, flush=True)
-
     ks = candidate_ks(args.method, tracks, args.max_basis)
-    result, curve = reconstruct(tracks, basis=k, method=args.method, ks=ks, progress=progress)
+    with _Bar(lambda: "choosing K: fit") as progress:
+        result, curve = reconstruct(tracks, basis=k, method=args.method, ks=ks,
+                                    progress=progress)
     write_shapes(args.out, result, curve, overwrite=args.overwrite)
     n_cam, n_frames, n_points = tracks.n_cameras, tracks.n_frames, tracks.n_points
     chosen = f" (chosen by held-out prediction from K = {curve.ks.min()}..{curve.ks.max()})" \
@@ -196,12 +225,9 @@ def _mri(args) -> int:
     template = read_volume(args.template_scan)
     labels = read_volume(args.template_labels)
 
-    def progress(step, done, total):
-        print(f"\rmri: [{done}/{total}] {step:<22}", end="" if done < total else "\n",
-              file=sys.stderr, flush=True)
-
-    result = segment_knee(subject, template, labels, markers=args.markers,
-                          mirror_template=args.mirror_template, progress=progress)
+    with _Bar(lambda step: f"mri: {step:<22}") as progress:
+        result = segment_knee(subject, template, labels, markers=args.markers,
+                              mirror_template=args.mirror_template, progress=progress)
     write_outputs(args.out, result, overwrite=args.overwrite)
     found = [name for name in STRUCTURES.values() if name in result.meshes]
     print(f"wrote {args.out}: labels.nii.gz, {len(found)} structures ({', '.join(found)}), "
@@ -256,12 +282,9 @@ def _track(args) -> int:
         features = [xy for xy, _ in read]
         kind = read[0][1]
 
-    def progress(step, done, total):
-        print(f"\rtrack: {step} [{done}/{total}]   ", end="" if done < total else "\n",
-              file=sys.stderr, flush=True)
-
-    result = track(videos, features, rank=rank, kind=kind, window=args.window,
-                   refresh=args.refresh, fps=fps[0], progress=progress)
+    with _Bar(lambda step: f"track: {step}") as progress:
+        result = track(videos, features, rank=rank, kind=kind, window=args.window,
+                       refresh=args.refresh, fps=fps[0], progress=progress)
     if args.visible == "all":   # the low-rank fill counts as seen
         result = replace(result, visible=np.ones_like(result.visible))
     empty = int((~result.visible.any(axis=(0, 2))).sum())

@@ -34,6 +34,8 @@ import time
 import tomllib
 from pathlib import Path
 
+from tqdm import tqdm
+
 ROOT = Path(__file__).resolve().parents[1]
 HERE = Path(__file__).resolve().parent
 ADDON = "bl_ext.user_default.skel"
@@ -51,27 +53,35 @@ class DemoError(Exception):
     """A stage failed; the message is one line for the user."""
 
 
+BAR_FORMAT = "  [{bar}] {n_fmt}/{total_fmt}  {elapsed} (left {remaining})"
+
+
 class Bar:
-    """A progress bar for one stage: ``bar(done, total)``; redrawn in place on a terminal,
-    a line at every quarter otherwise (a log)."""
+    """A progress bar for one stage: ``bar(done, total)``; a tqdm bar redrawn in place on a
+    terminal, tqdm's line at every quarter otherwise (a log)."""
 
     def __init__(self, title: str, stream=None):
         self.title, self.start, self.shown = title, time.perf_counter(), -1
         self.stream = stream            # default: sys.stdout at each call
         self.tty = (stream or sys.stdout).isatty()
+        self.bar = None
 
     def __call__(self, done, total) -> None:
         total = max(int(total), 1)
         done = min(max(int(done), 0), total)
-        width = 30
-        filled = width * done // total
-        line = (f"  [{'#' * filled}{'.' * (width - filled)}] {done}/{total}  "
-                f"{time.perf_counter() - self.start:5.1f} s")
         stream = self.stream or sys.stdout
         if self.tty:
-            print("\r" + line, end="\n" if done == total else "", flush=True, file=stream)
+            if self.bar is None or self.bar.total != total:
+                self.bar = tqdm(total=total, file=stream, ncols=70, ascii=" #",
+                                bar_format=BAR_FORMAT)
+            self.bar.update(done - self.bar.n)
+            if done == total:
+                self.bar.close()
+                self.bar = None
         elif 4 * done // total > self.shown:
             self.shown = 4 * done // total
+            line = tqdm.format_meter(done, total, time.perf_counter() - self.start, ncols=70,
+                                     ascii=" #", bar_format=BAR_FORMAT)
             print(line, flush=True, file=stream)
 
 
