@@ -308,3 +308,23 @@ def test_bad_options_are_refused_naming_the_option(options, field):
     with pytest.raises(SkelError) as info:
         register_rigid(p, n, p, n, **options)
     assert info.value.field == field
+
+
+def test_the_24_starts_are_scipys_octahedral_group_in_the_hand_written_order():
+    from itertools import permutations, product
+
+    from skel.mri.rigid import _proper_signed_permutations
+
+    old = []
+    for perm in permutations(range(3)):
+        for signs in product((1.0, -1.0), repeat=3):
+            S = np.zeros((3, 3))
+            S[range(3), perm] = signs
+            if np.linalg.det(S) > 0:
+                old.append((perm, signs, S))
+    old.sort(key=lambda e: e[0] != (0, 1, 2))
+    new = _proper_signed_permutations()
+    assert len(new) == 24
+    assert [(p, s) for p, s, _ in new] == [(p, s) for p, s, _ in old]
+    for (_, _, S_new), (_, _, S_old) in zip(new, old):
+        np.testing.assert_array_equal(S_new, S_old)

@@ -29,7 +29,6 @@ winner is refined coarse to fine: first on a random subset of the moving points,
 from __future__ import annotations
 
 from dataclasses import dataclass, replace
-from itertools import permutations, product
 
 import numpy as np
 from scipy.optimize import least_squares
@@ -380,15 +379,14 @@ def _principal_axes(points):
 
 
 def _proper_signed_permutations():
-    """The 24 rotations of the cube: signed permutation matrices with det +1, diagonal first."""
+    """The 24 rotations of the cube (scipy's octahedral group): ``(perm, signs, S)`` with
+    ``S[i, perm[i]] = signs[i]``; the diagonal ones first, then by permutation and signs."""
     out = []
-    for perm in permutations(range(3)):
-        for signs in product((1.0, -1.0), repeat=3):
-            S = np.zeros((3, 3))
-            S[range(3), perm] = signs
-            if np.linalg.det(S) > 0:
-                out.append((perm, signs, S))
-    out.sort(key=lambda e: e[0] != (0, 1, 2))
+    for S in np.rint(Rotation.create_group("O").as_matrix()):
+        perm = tuple(int(j) for j in np.argmax(np.abs(S), axis=1))
+        signs = tuple(float(S[i, j]) for i, j in enumerate(perm))
+        out.append((perm, signs, S + 0.0))
+    out.sort(key=lambda e: (e[0] != (0, 1, 2), e[0], tuple(-v for v in e[1])))
     return out
 
 
