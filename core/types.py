@@ -9,7 +9,7 @@ Units: mm and seconds. Transforms are column-vector 4x4 matrices, ``p_parent = T
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
@@ -404,4 +404,144 @@ class Shapes:
         return self.basis.shape[0]
 
 
-__all__ = ["Volume", "Mesh", "Markers", "Poses", "Tracks", "Shapes", "RIGID_TOLERANCE"]
+# -- the Table 1 chain (built by skel.mocap.chain, stored in CHAINS.npz by skel.io.chains) --------
+
+MR_GLOBAL = "mr_global"
+MOCAP_GLOBAL = "mocap_global"
+
+# (Table 1 name, kind, from-frame, to-frame, constant over time)
+LINKS = (
+    ("MR global -> MR anatomic", "direct", "mr_global", "mr_anatomic", True),
+    ("MR anatomic -> MoCap anatomic", "optimisation", "mr_anatomic", "mocap_anatomic", True),
+    ("MoCap anatomic -> MoCap deformed(t)", "direct", "mocap_anatomic", "mocap_deformed", False),
+    ("MoCap deformed(t) -> MoCap bone(t)", "optimisation", "mocap_deformed", "mocap_bone", False),
+    ("MoCap bone(t) -> MoCap global(t)", "direct", "mocap_bone", "mocap_global", False),
+)
+_LINK_FIELDS = ("T_mranat_mrglobal", "T_mocapanat_mranat", "T_deformed_mocapanat",
+                "T_bone_deformed", "T_mocapglobal_bone")
+
+
+def frame_name(segment: str, frame: str) -> str:
+    """The name of a frame in `Poses`: segment-qualified except the two global frames."""
+    return frame if frame in (MR_GLOBAL, MOCAP_GLOBAL) else f"{segment}_{frame}"
+
+
+@dataclass(frozen=True)
+class SegmentChain:
+    """The five links of Table 1 for one segment, each a `Poses` ``T_to_from`` over N frames.
+
+    Attributes
+    ----------
+    segment : str
+        The segment ("femur", "thigh", ...); it qualifies the segment's frame names.
+    T_mranat_mrglobal : Poses
+        MR global -> MR anatomic (constant).
+    T_mocapanat_mranat : Poses
+        MR anatomic -> MoCap anatomic, the registration (constant).
+    T_deformed_mocapanat : Poses
+        MoCap anatomic -> MoCap deformed(t): the anatomical frame in the cluster frame.
+    T_bone_deformed : Poses
+        MoCap deformed(t) -> MoCap bone(t): ``[E_cb, C_cb]``, the skin motion correction.
+    T_mocapglobal_bone : Poses
+        MoCap bone(t) -> MoCap global(t): ``[O, P]``.
+    markers_used : tuple of str
+        The markers of the registration.
+    registration_rms_mm : float
+        Root mean square residual of the registration fit (mm).
+    """
+
+    segment: str
+    T_mranat_mrglobal: Poses
+    T_mocapanat_mranat: Poses
+    T_deformed_mocapanat: Poses
+    T_bone_deformed: Poses
+    T_mocapglobal_bone: Poses
+    markers_used: tuple[str, ...] = ()
+    registration_rms_mm: float = float("nan")
+
+    def __post_init__(self):
+        time = None
+        for name, (_, _, source, target, _) in zip(_LINK_FIELDS, LINKS):
+            poses = getattr(self, name)
+            if not isinstance(poses, Poses):
+                raise SkelError(f"expected Poses, got {type(poses).__name__}",
+                                field=f"SegmentChain.{name}")
+            expected = (frame_name(self.segment, target), frame_name(self.segment, source))
+            if (poses.parent, poses.child) != expected:
+                raise SkelError(f"expected parent {expected[0]!r} and child {expected[1]!r}, got "
+                                f"{poses.parent!r} and {poses.child!r}",
+                                field=f"SegmentChain.{name}")
+            if time is None:
+                time = poses.time
+            elif poses.time.shape != time.shape or not np.array_equal(poses.time, time):
+                raise SkelError(f"expected the times of the other links ({len(time)} frames)",
+                                field=f"SegmentChain.{name}")
+
+    @property
+    def time(self) -> np.ndarray:
+        return self.T_mocapglobal_bone.time
+
+    @property
+    def links(self) -> list[tuple[str, Poses]]:
+        """``[(Table 1 name, Poses), ...]`` in Table 1 order (the order applied to a point)."""
+        return [(link[0], getattr(self, name)) for link, name in zip(LINKS, _LINK_FIELDS)]
+
+    @property
+    def kinds(self) -> tuple[str, ...]:
+        """"direct" or "optimisation" for each link, as in Table 1."""
+        return tuple(link[1] for link in LINKS)
+
+    @property
+    def constant(self) -> tuple[bool, ...]:
+        """Whether each link is the same in every frame (one keyframe is enough)."""
+        return tuple(link[4] for link in LINKS)
+
+    def compose(self) -> Poses:
+        """``T_mocapglobal_mrglobal(t)``: the product of the five links, frame by frame.
+
+        Applied to a mesh in MR global coordinates it gives the mesh in the lab at each time.
+        """
+        T = np.broadcast_to(np.eye(4), (len(self.time), 4, 4))
+        for _, poses in self.links:
+            T = poses.matrix @ T
+        T = np.array(T)
+        T[np.isnan(T).any(axis=(1, 2))] = np.nan
+        return Poses(self.time, T, parent=MOCAP_GLOBAL, child=MR_GLOBAL)
+
+
+@dataclass(frozen=True)
+class ChainStudy:
+    """Chains of every segment for every method, the meshes they carry, and the truth if known."""
+
+    name: str
+    time: np.ndarray
+    chains: dict            # method -> segment -> SegmentChain
+    meshes: dict            # segment -> list of Mesh (MR global, mm)
+    truth: dict = field(default_factory=dict)   # segment -> (N, 4, 4) T_mocapglobal_mrglobal
+    fixed: str = ""
+
+    @property
+    def methods(self) -> tuple[str, ...]:
+        return tuple(self.chains)
+
+    @property
+    def segments(self) -> tuple[str, ...]:
+        return tuple(next(iter(self.chains.values())))
+
+
+@dataclass
+class Correction:
+    """Bone poses of each segment, ``T_world_<segment>``, in mm and seconds (POSES.npz/.csv)."""
+
+    time: np.ndarray
+    poses: dict[str, Poses]
+    method: str
+    knee: dict[str, np.ndarray] = field(default_factory=dict)
+    # What the joint model forced (method "global"): per segment, rotation (deg) and centroid
+    # displacement (mm) away from its own best fit, keyed "<segment>_deg" / "<segment>_mm".
+    forced: dict[str, np.ndarray] = field(default_factory=dict)
+
+
+__all__ = ["Volume", "Mesh", "Markers", "Poses", "Tracks", "Shapes", "RIGID_TOLERANCE",
+           "SegmentChain", "ChainStudy", "Correction", "LINKS", "frame_name", "MR_GLOBAL",
+           "MOCAP_GLOBAL"]

@@ -1,6 +1,6 @@
 """The Table 1 chain in Blender: one keyed empty per link, the meshes children of the last.
 
-A `skel.pipeline.chains.ChainStudy` becomes one collection:
+A `skel.types.ChainStudy` becomes one collection:
 
     <study>                                   root empty: the lab (MoCap global), up axis to Z
       <seg>: MoCap bone(t) -> MoCap global(t)       local = T_global_bone(t)       (keyed)
@@ -129,7 +129,7 @@ def _mesh_object(name: str, mesh, collection, parent, color) -> bpy.types.Object
 def build_chain_study(scene: bpy.types.Scene, study, *, name: str | None = None,
                       method: str | None = None, up_axis: str = "Z",
                       with_truth: bool = True, progress=None) -> ChainSummary:
-    """Add ``study`` (a skel.pipeline.chains.ChainStudy) to ``scene`` as keyed, parented empties.
+    """Add ``study`` (a skel.types.ChainStudy) to ``scene`` as keyed, parented empties.
 
     Sample n is frame ``scene.frame_start + n``. Either everything is added and the scene's
     frame rate and range follow the study, or (on any exception) nothing is left behind.

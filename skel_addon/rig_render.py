@@ -4,7 +4,7 @@ pass for calibration and a shoe pass for tracking, one folder of grey PNGs per c
 The scene is built from the arrays it is given (no algorithm here): the board a textured plane,
 the shoe a textured mesh whose basis shapes are shape keys, both keyframed (location +
 quaternion, shape-key values, written in bulk by `skel_addon.scene`), and one Blender camera
-per rig camera (`skel.cameras.rig.blender_camera`). Workbench renders the texture colour (view
+per rig camera (`skel_addon.units.blender_camera`). Workbench renders the texture colour (view
 transform Standard, so texture values come out unchanged) with anti-aliasing (`ANTIALIASING`);
 ``light`` "FLAT" shows the albedo alone, "STUDIO" (the default) shades it by Workbench's studio
 light, which turns with each camera.
@@ -22,7 +22,7 @@ import bpy
 import numpy as np
 
 from .scene import _enum_value, _Keyer, _key_fcurve
-from .units import MM_PER_M
+from .units import MM_PER_M, blender_camera
 
 PASSES = ("board", "shoe")
 # Multisampling on the board, whose corners are its measurement; FXAA on the shoe, whose
@@ -146,7 +146,7 @@ def build(rig_scene, *, light: str = "STUDIO", name: str = "Skel rig") -> bpy.ty
                     rig_scene.coeffs[:, k], linear, "coefficients")
     _key_pose(keyer, shoe, frames, rig_scene.T_lab_object, linear)
 
-    views = rig_scene.blender_cameras()
+    views = [blender_camera(c) for c in rig_scene.cameras]
     scene["skel_cameras"] = [v["name"] for v in views]
     for view in views:
         _camera(scene, view)

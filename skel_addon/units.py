@@ -1,8 +1,9 @@
 """The one boundary between core's units and frames and Blender's.
 
 core works in mm and seconds in the lab's frame; Blender is Z-up with metres as the scene unit.
-Every position that goes from core into the scene passes through `lab_to_blender`, and every
-sampling rate through `fps_from_rate`, so the conventions are changed here or nowhere.
+Every position that goes from core into the scene passes through `lab_to_blender`, every
+sampling rate through `fps_from_rate`, and every camera (core's OpenCV pinhole) through
+`blender_camera`, so the conventions are changed here or nowhere.
 """
 
 from __future__ import annotations
@@ -104,3 +105,41 @@ def poses_to_blender(matrix_mm) -> tuple[np.ndarray, np.ndarray]:
         q *= np.where(np.logical_xor.accumulate(flips), -1.0, 1.0)[:, None]
         quat[known] = q
     return location, quat
+
+
+BLENDER_SENSOR_WIDTH_MM = 36.0  # Blender's default sensor; any width gives the same image
+
+
+def blender_camera(camera) -> dict:
+    """A pinhole `skel.cameras.rig.Camera` in Blender's terms: ``lens_mm``,
+    ``sensor_width_mm`` (sensor fit horizontal), ``shift_x``, ``shift_y`` and ``matrix_world``
+    (4, 4) in metres, and its ``name``.
+
+    Blender's camera looks down its -Z with +Y up; OpenCV's down +Z with +y down. Blender's
+    image spans [0, W] x [0, H] with the optical axis at ``W/2 - shift_x W`` from the left
+    and ``H/2 + shift_y W`` from the top (shifts are in units of the larger side, here W);
+    OpenCV's pixel centres are at integers, half a pixel less.
+    """
+    K = np.asarray(camera.matrix)
+    W, H = camera.size
+    if np.any(np.asarray(camera.distortions) != 0) or abs(K[0, 1]) > 1e-9 \
+            or abs(K[0, 0] - K[1, 1]) > 1e-6 * K[0, 0]:
+        _refuse("expected a pinhole camera with square pixels and no distortion (Blender "
+                "renders no other)", camera.name)
+    if W < H:
+        _refuse(f"expected a landscape image (width >= height), got {W} x {H}", camera.name)
+    M = np.eye(4)
+    M[:3, :3] = camera.R.T @ np.diag([1.0, -1.0, -1.0])
+    M[:3, 3] = camera.center / MM_PER_M
+    return {"name": camera.name, "lens_mm": K[0, 0] * BLENDER_SENSOR_WIDTH_MM / W,
+            "sensor_width_mm": BLENDER_SENSOR_WIDTH_MM,
+            "shift_x": (W / 2 - 0.5 - K[0, 2]) / W, "shift_y": (K[1, 2] - (H / 2 - 0.5)) / W,
+            "matrix_world": M}
+
+
+def _refuse(reason: str, name: str):
+    # imported here: the conversion itself needs nothing of core (a bench imports this module
+    # outside the extension)
+    from ..core.errors import SkelError
+
+    raise SkelError(reason, field=name)

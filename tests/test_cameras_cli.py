@@ -2,9 +2,12 @@
 
 from __future__ import annotations
 
+import tomllib
+
 import cv2
 import numpy as np
 import pytest
+import tomli_w
 
 from skel.cameras.rig import read_rig, write_rig
 from skel.cli import main
@@ -149,9 +152,10 @@ def test_tracks_with_another_camera_count_are_one_line(rig_and_tracks, capsys):
 
 def test_rig_missing_a_field_is_one_line(rig_and_tracks, capsys):
     d, _ = rig_and_tracks
-    text = (d / "rig.toml").read_text()
-    lines = [line for line in text.splitlines() if not line.startswith("matrix")]
-    (d / "bad.toml").write_text("\n".join(lines))
+    rig_toml = tomllib.loads((d / "rig.toml").read_text())
+    for section in rig_toml.values():
+        section.pop("matrix", None)
+    (d / "bad.toml").write_text(tomli_w.dumps(rig_toml))
     assert main(["triangulate", str(d / "tracks.npz"), "--rig", str(d / "bad.toml"),
                  "--out", str(d / "p.npz")]) == 2
     _one_line_error(capsys, "missing matrix")

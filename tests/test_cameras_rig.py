@@ -96,30 +96,3 @@ def test_projection_matches_the_opencv_model():
     np.testing.assert_allclose(cam.project(X), np.stack([800 * xd + 320, 810 * yd + 240], 1),
                                atol=1e-9)
     np.testing.assert_allclose(cam.normalized(cam.project(X)), np.stack([x, y], 1), atol=1e-9)
-
-
-def test_blender_camera_projects_as_the_opencv_camera():
-    """Blender's pinhole (look down -Z, +Y up, shift in units of the width, image from the
-    corner) lands every point where `Camera.project` does (pixel centres at integers)."""
-    from skel.cameras.rig import blender_camera
-    from skel.synth.rig_video import studio_rig
-
-    rng = np.random.default_rng(4)
-    for cam in studio_rig(3, seed=2):
-        view = blender_camera(cam)
-        W, H = cam.size
-        X = rng.uniform(-150, 150, (50, 3)) + [0, 0, 120]
-        p = (np.linalg.inv(view["matrix_world"]) @ np.c_[X / 1000, np.ones(50)].T).T
-        scale = view["lens_mm"] / view["sensor_width_mm"] * W
-        u = W / 2 - view["shift_x"] * W + scale * p[:, 0] / -p[:, 2] - 0.5
-        v = H / 2 + view["shift_y"] * W - scale * p[:, 1] / -p[:, 2] - 0.5
-        np.testing.assert_allclose(np.c_[u, v], cam.project(X), atol=1e-8)
-
-
-def test_blender_camera_refuses_what_blender_cannot_render():
-    from skel.cameras.rig import blender_camera
-    from skel.errors import SkelError
-    from skel.synth.cameras import rig
-
-    with pytest.raises(SkelError, match="no distortion"):
-        blender_camera(rig(1, seed=0)[0])            # with lens distortion

@@ -6,10 +6,11 @@ from scipy.spatial.transform import Rotation
 
 from skel.errors import SkelError
 from skel.geometry import invert_transform, make_transform, transform_points
+from skel.io import read_mri_markers_csv
 from skel.mocap.anatomy import femur_frame, tibia_frame
-from skel.mocap.chain import (LINKS, SegmentChain, build_segment_chain, read_mri_markers_csv)
+from skel.mocap.chain import build_segment_chain
 from skel.synth.markers import THIGH_LENGTH_MM, gait
-from skel.types import Markers
+from skel.types import LINKS, Markers, SegmentChain
 
 
 def random_pose(rng, spread=500.0):

@@ -1,11 +1,10 @@
-"""Skel's file formats: read any supported file into a container of ``skel.types``, and write one.
+"""Every file format Skel reads or writes, one reader and one writer each (``docs/formats.md``).
 
-| suffix | container | library |
-| --- | --- | --- |
-| ``.c3d``, ``.trc`` | Markers | ezc3d; text |
-| ``.nii``, ``.nii.gz``; a DICOM folder or ``.dcm`` | Volume | nibabel; pydicom |
-| ``.ply``, ``.stl``, ``.obj`` | Mesh | trimesh |
-| ``.npz`` | any container | numpy (no pickle) |
+Field formats into the containers of ``skel.types``: markers (``.c3d`` ezc3d, ``.trc`` text),
+volumes (``.nii``/``.nii.gz`` nibabel, a DICOM folder pydicom), meshes (``.ply``/``.stl``/``.obj``
+trimesh), any container as ``.npz``. Skel's own: CHAINS.npz (`chains`), SHAPES.npz (`shapes`),
+TRACKS.npz and MATCHED.npz (`tracks`), POSES.npz/.csv (`poses`), the rig TOML (`rig`), named
+points, features and POINTS.npz (`points`).
 
 Units are converted on reading (lengths to mm, times to seconds). Every problem with an input
 raises :class:`skel.errors.SkelError` naming the file. Every writer writes a temporary file beside
@@ -19,6 +18,10 @@ from pathlib import Path
 
 from ..errors import SkelError
 from ..types import Markers, Mesh, Volume
+from .chains import read_study, write_study
+from .points import read_features, read_mri_markers_csv, read_points, write_points, write_points_csv
+from .shapes import read_shapes, write_shapes
+from .tracks import read_tracks, write_tracks
 
 MARKER_SUFFIXES = (".c3d", ".trc")
 VOLUME_SUFFIXES = (".nii", ".nii.gz", ".dcm")
@@ -152,6 +155,30 @@ def write_npz(path, obj, *, overwrite: bool = False) -> None:
     return _sourced(path, _write, Path(path), obj, overwrite=overwrite)
 
 
+def read_poses(path):
+    """Read POSES.npz or POSES.csv (`skel correct`) into a `skel.types.Correction`."""
+    from .poses import read_poses as _read
+    return _read(path)
+
+
+def write_poses(path, result, *, overwrite: bool = False) -> None:
+    """Write a `skel.types.Correction` as POSES.npz or POSES.csv (by suffix)."""
+    from .poses import write_poses as _write
+    return _write(path, result, overwrite=overwrite)
+
+
+def read_rig(path, *, translation_unit: str | None = None):
+    """The camera sections of a rig TOML, translations in mm (`skel.io.rig.read_rig`)."""
+    from .rig import read_rig as _read
+    return _read(path, translation_unit=translation_unit)
+
+
+def write_rig(path, cameras, *, overwrite: bool = False, metadata: dict | None = None) -> None:
+    """Write camera sections to a rig TOML, translations in metres (`skel.io.rig.write_rig`)."""
+    from .rig import write_rig as _write
+    return _write(path, cameras, overwrite=overwrite, metadata=metadata)
+
+
 def read(path):
     """Read any supported file (or DICOM folder) into its container, chosen by suffix."""
     path = _existing(path)
@@ -182,4 +209,8 @@ def write(path, obj, *, overwrite: bool = False) -> None:
 
 __all__ = ["SUPPORTED_SUFFIXES", "MARKER_SUFFIXES", "VOLUME_SUFFIXES", "MESH_SUFFIXES",
            "NPZ_SUFFIXES", "suffix_of", "read", "write", "read_markers", "write_markers",
-           "read_volume", "write_volume", "read_mesh", "write_mesh", "read_npz", "write_npz"]
+           "read_volume", "write_volume", "read_mesh", "write_mesh", "read_npz", "write_npz",
+           "read_study", "write_study", "read_shapes", "write_shapes", "read_tracks",
+           "write_tracks", "read_poses", "write_poses", "read_rig", "write_rig",
+           "read_mri_markers_csv", "write_points_csv", "read_points", "write_points",
+           "read_features"]

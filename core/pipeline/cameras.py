@@ -2,18 +2,10 @@
 calibrated markerless pipeline (paper section 2.6): tracks of a rig -> correspondence ->
 triangulation -> homogeneous factorisation with K basis shapes, in the lab frame.
 
-Files
------
-* rig.toml: the Pose2Sim camera TOML (`skel.cameras.rig`), translation in metres.
-* TRACKS.npz: as `skel nrsfm` reads it (``uv`` (C, F, P, 2) px, ``visible`` (C, F, P)); or
-  one such file per camera (C = 1 each, its own features), stacked by `stack_tracks`.
-* MATCHED.npz (`skel match`): ``uv`` and ``visible`` re-ordered so that point g is column g in
-  every camera, plus ``index`` (C, G) (the input track of each camera, -1 for none),
-  ``score_px`` (G,) and ``frames`` (G,).
-* POINTS.npz (`skel triangulate`): ``xyz`` (F, P, 3) mm in the lab frame, ``reprojection_px``
-  (F, P), ``n_cameras`` (F, P); NaN where fewer than two cameras saw a point or where it
-  reprojects worse than ``--max-reprojection`` (`drop_outliers`).
-* SHAPES.npz (`skel triangulate --basis K --shapes`): `write_lab_shapes`.
+Files (all in `skel.io`, layouts in ``docs/formats.md``): the rig TOML (`skel.io.rig`), the
+TRACKS.npz read (one of all cameras, or one per camera stacked by `stack_tracks`), MATCHED.npz
+(`write_matched`), POINTS.npz (`write_points`) and SHAPES.npz with lab poses
+(`write_lab_shapes`).
 """
 
 from __future__ import annotations
@@ -29,7 +21,9 @@ from ..cameras.rig import read_rig, write_rig
 from ..cameras.triangulate import Triangulation, check_tracks_for_rig, triangulate
 from ..errors import SkelError
 from ..geometry import fit_rigid
-from ..io.npz import write_arrays
+from ..io import points as points_io
+from ..io import shapes as shapes_io
+from ..io import tracks as tracks_io
 from ..nrsfm.homogeneous import HomogeneousResult, homogeneous_factorization
 from ..types import Tracks
 from .track import IMAGE_SUFFIXES, read_image_folder, read_video  # noqa: F401 (re-exported)
@@ -130,16 +124,19 @@ def match(tracks: Tracks, cameras, *, threshold_px: float = 3.0, source=None):
 
 
 def write_matched(path, uv, visible, matching: Matching, *, overwrite: bool = False) -> None:
-    """MATCHED.npz (module notes); `skel nrsfm` and `skel triangulate` read it as tracks."""
-    write_arrays(path, {"uv": uv, "visible": visible, "index": matching.index,
-                        "score_px": matching.score_px, "frames": matching.frames},
-                 overwrite=overwrite)
+    """MATCHED.npz, TRACKS.npz re-ordered so that point g is column g in every camera, with
+    the matching (``index``, ``score_px``, ``frames``); `skel nrsfm` and `skel triangulate`
+    read it as tracks."""
+    tracks_io.write_tracks(path, uv, visible,
+                           extra={"index": matching.index, "score_px": matching.score_px,
+                                  "frames": matching.frames}, overwrite=overwrite)
 
 
 def write_points(path, result: Triangulation, *, overwrite: bool = False) -> None:
-    """POINTS.npz (module notes)."""
-    write_arrays(path, {"xyz": result.xyz, "reprojection_px": result.reprojection_px,
-                        "n_cameras": result.n_cameras}, overwrite=overwrite)
+    """POINTS.npz (`skel.io.points.write_points`): NaN where fewer than two cameras saw a
+    point or where it reprojects worse than ``--max-reprojection`` (`drop_outliers`)."""
+    points_io.write_points(path, result.xyz, result.reprojection_px, result.n_cameras,
+                           overwrite=overwrite)
 
 
 def load_rig(path):
@@ -183,10 +180,9 @@ def write_lab_shapes(path, result: HomogeneousResult, *, fps: float = 30.0,
         raise SkelError(f"{len(bad)} frames (the first {bad[0]}) had fewer than 3 "
                         "triangulated points and were not fitted", field="--basis")
     shapes = to_shapes(result, np.arange(len(result.coeffs)) / fps)
-    write_arrays(path, {"points": shapes.points, "basis": shapes.basis,
-                        "coeffs": shapes.coeffs, "method": np.array("homogeneous"),
-                        "k": np.array(shapes.k), "T_world_object": result.T_world_object,
-                        "xyz": result.points}, overwrite=overwrite)
+    shapes_io.write_shapes(path, shapes, method="homogeneous",
+                           extra={"T_world_object": result.T_world_object,
+                                  "xyz": result.points}, overwrite=overwrite)
 
 
 def calibrated_pipeline(cameras, uv, visible, *, k: int, matched: bool = False,

@@ -2,30 +2,19 @@
 
 This is what the Blender add-on keys as parented empties (`skel_addon.scene.build_chain_study`):
 for each correction method the five links of every segment (`skel.mocap.chain`), on one time
-base, and the segment's meshes in MR global coordinates (mm). CHAINS.npz holds it all:
-
-=====================================  ==========================================================
-``time``                               (N,) seconds
-``methods``, ``segments``              the names, in order
-``link/<method>/<segment>/<k>``        (N, 4, 4) ``T_to_from`` of link k (0-4, Table 1 order), mm
-``truth/<segment>``                    optional (N, 4, 4) true ``T_mocapglobal_mrglobal``, mm
-``mesh/<segment>/<i>/vertices|faces``  the segment's meshes (MR global, mm); ``.../name``
-``fixed``                              the segment whose frame a video holds still ("" if none)
-=====================================  ==========================================================
+base, and the segment's meshes in MR global coordinates (mm): a `skel.types.ChainStudy`, which
+`skel.io.chains` stores as CHAINS.npz (`write_study` and `read_study` are re-exported here).
 """
 
 from __future__ import annotations
 
-import zipfile
-from dataclasses import dataclass, field
-from pathlib import Path
+from dataclasses import dataclass
 
 import numpy as np
 
 from ..errors import SkelError
-from ..io.npz import write_arrays
-from ..mocap.chain import LINKS, SegmentChain, frame_name
-from ..types import Markers, Mesh, Poses
+from ..io.chains import read_study, write_study  # noqa: F401 (re-exported: the add-on's names)
+from ..types import Markers
 
 # The correction methods the add-on offers (skel.mocap.correct.METHODS minus the variant).
 CHAIN_METHODS = ("rigid", "pct", "interval", "factor")
@@ -41,26 +30,6 @@ class Registration:
 
     T_mrglobal_mranat: np.ndarray
     mri_markers: dict
-
-
-@dataclass(frozen=True)
-class ChainStudy:
-    """Chains of every segment for every method, the meshes they carry, and the truth if known."""
-
-    name: str
-    time: np.ndarray
-    chains: dict            # method -> segment -> SegmentChain
-    meshes: dict            # segment -> list of Mesh (MR global, mm)
-    truth: dict = field(default_factory=dict)   # segment -> (N, 4, 4) T_mocapglobal_mrglobal
-    fixed: str = ""
-
-    @property
-    def methods(self) -> tuple[str, ...]:
-        return tuple(self.chains)
-
-    @property
-    def segments(self) -> tuple[str, ...]:
-        return tuple(next(iter(self.chains.values())))
 
 
 def segment_chains(markers: Markers, segments: dict, registrations: dict, *,
@@ -111,75 +80,5 @@ def segment_chains(markers: Markers, segments: dict, registrations: dict, *,
     return chains
 
 
-# -- CHAINS.npz ------------------------------------------------------------------------------------
-
-def write_study(path, study: ChainStudy, *, overwrite: bool = False) -> None:
-    """Write CHAINS.npz (see the module notes) through a temporary file."""
-    path = Path(path)
-    if path.suffix.lower() != ".npz":
-        raise SkelError(f"unsupported suffix {path.suffix or '(none)'!r}, expected .npz",
-                        source=path)
-    arrays = {"skel_chains": np.array(1), "name": np.array(study.name), "time": study.time,
-              "methods": np.array(study.methods), "segments": np.array(study.segments),
-              "fixed": np.array(study.fixed)}
-    for method, chains in study.chains.items():
-        for segment, chain in chains.items():
-            for k, (_, poses) in enumerate(chain.links):
-                arrays[f"link/{method}/{segment}/{k}"] = poses.matrix
-    for segment, T in study.truth.items():
-        arrays[f"truth/{segment}"] = np.asarray(T)
-    for segment, meshes in study.meshes.items():
-        for i, mesh in enumerate(meshes):
-            arrays[f"mesh/{segment}/{i}/vertices"] = mesh.vertices
-            arrays[f"mesh/{segment}/{i}/faces"] = mesh.faces
-            arrays[f"mesh/{segment}/{i}/name"] = np.array(mesh.name or f"{segment} {i}")
-    write_arrays(path, arrays, overwrite=overwrite)
-
-
-def read_study(path) -> ChainStudy:
-    """Read CHAINS.npz written by `write_study` (never unpickles)."""
-    path = Path(path)
-    if not path.is_file():
-        raise SkelError("no such file", source=path)
-    try:
-        with np.load(path, allow_pickle=False) as data:
-            if "skel_chains" not in data.files:
-                raise SkelError("not a CHAINS.npz file (no 'skel_chains' entry)", source=path)
-            arrays = {k: data[k] for k in data.files}
-    except SkelError:
-        raise
-    except (OSError, ValueError, zipfile.BadZipFile, EOFError) as exc:
-        raise SkelError(f"not a readable NPZ file ({exc})", source=path) from None
-    try:
-        time = arrays["time"]
-        methods = [str(m) for m in arrays["methods"]]
-        segments = [str(s) for s in arrays["segments"]]
-        chains = {}
-        for method in methods:
-            chains[method] = {}
-            for segment in segments:
-                links = {}
-                for k, (_, _, source, target, _) in enumerate(LINKS):
-                    links[k] = Poses(time, arrays[f"link/{method}/{segment}/{k}"],
-                                     parent=frame_name(segment, target),
-                                     child=frame_name(segment, source))
-                chains[method][segment] = SegmentChain(segment, *(links[k] for k in range(5)))
-        meshes = {}
-        for segment in segments:
-            meshes[segment] = []
-            i = 0
-            while f"mesh/{segment}/{i}/vertices" in arrays:
-                meshes[segment].append(Mesh(arrays[f"mesh/{segment}/{i}/vertices"],
-                                            arrays[f"mesh/{segment}/{i}/faces"],
-                                            name=str(arrays[f"mesh/{segment}/{i}/name"])))
-                i += 1
-        truth = {s: arrays[f"truth/{s}"] for s in segments if f"truth/{s}" in arrays}
-    except KeyError as exc:
-        raise SkelError(f"entry {exc.args[0]!r} is missing", source=path) from None
-    except SkelError as exc:
-        raise SkelError(exc.reason, source=path, field=exc.field) from None
-    return ChainStudy(str(arrays["name"]), time, chains, meshes, truth, str(arrays["fixed"]))
-
-
-__all__ = ["CHAIN_METHODS", "Registration", "ChainStudy", "segment_chains", "write_study",
+__all__ = ["CHAIN_METHODS", "Registration", "segment_chains", "write_study",
            "read_study"]

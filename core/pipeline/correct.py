@@ -1,34 +1,18 @@
 """Markers stage: a trial in, corrected bone poses (and knee angles) out, as `skel correct` runs
-it."""
+it; the poses are a `skel.types.Correction`, written as POSES.npz or .csv by `skel.io.poses`
+(`write_correction` here)."""
 
 from __future__ import annotations
 
 import warnings
-from dataclasses import dataclass, field
-from pathlib import Path
 
 import numpy as np
 
 from ..errors import SkelError
-from ..geometry import quaternion_from_rotation
-from ..io.atomic import atomic_path
-from ..io.npz import write_arrays
+from ..io.poses import write_poses as write_correction  # noqa: F401 (re-exported: `skel correct`)
 from ..mocap.correct import bone_poses
-from ..types import Markers, Poses
+from ..types import Correction, Markers, Poses
 from .markers import load_markers
-
-
-@dataclass
-class Correction:
-    """Bone poses of each segment, ``T_world_<segment>``, in mm and seconds."""
-
-    time: np.ndarray
-    poses: dict[str, Poses]
-    method: str
-    knee: dict[str, np.ndarray] = field(default_factory=dict)
-    # What the joint model forced (method "global"): per segment, rotation (deg) and centroid
-    # displacement (mm) away from its own best fit, keyed "<segment>_deg" / "<segment>_mm".
-    forced: dict[str, np.ndarray] = field(default_factory=dict)
 
 
 def parse_segments(specs) -> dict[str, list[str]]:
@@ -223,43 +207,3 @@ def _correct_global(markers, segments, femur, tibia, reference, ref_frame, *, si
                                        centre_thigh=fit.calibration.centre_a,
                                        centre_shank=fit.calibration.centre_b)
     return out
-
-
-def write_correction(path, result: Correction, *, overwrite: bool = False) -> None:
-    """NPZ (``time``, ``T_world_<segment>`` (N, 4, 4) mm, knee angles) or CSV by suffix.
-
-    The CSV has one row per frame: ``time_s``, then per segment its origin in mm and its
-    orientation as a unit quaternion, scalar first (``qw, qx, qy, qz``), then the knee angles.
-    """
-    path = Path(path)
-    suffix = path.suffix.lower()
-    if suffix not in (".npz", ".csv"):
-        raise SkelError(f"unsupported suffix {suffix or '(none)'!r}, expected .npz or .csv",
-                        source=path)
-    if suffix == ".npz":
-        arrays = {"time": result.time, "method": np.array(result.method)}
-        arrays.update({f"T_world_{n}": p.matrix for n, p in result.poses.items()})
-        arrays.update({f"knee_{k}": v for k, v in result.knee.items()})
-        arrays.update({f"forced_{k}": v for k, v in result.forced.items()})
-        write_arrays(path, arrays, overwrite=overwrite)
-        return
-    columns, header = [result.time], ["time_s"]
-    for name, poses in result.poses.items():
-        columns += list(poses.matrix[:, :3, 3].T)
-        known = np.isfinite(poses.matrix[:, 0, 0])
-        quat = np.full((len(known), 4), np.nan)
-        if known.any():
-            quat[known] = quaternion_from_rotation(poses.matrix[known, :3, :3], scalar_first=True)
-        columns += list(quat.T)
-        header += [f"{name}_{c}" for c in ("x_mm", "y_mm", "z_mm", "qw", "qx", "qy", "qz")]
-    for key, value in result.knee.items():
-        value = np.asarray(value)
-        if value.ndim == 1:
-            columns.append(value)
-            header.append(f"knee_{key}")
-    for key, value in result.forced.items():
-        columns.append(np.asarray(value))
-        header.append(f"forced_{key}")
-    with atomic_path(path, overwrite=overwrite) as tmp:
-        np.savetxt(tmp, np.column_stack(columns), delimiter=",", header=",".join(header),
-                   comments="", fmt="%.9g")

@@ -1,10 +1,7 @@
 """Markerless stage: image tracks in, non-rigid 3D shapes out, as `skel nrsfm` runs it.
 
-TRACKS.npz holds ``uv`` (C, F, P, 2) pixels, or (F, P, 2) for one camera, and optionally
-``visible`` (C, F, P) (or (F, P)) booleans; without ``visible`` every entry must be finite.
-SHAPES.npz holds ``points`` (F, P, 3) in the object frame, ``rotations`` (C, F, 2, 3),
-``translations`` (C, F, 2), ``basis`` (K, P, 3), ``coeffs`` (F, K), ``residual_px``, ``method``,
-``k``, and with ``--basis auto`` the curve that chose K (``k_candidates``, ``k_heldout_px``).
+It reads TRACKS.npz (`skel.io.tracks`) and writes SHAPES.npz (`skel.io.shapes`), with the
+cameras, the residuals and, with ``--basis auto``, the curve that chose K.
 """
 
 from __future__ import annotations
@@ -15,7 +12,8 @@ from typing import Callable
 import numpy as np
 
 from ..errors import SkelError
-from ..io.npz import load_arrays, read_npz, write_arrays
+from ..io import shapes as shapes_io
+from ..io import tracks as tracks_io
 from ..nrsfm.common import Reconstruction, check_tracks
 from ..nrsfm.select import KCurve, choose_k
 from ..types import Tracks
@@ -24,23 +22,10 @@ METHODS = ("bmm", "bregler")
 
 
 def read_tracks(path) -> Tracks:
-    """Read TRACKS.npz (see the module notes), plain arrays or a `skel.io.write_npz` Tracks
-    container; never unpickles."""
+    """Read TRACKS.npz (`skel.io.tracks.read_tracks`) and check it as the factorisations need
+    (at least 2 frames and 3 points, no frame without a visible point)."""
     path = Path(path)
-    data = load_arrays(path)
-    if "skel_kind" in data:
-        return _checked(read_npz(path), path)
-    if "uv" not in data:
-        raise SkelError(f"expected an array 'uv' (C, F, P, 2) pixels, found {sorted(data)}",
-                        source=path, field="uv")
-    uv = np.asarray(data["uv"])
-    visible = np.asarray(data["visible"]) if "visible" in data else None
-    if not np.issubdtype(uv.dtype, np.number):
-        raise SkelError(f"expected numbers, got dtype {uv.dtype}", source=path, field="uv")
-    try:
-        return _checked(Tracks(*check_tracks(uv, visible)), path)
-    except SkelError as exc:
-        raise SkelError(exc.reason, source=path, field=exc.field) from None
+    return _checked(tracks_io.read_tracks(path), path)
 
 
 def _checked(tracks, path) -> Tracks:
@@ -115,16 +100,16 @@ def reconstruct(tracks: Tracks, *, basis: int | None, method: str = "bmm", ks=No
 
 def write_shapes(path, result: Reconstruction, curve: KCurve | None = None, *,
                  overwrite: bool = False) -> None:
-    """Write SHAPES.npz (see the module notes) through a temporary file."""
-    arrays = {"points": result.points, "rotations": result.rotations,
-              "translations": result.translations, "basis": result.shapes.basis,
-              "coeffs": result.shapes.coeffs, "residual_px": np.array(result.residual_px),
-              "method": np.array(result.method), "k": np.array(result.shapes.k),
-              "history_px": np.asarray(result.history, dtype=float)}
+    """Write SHAPES.npz (`skel.io.shapes.write_shapes`) with the reconstruction's cameras,
+    residuals and the K curve."""
+    extra = {"rotations": result.rotations, "translations": result.translations,
+             "residual_px": np.array(result.residual_px),
+             "history_px": np.asarray(result.history, dtype=float)}
     if curve is not None:
-        arrays.update({"k_candidates": curve.ks, "k_heldout_px": curve.heldout_px,
-                       "k_train_px": curve.train_px})
-    write_arrays(path, arrays, overwrite=overwrite)
+        extra.update({"k_candidates": curve.ks, "k_heldout_px": curve.heldout_px,
+                      "k_train_px": curve.train_px})
+    shapes_io.write_shapes(path, result.shapes, method=result.method, extra=extra,
+                           overwrite=overwrite)
 
 
 __all__ = ["read_tracks", "candidate_ks", "reconstruct", "write_shapes", "parse_basis", "METHODS",

@@ -1,44 +1,16 @@
-"""Reconstructions for display: read SHAPES.npz, align an estimate onto its ground truth, and
-the shoe / torso / face sample reconstructions (Figures 5-8).
-
-A ground-truth file has the layout of SHAPES.npz (``points``, ``basis``, ``coeffs``) with
-``method = "truth"``; the add-on draws it red under the blue estimate.
+"""Reconstructions for display: an estimate aligned onto its ground truth, which the add-on
+draws red under the blue estimate. SHAPES.npz is read and written by `skel.io.shapes`
+(`read_shapes`, and `write_shapes_npz` its writer, are re-exported here).
 """
 
 from __future__ import annotations
 
-from pathlib import Path
-
 import numpy as np
 
 from ..errors import SkelError
-from ..io.npz import load_arrays, write_arrays
+from ..io.shapes import read_shapes  # noqa: F401 (re-exported)
+from ..io.shapes import write_shapes as write_shapes_npz  # noqa: F401 (re-exported)
 from ..types import Shapes
-
-
-def read_shapes(path) -> tuple[Shapes, str]:
-    """SHAPES.npz -> (Shapes with ``points (F, P, 3)``, ``basis (K, P, 3)``, ``coeffs (F, K)``,
-    the method name). Never unpickles."""
-    path = Path(path)
-    data = load_arrays(path)
-    missing = [k for k in ("points", "basis", "coeffs") if k not in data]
-    if missing:
-        raise SkelError(f"expected arrays points, basis and coeffs; {missing} missing "
-                        f"(found {sorted(data)})", source=path)
-    arrays = {k: np.asarray(data[k]) for k in ("points", "basis", "coeffs")}
-    method = str(data["method"]) if "method" in data else ""
-    try:
-        return Shapes(arrays["points"], arrays["basis"], arrays["coeffs"]), method
-    except SkelError as exc:
-        raise SkelError(exc.reason, source=path, field=exc.field) from None
-
-
-def write_shapes_npz(path, shapes: Shapes, *, method: str, overwrite: bool = False) -> None:
-    """``points``, ``basis``, ``coeffs`` in the SHAPES.npz layout (``method="truth"`` for a
-    ground truth), through a temporary file."""
-    write_arrays(path, {"points": shapes.points, "basis": shapes.basis, "coeffs": shapes.coeffs,
-                        "method": np.array(method), "k": np.array(shapes.k)},
-                 overwrite=overwrite)
 
 
 def align_to(estimate: Shapes, truth: Shapes) -> Shapes:

@@ -1,20 +1,15 @@
 """Video stage: videos in, tracked features out, as `skel track` runs it (paper section 3.2).
 
-Features are given in the first frame (FILE.csv with a header ``x,y``, one row a feature, pixels,
-and optionally a column ``kind`` of ``reliable`` or ``edge``; one file per video, row i being
-the same physical feature in every video) or found automatically in a single video
-(`auto_features`). Without a ``kind`` column, a feature is reliable when its patch has 2D texture
-(`classify`). Reliable features are tracked with affine Lucas-Kanade (`skel.track.lk`), then
-every feature with the rank-constrained multi-frame flow (`skel.track.rank`).
-
-TRACKS.npz holds what `skel nrsfm` reads: ``uv`` (C, F, P, 2) pixels, finite everywhere (the
-tracked positions where seen and the low-rank model's elsewhere), ``visible`` (C, F, P) where
-the feature was seen; and ``kind`` (P,), ``rank``, ``time`` (F,) seconds.
+Features are given in the first frame (a features CSV, `skel.io.points.read_features`, one per
+video, row i the same physical feature in every video) or found automatically in a single video
+(`skel.track.features.auto_features`); without kinds, a feature is reliable when its patch has
+2D texture (`skel.track.features.classify`). Reliable features are tracked with affine
+Lucas-Kanade (`skel.track.lk`), then every feature with the rank-constrained multi-frame flow
+(`skel.track.rank`); the result is written as TRACKS.npz (`skel.io.tracks`).
 """
 
 from __future__ import annotations
 
-import csv
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -23,11 +18,12 @@ import numpy as np
 
 from ..errors import SkelError
 from ..io.atomic import atomic_path
-from ..io.npz import write_arrays
+from ..io.points import KINDS, read_features  # noqa: F401 (re-exported)
+from ..io.tracks import write_tracks as _write_tracks
+from ..track.features import auto_features, classify  # noqa: F401 (re-exported)
 from ..track.lk import check_points, track_affine
 from ..track.rank import choose_rank, rank_flow
 
-KINDS = ("reliable", "edge")
 BLUE, RED = (255, 0, 0), (0, 0, 255)  # BGR
 
 
@@ -113,86 +109,6 @@ def read_video(path, *, folder_fps: float = 30.0) -> tuple[np.ndarray, float]:
     return np.stack(frames), float(fps) if fps > 0 else 30.0
 
 
-def read_features(path) -> tuple[np.ndarray, np.ndarray | None]:
-    """Positions (P, 2) and kinds (P,) or None from FILE.csv (see the module notes)."""
-    path = Path(path)
-    if not path.is_file():
-        raise SkelError("no such file", source=path)
-    try:
-        with open(path, newline="") as f:
-            rows = list(csv.DictReader(f))
-            header = [h.strip() for h in (rows[0].keys() if rows else [])]
-    except (OSError, UnicodeDecodeError, csv.Error) as exc:
-        raise SkelError(f"not a readable CSV file ({exc})", source=path) from None
-    if not rows or not {"x", "y"} <= set(header):
-        raise SkelError(f"expected a header with columns x,y and at least one row, got "
-                        f"{header}", source=path)
-    xy, kinds = [], []
-    for i, row in enumerate(rows, start=2):
-        row = {k.strip(): (v or "").strip() for k, v in row.items() if k is not None}
-        try:
-            xy.append((float(row["x"]), float(row["y"])))
-        except ValueError:
-            raise SkelError(f"line {i}: expected numbers x,y, got {row['x']!r},{row['y']!r}",
-                            source=path) from None
-        if "kind" in row:
-            if row["kind"] not in KINDS:
-                raise SkelError(f"line {i}: expected kind 'reliable' or 'edge', got "
-                                f"{row['kind']!r}", source=path, field="kind")
-            kinds.append(row["kind"])
-    return np.array(xy), (np.array(kinds) if "kind" in header else None)
-
-
-def _eigen(frame: np.ndarray, window: int):
-    """Smallest and largest eigenvalue of the structure tensor over a window, per pixel."""
-    img = frame.astype(np.float32)
-    gx = cv2.Sobel(img, cv2.CV_32F, 1, 0, ksize=3, scale=1 / 8)
-    gy = cv2.Sobel(img, cv2.CV_32F, 0, 1, ksize=3, scale=1 / 8)
-    box = (window, window)
-    a, b, c = (cv2.boxFilter(v, -1, box) for v in (gx * gx, gx * gy, gy * gy))
-    root = np.sqrt(((a - c) / 2) ** 2 + b ** 2)
-    return (a + c) / 2 - root, (a + c) / 2 + root
-
-
-def classify(frame: np.ndarray, xy: np.ndarray, *, window: int = 15,
-             ratio: float = 0.1) -> np.ndarray:
-    """"reliable" where the patch's structure tensor has both eigenvalues large (2D texture:
-    the smaller at least ``ratio`` times the larger), "edge" elsewhere."""
-    lo, hi = _eigen(frame, window)
-    i = np.clip(np.rint(xy[:, 1]).astype(int), 0, frame.shape[0] - 1)
-    j = np.clip(np.rint(xy[:, 0]).astype(int), 0, frame.shape[1] - 1)
-    return np.where(lo[i, j] >= ratio * np.maximum(hi[i, j], 1e-9), "reliable", "edge")
-
-
-def auto_features(frame: np.ndarray, *, reliable: int = 30, edge: int = 80,
-                  window: int = 15) -> tuple[np.ndarray, np.ndarray]:
-    """Features in the first frame: the ``reliable`` best corners (cv2.goodFeaturesToTrack,
-    Shi-Tomasi), then ``edge`` points of strong 1D texture (large largest eigenvalue, small
-    ratio), at least a window apart from each other and from the corners."""
-    half = window // 2
-    corners = cv2.goodFeaturesToTrack(frame, reliable, 0.01, window, blockSize=7)
-    corners = np.zeros((0, 2)) if corners is None else corners.reshape(-1, 2).astype(float)
-    lo, hi = _eigen(frame, window)
-    score = np.where(lo < 0.1 * hi, hi, 0.0)
-    score[:half + 1], score[-half - 1:], score[:, :half + 1], score[:, -half - 1:] = 0, 0, 0, 0
-    threshold = 0.05 * score.max() if score.max() > 0 else np.inf
-    ys, xs = np.nonzero((score >= threshold) & (score == cv2.dilate(score, np.ones((3, 3)))))
-    order = np.argsort(-score[ys, xs], kind="stable")
-    chosen = list(corners)
-    edges = []
-    for k in order:
-        p = np.array([xs[k], ys[k]], float)
-        if chosen and np.min(np.linalg.norm(np.array(chosen) - p, axis=1)) < window:
-            continue
-        chosen.append(p)
-        edges.append(p)
-        if len(edges) == edge:
-            break
-    xy = np.concatenate([corners, np.array(edges).reshape(-1, 2)])
-    kind = np.array(["reliable"] * len(corners) + ["edge"] * len(edges))
-    return xy, kind
-
-
 def track(videos, features, *, rank: int | None, kind=None, window: int = 15,
           refresh: int = 10, fps: float = 30.0, progress=None) -> TrackResult:
     """Track the features through the videos of a fixed set of cameras.
@@ -257,11 +173,11 @@ def track(videos, features, *, rank: int | None, kind=None, window: int = 15,
 
 
 def write_tracks(path, result: TrackResult, *, overwrite: bool = False) -> None:
-    """Write TRACKS.npz (see the module notes) through a temporary file."""
+    """Write TRACKS.npz (`skel.io.tracks.write_tracks`) with the kinds, rank and times."""
     n_frames = result.uv.shape[1]
-    write_arrays(path, {"uv": result.uv, "visible": result.visible,
-                        "kind": result.kind.astype(str), "rank": np.array(result.rank),
-                        "time": np.arange(n_frames) / result.fps}, overwrite=overwrite)
+    _write_tracks(path, result.uv, result.visible,
+                  extra={"kind": result.kind.astype(str), "rank": np.array(result.rank),
+                         "time": np.arange(n_frames) / result.fps}, overwrite=overwrite)
 
 
 def write_overlay(path, videos, result: TrackResult, *, camera: int = 0,

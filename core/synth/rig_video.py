@@ -1,5 +1,5 @@
 """The textured shoe and a calibration board filmed by a rig of calibrated perspective cameras:
-the scene that Blender renders for the calibrated markerless pipeline (issue J, item 4).
+the scene that Blender renders for the calibrated markerless pipeline.
 
 This module holds the scene and its truth as arrays (no bpy); `skel_addon.rig_render` builds it
 in Blender and renders one image folder per camera and pass (board, shoe).
@@ -7,9 +7,8 @@ in Blender and renders one image folder per camera and pass (board, shoe).
 The scene
 ---------
 * Cameras (`studio_rig`): pinholes without lens distortion (Blender's cameras have none), square
-  pixels, on an arc in front of the lab origin, looking down at the shoe;
-  `skel.cameras.rig.blender_camera` converts one to Blender's terms (lens, sensor, shift,
-  ``matrix_world`` in metres).
+  pixels, on an arc in front of the lab origin, looking down at the shoe, in core's convention
+  (`skel.cameras.rig.Camera`: OpenCV, mm); the add-on converts them to Blender's.
 * The board: a checkerboard (`skel.synth.cameras.BoardSpec`) as a textured plane at the poses of
   `skel.synth.cameras.board_poses`, pose 0 flat on the floor at the origin (the lab frame).
 * The shoe: the deforming shoe of `skel.synth.nrsfm` with the textured grid mesh and atlas of
@@ -38,7 +37,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from ..cameras.rig import Camera, blender_camera
+from ..cameras.rig import Camera
 from ..errors import SkelError
 from .cameras import BoardSpec, board_poses, board_texture, look_at
 from .nrsfm import GRAZING_DEG, shoe
@@ -98,10 +97,6 @@ class RigScene:
     uv: np.ndarray
     visible: np.ndarray
     fps: float = 30.0
-
-    def blender_cameras(self) -> list[dict]:
-        """The cameras in Blender's terms (`skel.cameras.rig.blender_camera`)."""
-        return [dict(blender_camera(c), name=c.name) for c in self.cameras]
 
     def features(self, camera: int):
         """``(index, uv0, kind)`` of the features camera ``camera`` tracks: their indices into

@@ -13,9 +13,9 @@ import numpy as np
 
 from ..errors import SkelError
 from ..geometry import invert_transform, make_transform, transform_points
-from ..pipeline.chains import CHAIN_METHODS, ChainStudy, Registration, segment_chains
+from ..pipeline.chains import CHAIN_METHODS, Registration, segment_chains
 from ..pipeline.render_args import SAMPLES
-from ..types import Shapes
+from ..types import ChainStudy, Shapes
 
 # The sample reconstructions' method: the one that recovers each best on its sample scene
 # (normalised 3D error at 120 frames: shoe 0.39 with Bregler against 1.15 with BMM).
@@ -39,16 +39,16 @@ def sample_files(name: str, cache, *, overwrite: bool = False) -> tuple[Path, Pa
         return path, truth
     cache.mkdir(parents=True, exist_ok=True)
     if name == "knee_flexion":
-        from ..pipeline.chains import write_study
+        from ..io.chains import write_study
 
         write_study(path, knee_flexion_study(), overwrite=True)
         return path, None
-    from ..pipeline.shapes import write_shapes_npz
+    from ..io.shapes import write_shapes
 
     method = SAMPLE_NRSFM[name]
     estimate, true_shapes, error = sample_reconstruction(name, method=method)
-    write_shapes_npz(path, estimate, method=method, overwrite=True)
-    write_shapes_npz(truth, true_shapes, method="truth", overwrite=True)
+    write_shapes(path, estimate, method=method, overwrite=True)
+    write_shapes(truth, true_shapes, method="truth", overwrite=True)
     print(f"{name}: reconstructed with {method}, normalised 3D error {error:.3f}",
           file=sys.stderr)
     return path, truth

@@ -1,5 +1,5 @@
 """skel_addon.rig_render: the calibrated rig scene rendered by Blender lands where the cameras
-say it does (issue J, item 4)."""
+say it does; skel_addon.units.blender_camera: core's OpenCV cameras in Blender's terms."""
 
 from __future__ import annotations
 
@@ -34,7 +34,7 @@ def rendered(bpy, addon, rig, tmp_path_factory):
 
 
 def test_board_corners_land_on_the_true_projections(rig, rendered):
-    """The camera conversion (`skel.cameras.rig.blender_camera`): detected corners within
+    """The camera conversion (`skel_addon.units.blender_camera`): detected corners within
     0.25 px of the projections, half-pixel convention included (a half-pixel slip is 0.7 px
     RMS)."""
     import cv2
@@ -110,3 +110,31 @@ def test_every_tracked_feature_is_on_the_rendered_shoe(rig, rendered):
         assert np.all(np.any(near != background, axis=0))
         # and a frame differs from the next: the shoe moves
         assert np.abs(cv2.imread(str(files[1]), 0).astype(float) - image).mean() > 0.5
+
+
+def test_blender_camera_projects_as_the_opencv_camera(addon):
+    """Blender's pinhole (look down -Z, +Y up, shift in units of the width, image from the
+    corner) lands every point where `Camera.project` does (pixel centres at integers)."""
+    from skel.synth.rig_video import studio_rig
+
+    blender_camera = importlib.import_module(f"{addon.__name__}.skel_addon.units").blender_camera
+    rng = np.random.default_rng(4)
+    for cam in studio_rig(3, seed=2):
+        view = blender_camera(cam)
+        assert view["name"] == cam.name
+        W, H = cam.size
+        X = rng.uniform(-150, 150, (50, 3)) + [0, 0, 120]
+        p = (np.linalg.inv(view["matrix_world"]) @ np.c_[X / 1000, np.ones(50)].T).T
+        scale = view["lens_mm"] / view["sensor_width_mm"] * W
+        u = W / 2 - view["shift_x"] * W + scale * p[:, 0] / -p[:, 2] - 0.5
+        v = H / 2 + view["shift_y"] * W - scale * p[:, 1] / -p[:, 2] - 0.5
+        np.testing.assert_allclose(np.c_[u, v], cam.project(X), atol=1e-8)
+
+
+def test_blender_camera_refuses_what_blender_cannot_render(addon):
+    from skel.synth.cameras import rig
+
+    blender_camera = importlib.import_module(f"{addon.__name__}.skel_addon.units").blender_camera
+    SkelError = importlib.import_module(f"{addon.__name__}.core.errors").SkelError
+    with pytest.raises(SkelError, match="no distortion"):
+        blender_camera(rig(1, seed=0)[0])            # with lens distortion
