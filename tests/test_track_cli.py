@@ -10,8 +10,8 @@ import pytest
 
 from skel.cli import main
 from skel.pipeline.nrsfm import read_tracks
-from skel.pipeline.track import classify
 from skel.synth.video import plane, write_video
+from skel.track.features import classify
 
 
 @pytest.fixture(scope="module")

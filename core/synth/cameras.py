@@ -1,5 +1,5 @@
 """Synthetic calibrated rigs: the cameras, the images of a checkerboard they would film, and
-multi-camera tracks of the deforming shoe of `skel.synth.nrsfm` (issue J).
+multi-camera tracks of the deforming shoe of `skel.synth.nrsfm`.
 
 The lab frame is Z up, mm. The cameras stand on a circle of ``radius_mm`` around the lab origin,
 ``height_mm`` above the floor, evenly spread over ``spread_deg`` of azimuth, each looking at a

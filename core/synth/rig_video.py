@@ -1,34 +1,16 @@
 """The textured shoe and a calibration board filmed by a rig of calibrated perspective cameras:
-the scene that Blender renders for the calibrated markerless pipeline.
+the scene that Blender renders (`skel_addon.rig_render`) for the calibrated markerless pipeline.
 
-This module holds the scene and its truth as arrays (no bpy); `skel_addon.rig_render` builds it
-in Blender and renders one image folder per camera and pass (board, shoe).
-
-The scene
----------
-* Cameras (`studio_rig`): pinholes without lens distortion (Blender's cameras have none), square
-  pixels, on an arc in front of the lab origin, looking down at the shoe, in core's convention
-  (`skel.cameras.rig.Camera`: OpenCV, mm); the add-on converts them to Blender's.
-* The board: a checkerboard (`skel.synth.cameras.BoardSpec`) as a textured plane at the poses of
-  `skel.synth.cameras.board_poses`, pose 0 flat on the floor at the origin (the lab frame).
-* The shoe: the deforming shoe of `skel.synth.nrsfm` with the textured grid mesh and atlas of
-  `skel.synth.video` (blob patterns on the reliable features, straight edges on the others),
-  placed in the lab as `skel.synth.cameras.shoe_tracks` places it. Its mesh is linear in the
-  coefficients (``coeffs[:, 0] = 1``): Blender's shape keys reproduce it exactly.
-
-Features and truth
-------------------
-Surface points facing at least two cameras in the first frame (within `FACING_DEG` of their
-normal) are thinned by farthest-point sampling to ``reliable + edge`` features. Camera c tracks
-those that face it in the first frame (``tracked[c]``). A feature is visible in a frame when its
-surface faces the camera within `skel.synth.nrsfm.GRAZING_DEG`; ``uv`` are the exact
-projections of the true lab points ``xyz``.
-
-Image conventions
------------------
-Pixel centres at integer coordinates (OpenCV's), as `skel.cameras.rig.Camera.project`. Texture
-row 0 is stored as the bottom row of the Blender image, so a texture pixel (x, y) is at UV
-``((x + 0.5) / width, (y + 0.5) / height)``.
+Arrays only (no bpy). Cameras (`studio_rig`) are distortion-free pinholes with square pixels in
+core's convention (`skel.cameras.rig.Camera`: OpenCV, mm; the add-on converts them). The board
+is a checkerboard plane at the poses of `skel.synth.cameras.board_poses` (pose 0 on the floor:
+the lab frame). The shoe is the deforming shoe of `skel.synth.nrsfm` with the textured mesh of
+`skel.synth.video`, linear in its coefficients, so Blender's shape keys reproduce it exactly.
+Features are surface points facing at least two cameras in the first frame (within
+`FACING_DEG`), thinned by farthest-point sampling; camera c tracks those facing it then, and a
+feature is visible while it faces the camera within `skel.synth.nrsfm.GRAZING_DEG`. Pixel
+centres are at integers (OpenCV's); texture row 0 is the bottom row of the Blender image, so a
+texture pixel (x, y) is at UV ``((x + 0.5) / width, (y + 0.5) / height)``.
 """
 
 from __future__ import annotations
