@@ -79,7 +79,9 @@ def build_scene(bpy, args) -> tuple[object, str]:
     bpy.ops.wm.read_homefile(use_empty=True, app_template="")
     scene = bpy.context.scene
     width, height = _size(args.size)
-    if source.name.endswith("CHAINS.npz") or _is_chains(source):
+    from ..core.io.chains import is_study
+
+    if source.name.endswith("CHAINS.npz") or is_study(source):
         from ..core.pipeline.chains import read_study
         from .chains import build_chain_study, chain_roots
         from .render import setup_knee_video
@@ -115,16 +117,6 @@ def build_scene(bpy, args) -> tuple[object, str]:
     video = setup_shapes_video(scene, [bpy.data.objects[n] for n in objects], str(args.out),
                                resolution=(width, height), engine=args.engine)
     return video, "shapes"
-
-
-def _is_chains(path: Path) -> bool:
-    import numpy as np
-
-    try:
-        with np.load(path, allow_pickle=False) as data:
-            return "skel_chains" in data.files
-    except (OSError, ValueError):
-        return False
 
 
 def run(args, bpy=None) -> int:

@@ -88,7 +88,7 @@ def test_one_shapes_reader_reads_what_every_writer_wrote(tmp_path):
         assert found == method, name
         np.testing.assert_array_equal(back.points, s.points)
         np.testing.assert_array_equal(back.coeffs, s.coeffs)
-    with np.load(tmp_path / "nrsfm.npz") as data:
+    with np.load(tmp_path / "nrsfm.npz", allow_pickle=False) as data:
         assert int(data["k"]) == 2 and data["rotations"].shape == (1, F, 2, 3)
     with pytest.raises(SkelError, match="unknown SHAPES.npz arrays"):
         write_shapes(tmp_path / "bad.npz", s, method="x", extra={"colour": np.zeros(3)})
@@ -102,7 +102,7 @@ def test_tracks_keep_the_model_positions_and_read_back_unseen_as_nan(tmp_path):
     path = tmp_path / "TRACKS.npz"
     write_tracks(path, uv, visible, extra={"kind": np.array(["reliable"] * 5),
                                            "rank": np.array(3), "time": np.arange(6) / 30.0})
-    with np.load(path) as data:
+    with np.load(path, allow_pickle=False) as data:
         np.testing.assert_array_equal(data["uv"], uv)       # finite everywhere, as written
     tracks = read_tracks(path)
     assert isinstance(tracks, Tracks) and tracks.uv.shape == (2, 6, 5, 2)
@@ -157,3 +157,34 @@ def test_rig_toml_is_plain_toml_in_metres(tmp_path):
     np.testing.assert_allclose(fields["translation"], camera["translation"], rtol=1e-15)
     with pytest.raises(SkelError, match="cannot write nan"):
         write_rig(tmp_path / "nan.toml", [camera], metadata={"error": float("nan")})
+
+
+def test_what_skel_mri_writes_reads_back(tmp_path):
+    from skel.io.mri import (read_registration, read_thickness_csv, read_thickness_maps,
+                             write_registration, write_thickness_csv, write_thickness_maps)
+
+    summary = {"mean_mm": 2.25, "sd_mm": 0.5, "p5_mm": 1.0, "p25_mm": 2.0, "p50_mm": 2.25,
+               "p75_mm": 2.5, "p95_mm": 3.0, "volume_mm3": 1234.5, "edges_found": 0.875}
+    write_thickness_csv(tmp_path / "thickness.csv", {"femoral cartilage": summary})
+    assert read_thickness_csv(tmp_path / "thickness.csv") == {"femoral cartilage": summary}
+    points, mm = np.arange(12.0).reshape(4, 3), np.array([1.0, 2.0, 3.0, 4.0])
+    write_thickness_maps(tmp_path / "maps.npz", {"tibial cartilage": (points, mm)})
+    back_points, back_mm = read_thickness_maps(tmp_path / "maps.npz")["tibial cartilage"]
+    np.testing.assert_array_equal(back_points, points)
+    np.testing.assert_array_equal(back_mm, mm)
+    record = {"T_subject_template": np.eye(4).tolist(), "rigid": {"femur": {"rms_mm": 0.5}}}
+    write_registration(tmp_path / "registration.json", record)
+    assert read_registration(tmp_path / "registration.json") == record
+    (tmp_path / "bad.csv").write_text("structure,mean\n")
+    with pytest.raises(SkelError, match="header"):
+        read_thickness_csv(tmp_path / "bad.csv")
+
+
+def test_a_chains_file_is_told_from_other_archives(tmp_path):
+    from skel.io.chains import is_study
+
+    np.savez(tmp_path / "a.npz", skel_chains=np.array(1))
+    np.savez(tmp_path / "b.npz", uv=np.zeros(3))
+    (tmp_path / "c.npz").write_bytes(b"not a zip")
+    assert is_study(tmp_path / "a.npz")
+    assert not is_study(tmp_path / "b.npz") and not is_study(tmp_path / "c.npz")

@@ -4,7 +4,8 @@ Field formats into the containers of ``skel.types``: markers (``.c3d`` ezc3d, ``
 volumes (``.nii``/``.nii.gz`` nibabel, a DICOM folder pydicom), meshes (``.ply``/``.stl``/``.obj``
 trimesh), any container as ``.npz``. Skel's own: CHAINS.npz (`chains`), SHAPES.npz (`shapes`),
 TRACKS.npz and MATCHED.npz (`tracks`), POSES.npz/.csv (`poses`), the rig TOML (`rig`), named
-points, features and POINTS.npz (`points`).
+points, features and POINTS.npz (`points`), the thickness and registration files of `skel mri`
+(`mri`).
 
 Units are converted on reading (lengths to mm, times to seconds). Every problem with an input
 raises :class:`skel.errors.SkelError` naming the file. Every writer writes a temporary file beside

@@ -35,6 +35,15 @@ def write_study(path, study: ChainStudy, *, overwrite: bool = False) -> None:
     write_arrays(path, arrays, overwrite=overwrite)
 
 
+def is_study(path) -> bool:
+    """Whether ``path`` is a readable CHAINS.npz (an NPZ archive with ``skel_chains``)."""
+    try:
+        with np.load(path, allow_pickle=False) as data:
+            return "skel_chains" in data.files
+    except (OSError, ValueError):
+        return False
+
+
 def read_study(path) -> ChainStudy:
     """Read CHAINS.npz written by `write_study` (never unpickles)."""
     path = Path(path)
@@ -72,4 +81,4 @@ def read_study(path) -> ChainStudy:
         raise SkelError(exc.reason, source=path, field=exc.field) from None
 
 
-__all__ = ["write_study", "read_study"]
+__all__ = ["write_study", "read_study", "is_study"]
