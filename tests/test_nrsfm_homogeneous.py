@@ -43,7 +43,7 @@ def generate(rng, n, p, k, *, sigma=0.0, spread=50.0, amp=5.0, rotation_free=Tru
 
 def mode_rotation_rad(result):
     """|J^-1 C_k| per mode: the infinitesimal rotation of the average shape in each mode."""
-    from skel.nrsfm.homogeneous import _mode_rotation
+    from skel.nrsfm.homogeneous_refine import _mode_rotation
     centred = result.basis[0] - result.basis[0].mean(axis=0)
     inertia = np.sum(centred**2) * np.eye(3) - centred.T @ centred
     C = _mode_rotation(result.coeffs[:, 1:], result.basis)
@@ -131,7 +131,7 @@ def test_k3_noise_free_reconstructs_exactly(init):
 
 
 def test_generator_modes_are_rotation_free():
-    from skel.nrsfm.homogeneous import _mode_rotation
+    from skel.nrsfm.homogeneous_refine import _mode_rotation
     rng = np.random.default_rng(11)
     xyz, T, exact, basis = generate(rng, 50, 10, 3)
     coeffs = np.concatenate([np.ones((50, 1)), np.zeros((50, 2))], axis=1)

@@ -52,9 +52,11 @@ from scipy.optimize import least_squares
 from scipy.spatial.transform import Rotation
 
 from ..errors import SkelError
+from ..geometry import nearest_rotation, skew
 from ..types import Shapes
 from .common import (Reconstruction, basis_from_points, centre, check_tracks, complete_rotation,
-                     low_rank, project, residual_rms, skew)
+                     low_rank, project, residual_rms)
+from .homogeneous_refine import left_jacobian
 
 #: Gauss-Newton steps on the rotations per alternation.
 ROTATION_STEPS = 2
@@ -229,8 +231,7 @@ def _rig_from_blocks(Rt: np.ndarray):
     C = np.repeat(np.eye(3)[None], len(Rt), axis=0)
     for c in range(1, len(Rt)):
         # the constant rotation nearest to full_c(f) R_f^T over all frames (proper polar factor)
-        U, _, Vt = np.linalg.svd(np.einsum("fij,fkj->ik", full[c], R))
-        C[c] = U @ np.diag([1.0, 1.0, np.sign(np.linalg.det(U @ Vt))]) @ Vt
+        C[c] = nearest_rotation(np.einsum("fij,fkj->ik", full[c], R))
     return R, C, norms / norms[0]
 
 
@@ -279,8 +280,6 @@ def _refine_joint(model: _Model, max_nfev: int, tol: float):
     optimal, but zig-zag along the coupled directions of rotation, coefficients and basis."""
     from scipy.sparse import csr_matrix
 
-    from .homogeneous import _left_jacobian
-
     n_cam, n_frames, n_points = model.vis.shape
     k = model.l.shape[1]
     cam, frame, point = np.nonzero(model.vis)
@@ -324,7 +323,7 @@ def _refine_joint(model: _Model, max_nfev: int, tol: float):
         CE = C[cam][:, :2]                                                    # (V, 2, 3)
         blocks, cols = [], []
         # rotations of the object
-        J = -s * CE @ skew(Y) @ _left_jacobian(omega)[frame]
+        J = -s * CE @ skew(Y) @ left_jacobian(omega)[frame]
         blocks.append(J)
         cols.append(offsets[0] + 3 * frame[:, None] + np.arange(3))
         # coefficients: s [C R B_kp]_(1,2)
@@ -347,7 +346,7 @@ def _refine_joint(model: _Model, max_nfev: int, tol: float):
             sel = cam > 0
             c_rig = cam[sel] - 1
             Jr = np.zeros((n_vis, 2, 4))
-            Jr[sel, :, :3] = -s[sel] * skew(Z[sel])[:, :2] @ _left_jacobian(rig)[c_rig]
+            Jr[sel, :, :3] = -s[sel] * skew(Z[sel])[:, :2] @ left_jacobian(rig)[c_rig]
             Jr[sel, :, 3] = Z[sel, :2]
             colr = np.zeros((n_vis, 4), dtype=int)
             colr[sel, :3] = offsets[4] + 3 * c_rig[:, None] + np.arange(3)
