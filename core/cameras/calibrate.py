@@ -1,19 +1,9 @@
 """Rig calibration from a checkerboard or ChArUco board filmed by every camera at once.
 
-1. Detection per image: a checkerboard by cv2.findChessboardCorners and cv2.cornerSubPix (its
-   corner order made canonical, see `_canonical_order`), or a ChArUco board by
-   cv2.aruco.CharucoDetector (corners carry their ids).
-2. Intrinsics per camera: cv2.calibrateCamera on that camera's detections (k1, k2, p1, p2;
-   k3 only with ``k3=True``).
-3. A first rig: the relative pose of each camera to camera 0 from the board poses of frames
-   both saw (rotation mean, translation median), chained through other cameras when two never
-   saw the board together; the board pose of each frame from any camera that saw it.
-4. Bundle adjustment (scipy.optimize.least_squares, trust-region reflective, finite
-   differences grouped by the Jacobian's sparsity): the poses of cameras 1.., the board pose of
-   every frame and, with ``refine_intrinsics``, each camera's focal lengths, principal point and
-   distortion; residuals are the reprojection errors of every detected corner in pixels.
-5. The lab frame: camera 0's frame, or with ``origin_frame`` the board's frame in that frame
-   (the board lying on the floor, x and y along its rows and columns, z out of its face).
+Board detection per image, intrinsics per camera (cv2.calibrateCamera), a first rig from the
+board poses of frames seen together, then bundle adjustment (scipy.optimize.least_squares) of the
+camera poses, the board poses and optionally the intrinsics on the reprojection errors. The lab
+frame is camera 0's, or the board's with ``origin_frame``. The steps: docs/cameras.md.
 """
 
 from __future__ import annotations

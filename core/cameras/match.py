@@ -1,19 +1,10 @@
 """Automatic correspondence of tracked features between the cameras of a calibrated rig.
 
-Two tracks (one per camera) of the same 3D point lie on each other's epipolar lines in every
-frame both cameras saw them; two tracks of different points may do so in one frame, but
-hardly along a whole trajectory while the object moves. So the cost of a pair of tracks is
-their **symmetric epipolar distance** (the mean of the distances of each point to the other's
-epipolar line, in undistorted pixels), **averaged over all the frames both saw** (at least
-``min_frames`` of them). Optionally, with images, the cost adds an appearance term (see
-`patch_ncc_cost`).
-
-Cameras are taken in order. Camera 0's tracks start the list of 3D points; each following
-camera's tracks are assigned to the points found so far by the Hungarian method
-(scipy.optimize.linear_sum_assignment) on the cost averaged over every camera already holding
-the point, and an assignment is kept only when its cost is at most ``threshold_px``. A track
-left over starts a new point (it may be matched by a later camera). Points held by fewer than
-two cameras are left out: a track is matched to something, or is not reported.
+The cost of a pair of tracks is their symmetric epipolar distance averaged over the frames both
+saw (at least ``min_frames``), optionally plus an appearance term (`patch_ncc_cost`). Camera by
+camera, tracks are assigned to the points found so far by the Hungarian method and kept when the
+cost is at most ``threshold_px``; points held by fewer than two cameras are left out. Reasoning:
+docs/cameras.md.
 """
 
 from __future__ import annotations

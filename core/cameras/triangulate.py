@@ -1,19 +1,9 @@
 """Triangulation of tracked points from calibrated cameras.
 
-Per point and frame, from every camera that saw it (any subset of two or more):
-
-1. undistort the pixels to normalised image coordinates (cv2.undistortPoints, iterated);
-2. linear triangulation (DLT): the two rows ``x P_3 - P_1``, ``y P_3 - P_2`` per camera, solved
-   in least squares with the point's fourth coordinate fixed at 1 (a 3 x 3 system per point, so
-   the whole set is one batched solve);
-3. non-linear refinement: Gauss-Newton with a small Levenberg-Marquardt damping on the
-   reprojection error in undistorted pixels (normalised coordinates times the focal lengths),
-   all points at once;
-4. the reprojection error per point and frame: the RMS over its cameras of the distance in the
-   distorted image (cv2.projectPoints) between the point and the measured pixel.
-
-Points seen by fewer than two cameras are NaN (xyz and error). Everything is vectorised over
-points and frames; the per-camera loops are over C only.
+Per point and frame, from every camera that saw it (two or more): undistortion, linear
+triangulation (DLT, one batched solve), Gauss-Newton refinement of the reprojection error, and the
+RMS reprojection error in the distorted image. Points seen by fewer than two cameras are NaN.
+Vectorised over points and frames. The steps: docs/cameras.md.
 """
 
 from __future__ import annotations

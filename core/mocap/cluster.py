@@ -1,36 +1,12 @@
 """Cluster frames of a marker cluster: centre of mass and principal axes (paper eq. 2).
 
-A cluster of M skin markers on a limb segment is treated as a set of point masses (unit masses
-by default, as in the paper and in Andriacchi et al. 1998). Per frame n its centre of mass C(n)
-and the principal axes of its inertia tensor E(n) give the cluster coordinate system of eq. 2::
-
-    G(i, n) = C(n) + E(n) L(i, n)          i = 1..M                                  (2)
-
-where G(i, n) is the marker position in the laboratory (world) frame and L(i, n) its local
-position in the cluster frame. Here E(n) is a rotation matrix whose *columns* are the principal
-axes in world coordinates, so ``T_world_cluster(n) = [[E(n), C(n)], [0, 1]]``.
-
-Conventions
------------
-* Units mm; moments of inertia in mm^2 times the mass unit (mm^2 for unit masses).
-* Axes are sorted by **ascending** principal moment: for an elongated limb cluster the first axis
-  is the long axis (the smallest moment is about the long axis), then the medium, then the axis of
-  the largest moment.
-* Right-handed: the third axis is always the cross product of the first two (det E = +1).
-* Signs: principal axes are defined up to sign. The sign of the first two axes of the first valid
-  frame is taken from ``reference_axes`` when it is given (dot product >= 0), else from the cluster
-  itself (the third moment of the mass distribution along the axis, sum m (r . e)^3, made
-  positive: a property of the cluster's shape, so a rigidly moved cluster gets rigidly moved axes).
-  Every later valid frame then flips each of its first two axes whose dot product with the same axis
-  of the *previous valid* frame is negative (continuity), and the third axis is re-made as their
-  cross product. Continuity needs less than 90 degrees of axis motion between consecutive valid
-  frames, which any sampled human motion satisfies.
-* A frame is *valid* when at least 3 markers are seen (finite position and positive mass) and the
-  principal moments are distinct: each gap between consecutive sorted moments, divided by the
-  largest moment, is at least ``equal_tol``. Where moments are (nearly) equal the axes are
-  undefined (any rotation in the degenerate plane is as good), so the frame is flagged, never
-  guessed: its axes are NaN. A symmetric cluster (a regular octahedron, a cube) has three equal
-  moments; collinear markers have two equal moments.
+``G(i, n) = C(n) + E(n) L(i, n)``: C(n) the centre of mass of the (by default unit) point masses,
+E(n) a rotation whose columns are the principal axes of inertia in world coordinates, so
+``T_world_cluster(n) = [[E(n), C(n)], [0, 1]]``. Axes are sorted by ascending moment and
+right-handed; the signs of the first two come from ``reference_axes`` or the cluster's own shape
+in the first valid frame, then by continuity. A frame with fewer than 3 seen markers or
+near-equal moments (``equal_tol``) is invalid: its axes are NaN, never guessed. Conventions in
+full: docs/mocap.md.
 """
 
 from __future__ import annotations

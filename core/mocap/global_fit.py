@@ -1,59 +1,14 @@
-"""Thigh and shank estimated together with a knee joint model (global optimisation).
+"""Thigh and shank estimated together with a knee joint model (global optimisation, Lu & O'Connor
+1999).
 
-Why
----
-A single cluster cannot see the part of the skin artefact that moves all its markers together
-(a rigid slide of the whole cluster over the bone): rigid, PCT, interval deformation and the
-factorisation are all blind to it. That the thigh and the shank meet at a knee is information
-that can see it (Lu & O'Connor 1999).
-
-Model
------
-Per frame n and segment s in {thigh, shank} the unknown bone pose ``T_s(n)`` is the segment's own
-single-segment estimate ``T0_s(n)`` (any method of `skel.mocap.correct`, the "inner" method)
-moved by a small rigid correction about the cluster centroid ``g_s(n)``::
-
-    T_s(n) p = exp([w_s]) (T0_s(n) p - g_s(n)) + g_s(n) + d_s           (w_s rad, d_s mm)
-
-and the fit minimises, over all frames at once,
-
-    sum_n sum_s  sum_i |T_s(n) L_si - G_si(n)|^2 / (sigma_s^2 M_s(n))                  markers
-                 + |w_s|^2 / tau_s^2                                         cluster twist
-           +  |T_thigh(n) c_thigh - T_shank(n) c_shank|^2 / sigma_knee^2               knee centre
-           +  |R_thigh(n) u_thigh - R_shank(n) u_shank|^2 / sigma_axis^2               hinge (opt.)
-
-* ``L_si``: marker i in the bone frame (the reference posture); ``G_si(n)`` the observed marker
-  for the rigid inner method (Lu & O'Connor's marker residuals), or the inner method's own
-  reconstruction ``T0_s(n) L_si`` otherwise, so that the deformation model of the inner method
-  (PCT, interval deformation, factorisation) stays inside and the joint model acts outside.
-  Unseen markers weigh 0; ``M_s(n)`` is the number seen.
-* The joint: centre ``c`` and flexion axis ``u`` fixed in both bones, calibrated from the inner
-  poses of the trial itself (`skel.mocap.joint.calibrate_joint`, SCoRE + SARA).
-
-Weights (stated, not fitted to any data)
-----------------------------------------
-* ``sigma_s`` is the size of the whole-cluster slide of the skin over the bone, per segment:
-  10 mm on the thigh and 5 mm on the shank. Soft tissue artefact reaches 10-30 mm on the thigh
-  and about half of that on the shank (Leardini et al. 2005, Cappozzo et al. 1996); its RMS is
-  about a third of its peak. The division by ``M_s(n)`` makes a cluster count as *one*
-  observation of its bone whatever its number of markers, because that slide is common to all of
-  them (averaging more markers does not reduce it).
-* ``tau_s`` is the size of the whole-cluster rotation over the bone: 4 deg on the thigh, 2 deg
-  on the shank (bone-pin studies report cluster rotation errors of 2-5 deg, e.g. Benoit et al.
-  2006; the shank again about half). Without it, the markers alone would let a cluster rotate
-  by ``sigma_s / r`` (r its radius of gyration, 10 mm / 60 mm = 10 deg) as cheaply as it slides
-  by ``sigma_s``, and a knee gap would be closed by swinging the cluster about its centroid,
-  whatever its cause.
-* ``sigma_knee = 5 mm``: the knee is not a fixed ball; tibio-femoral translations of several mm
-  (roll-back, drawer) are normal in gait and flexion, so the centre is a penalised, not a hard,
-  constraint.
-* ``sigma_axis = 5 deg`` (0.087 rad, the chord length of that angle): the hinge's laxity, the
-  scale of knee ab/adduction and internal rotation about their mean in gait (a few degrees each).
-  With ``joint="spherical"`` this term is left out.
-
-Solved by `scipy.optimize.least_squares` ("trf", LSMR) with a block-diagonal ``jac_sparsity``:
-each frame's residuals depend only on that frame's 12 unknowns, so the work grows linearly with
-the number of frames. Frames where either inner pose is unknown keep their inner poses.
+A single cluster cannot see a rigid slide of all its markers over the bone; that the thigh and the
+shank meet at a knee can. Per frame, each segment's single-segment estimate (any method of
+`skel.mocap.correct`) is moved by a small rigid correction about its cluster centroid, fitted over
+all frames at once to the markers (or the inner method's reconstruction), a penalty on the
+cluster twist, a common knee centre and, for a hinge, a common flexion axis calibrated from the
+trial (`skel.mocap.joint`). The weights are stated, not fitted. `scipy.optimize.least_squares`
+with a block-diagonal sparsity, linear in frames. The cost and the reasons for each weight:
+docs/mocap.md.
 """
 
 from __future__ import annotations

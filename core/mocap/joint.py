@@ -1,28 +1,11 @@
 """Functional joint calibration from the trial itself: SCoRE centre and SARA axis.
 
-Two segments a (thigh) and b (shank) with poses ``T_world_a(n) = [R_a, t_a]`` and
-``T_world_b(n) = [R_b, t_b]`` meet at a joint. A point fixed in both segments, ``c_a`` in a's
-frame and ``c_b`` in b's, lands on the same place of the lab in every frame::
-
-    R_a(n) c_a + t_a(n) = R_b(n) c_b + t_b(n)                                  (SCoRE)
-
-(Ehrig et al. 2006, "symmetrical centre of rotation estimation"), linear in ``c = (c_a, c_b)``:
-``A c = b`` with ``A(n) = [R_a(n), -R_b(n)]`` (3 x 6) and ``b(n) = t_b(n) - t_a(n)``. A hinge axis
-fixed in both, ``u_a`` and ``u_b``, points the same way in the lab::
-
-    R_a(n) u_a = R_b(n) u_b                                                    (SARA)
-
-(Ehrig et al. 2007, "symmetrical axis of rotation approach"): ``(u_a, u_b)`` is the right
-singular vector of the smallest singular value of the same stacked ``A``.
-
-A knee flexes far more than it rotates or ab/adducts, so moving ``c`` along the flexion axis
-hardly changes the SCoRE residual: the centre is located across the axis by the data and along it
-by almost nothing. Rather than a rank threshold, the centre is the maximum a posteriori solution
-with a Gaussian prior ``c ~ N(c0, prior_sd_mm^2 I)`` about a stated guess (by default the
-midpoint of the two frame origins, mean over frames, which for two limb clusters lies between
-them, near the knee) and the data weighted by their own residual variance. Directions the motion
-determines are then set by the data alone (their information exceeds the prior's by orders of
-magnitude); along a pure hinge's axis the centre is the point of the axis nearest the guess.
+A point fixed in both segments lands on the same place of the lab in every frame,
+``R_a(n) c_a + t_a(n) = R_b(n) c_b + t_b(n)`` (SCoRE, Ehrig et al. 2006), linear in
+``(c_a, c_b)``; a hinge axis fixed in both points the same way, ``R_a(n) u_a = R_b(n) u_b``
+(SARA, Ehrig et al. 2007), the smallest right singular vector of the same stacked system. The
+knee's centre is barely located along its flexion axis, so it is the maximum a posteriori
+solution under a Gaussian prior about a stated guess. Derivation: docs/mocap.md.
 """
 
 from __future__ import annotations

@@ -3,74 +3,14 @@
 Andriacchi, Alexander, Toney, Dyrby & Sum (1998), "A point cluster method for in vivo motion
 analysis: applied to a study of knee kinematics", J Biomech Eng 120:743-749; paper section 2.3.
 
-Plain PCT
----------
-The cluster frame (C(n), E(n)) of eq. 2 -- centre of mass and principal axes of unit point masses
-on the markers -- is bone-fixed as long as the cluster is rigid. The bone frame is defined as
-coincident with the cluster frame at rest in the reference posture (eq. 3-4), so with every marker
-seen ``T_world_bone(n) = T_world_cluster(n)``.
-
-In general (missing markers, or masses other than one) the cluster frame of the masses ``m``
-used in frame n is a *different* bone-fixed frame; its offset from the bone frame is known from
-the reference posture evaluated with the same masses. So, for masses ``m = m(n)``::
-
-    T_world_bone(n) = T_world_cluster(n; m) @ inv(T_world_cluster(ref; m)) @ T_world_cluster(ref; 1)
-
-which is exact for any rigid motion and any masses, and reduces to ``T_world_cluster(n)`` for unit
-masses with all markers seen. Principal axes are defined up to sign; of the four proper sign
-combinations of ``E(n; m) diag(s) E(ref; m)^T`` the one closest to the least-squares rigid fit of
-the same frame (`skel.geometry.fit_rigid`, no sign ambiguity) is taken. The candidates differ by
-180-degree turns, so this choice is unambiguous whenever the fit is within 90 degrees of the PCT
-estimate. It needs no continuity over time, and so survives gaps and changing marker subsets.
-
-Mass redistribution
--------------------
-Skin artefact deforms the cluster; a rigid cluster keeps its principal moments of inertia. PCT
-with mass redistribution re-weights the markers in every frame so that the cluster deforms as
-little as possible, measured by the change of its principal moments from the reference posture.
-Per frame n, over the masses m of the seen markers::
-
-    minimise   sum_k ((lambda_k(n; m) - lambda_k(ref; m)) / s)^2  +  gamma^2 |m - 1|^2
-    subject to lo <= m_i <= hi,   sum_i m_i = (number of seen markers)
-
-with lambda_k(.; m) the ascending principal moments of the cluster with masses m, s the largest
-unit-mass moment of the reference posture (a fixed scale) and gamma a regularisation that picks,
-among masses of (nearly) equal cost, those closest to unit masses: three moments cannot fix M - 1
-free masses on their own. gamma = 0.01 means a change of one unit of mass costs as much as a
-moment change of 1 % of the largest moment, about what 0.5 mm of marker noise produces on an
-8-marker cluster of 60 mm radius (2 sigma / (rho sqrt(M)) ~ 0.6 %), so masses move for
-deformation above the noise, not for the noise. Unseen markers have mass 0; the total is kept at
-the number of seen markers, so the moments keep the scale of unit masses.
-
-Why the reference is evaluated with the *same* masses m: a rigid cluster then has zero cost for
-any masses, so the cost measures only deformation, and the optimum moves mass away from the
-markers that deform (the paper's "optimal weighting of the markers according to their degree of
-deformation", section 1). Matching the unit-mass reference moments instead -- a literal reading of
-"keep the principal moments of the reference" -- lets the masses compensate the deformation by
-distorting the weighting. On the one-sliding-marker trials of ``tests/test_mocap_pct.py``
-(30 cluster geometries, 15 mm slide) the ratio of the mean orientation error to that of plain PCT
-was: same-mass cost median 0.33, mean 0.44, range 0.21-1.10 (worse in 1 of 30); unit-mass-moment
-cost median 0.98, mean 1.02, range 0.71-1.65 (worse in 11 of 30). The weak cases of the same-mass
-cost are slides that barely change the moments, which no moment-based cost can see. Andriacchi et
-al. (1998) also consider the eigenvectors' relation to the markers; a least-squares term on the
-local coordinates L(i, n) of eq. 2 was tried and rejected: it pulls the solution towards the plain
-least-squares (Spoor & Veldpaus) fit, which spreads the artefact over all markers instead of
-discounting the deforming one. (The exact cost of the 1998 paper was not available to check
-against; the choice above is argued and measured, not copied.)
-
-The cost and its gradient are analytic: for a point-mass cluster about its centre of mass,
-``d lambda_k / d m_i = |r_i|^2 - (r_i . e_k)^2`` (the centre's own dependence on m drops out
-because sum m_i r_i = 0). All frames are solved at once by a batched, projected
-Levenberg-Marquardt (steps on the sum-constrained, active-set-reduced system, then Euclidean
-projection onto the box-and-sum set), every frame starting from unit masses -- the exact solution
-without artefact. The per-frame problems are independent, so this replaces a per-frame
-``scipy.optimize`` call warm-started from the previous frame (about 5 ms a frame here): 1,000
-frames x 8 markers take ~0.3-0.4 s, the result does not depend on the order of the frames, and a
-failure in one frame is not carried into the next.
-
-Frames where the frame is undefined (fewer than 3 markers, or near-equal moments) get NaN poses
-and NaN masses. If the redistributed masses make the moments near-equal where unit masses did not,
-the frame falls back to unit masses and ``info["fallback"]`` says so.
+Plain PCT: the bone frame is the cluster frame (centre of mass and principal axes, eq. 2-4) of the
+reference posture, carried by the cluster frame of the same masses in each frame, the sign of the
+principal axes chosen closest to the rigid fit. Mass redistribution re-weights the seen markers
+per frame (bounded, summing to their number) so that the principal moments change as little as
+possible from the reference posture evaluated with the same masses, plus a small pull towards
+unit masses; all frames are solved at once by a batched projected Levenberg-Marquardt. Frames
+whose frame is undefined get NaN. The cost, its gradient, the weights and the measured choices:
+docs/mocap.md.
 """
 
 from __future__ import annotations

@@ -1,48 +1,12 @@
 """Non-rigid shape from one or several uncalibrated cameras by factorisation with K basis shapes
 (Bregler, Hertzmann & Biermann, CVPR 2000; paper section 2.4-2.5, eq. 9-14).
 
-The model
----------
-The shape of frame f is a linear combination of K basis shapes, ``X_f = sum_k l_fk B_k`` (eq. 9),
-seen by C scaled orthographic cameras of a fixed rig (eq. 13-14)::
-
-    uv[c, f, p] = s_c [C_c R_f X_fp]_(rows 1, 2) + t_cf,
-
-with R_f the object's rotation in the first camera, C_c the constant rotation of camera c relative
-to the first (C_0 = I) and s_c its constant scale (s_0 = 1: the shape is in the first camera's
-pixel units). All cameras share the coefficients l_f (eq. 13). The projection rows of camera c in
-frame f, ``rotations[c, f] = s_c [C_c R_f]_(rows 1, 2)``, are orthogonal with equal norm by
-construction, and the rig stays the same over time.
-
-Initialisation (the paper's algebra)
-------------------------------------
-1. W (2CF x P), centred (per camera and frame translations; occluded entries first filled by a
-   low-rank approximation, `common.centre`), truncated to rank 3K: ``W ~ Pi B``.
-2. Per frame, the 2 x 3K block of the first camera, ``[l_1 R, ..., l_K R]``, re-arranged into a
-   K x 6 matrix ``l vec(R)^T`` and factorised by its leading singular pair into l_f and a 2 x 3
-   R~_f (eq. 11-12).
-3. Metric upgrade: one 3 x 3 A such that every R~_f A has orthogonal rows of equal norm (the
-   linear orthonormality constraints on Q = A A^T of Tomasi & Kanade, least squares over frames,
-   Q projected onto the positive definite matrices).
-The SVD basis of step 1 is arbitrary, so the blocks of step 2 are rank 1 only up to a mixing of
-the K blocks; this is a known weakness of the 2000 algebra (Brand 2001; Xiao et al. 2004). So a
-second start is computed as well, the rigid Tomasi-Kanade solution (K = 1) with the deformation
-modes from the principal components of its residual, and the refinement runs from both; the
-lower residual wins.
-
-Refinement
-----------
-Alternating least squares over all the unknowns, each step exact or Gauss-Newton, every step
-linear in frames: translations (mean residual); coefficients l_f (a K x K linear system per
-frame); basis shapes (a 3K x 3K linear system per point, over all frames and cameras); object
-rotations R_f (Gauss-Newton on a rotation vector per frame, so the rows stay orthonormal); rig
-rotations C_c and scales s_c (Gauss-Newton over all frames). Missing entries weigh 0 throughout.
-It stops when the RMS residual improves by less than ``tol`` (relative) in an iteration.
-
-The gauge: the object frame is the frame of R_f (any constant rotation can move between R_f and
-the basis), and the basis is returned in the canonical form of `common.basis_from_points`.
-Orthographic cameras cannot tell the shape from its mirror image; `skel.nrsfm.metrics` allows
-for it.
+Each frame's shape ``X_f = sum_k l_fk B_k`` is seen by C scaled orthographic cameras of a fixed
+rig, ``uv[c, f, p] = s_c [C_c R_f X_fp]_(rows 1, 2) + t_cf``, all cameras sharing l_f. Two starts
+(the paper's algebra: rank-3K factors, per-frame rank-1 blocks, a metric upgrade; and the rigid
+Tomasi-Kanade solution with PCA modes) are refined by alternating least squares over all the
+unknowns, missing entries weighing 0; the lower residual wins. The basis is returned in the
+canonical form of `common.basis_from_points`. The model, the steps and the gauge: docs/nrsfm.md.
 """
 
 from __future__ import annotations

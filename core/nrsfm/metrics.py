@@ -1,24 +1,11 @@
 """The error everyone reports on the standard NRSfM sequences (Akhter et al., NIPS 2008,
 ``compareStructs`` in their released code), and the matrix layouts of those files.
 
-The error of an estimate ``S_hat`` against ground truth ``S`` (both F shapes of P points):
-
-1. s = mean over the 3F coordinate rows of the ground truth of each row's standard deviation
-   across the points (population normalisation, MATLAB's ``std(S, 1, 2)``); both shapes are
-   divided by s;
-2. the ground truth is centred per frame (so is the estimate here: a shape's translation is not
-   part of it; Akhter's code leaves it, which changes nothing for the centred estimates of the
-   factorisations);
-3. one 3 x 3 orthogonal matrix aligns the estimate to the truth over the whole sequence, found as
-   Akhter's ``findRotation`` does: the least-squares *linear* map from all estimated points to all
-   true points, then its nearest orthogonal matrix ``U V^T`` (a reflection is allowed, which
-   resolves the depth flip of orthographic cameras); this is not quite the orthogonal Procrustes
-   optimum, and it reproduces the published numbers;
-4. the error of a frame is the mean over points of the 3D distance; the result is the mean over
-   frames.
-
-Check: the reconstructions ``Shat`` shipped in the sequences' files score 0.0250 (drink), 0.2369
-(pickup), 0.1625 (yoga) and 0.1088 (stretch), as published (``tests/test_nrsfm_metrics.py``).
+Both shapes are divided by the ground truth's mean per-row standard deviation, centred per frame,
+aligned by one 3 x 3 orthogonal matrix over the whole sequence (Akhter's ``findRotation``: the
+nearest orthogonal matrix to the least-squares linear map, a reflection allowed, which resolves
+the depth flip), and the error is the mean over frames of the mean 3D point distance. The steps
+and the check against the published numbers: docs/nrsfm.md.
 """
 
 from __future__ import annotations

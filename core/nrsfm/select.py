@@ -1,16 +1,10 @@
-"""Choosing the number of basis shapes K from the data (the paper's open problem).
+"""Choosing the number of basis shapes K from the data, by prediction of held-out image entries.
 
-Criterion: prediction of held-out image entries (cross-validation). For each K, a fraction of
-the visible (camera, frame, point) entries is hidden, the model is fitted to the rest, and the
-hidden positions are predicted by the fitted model; the error is the RMS 2D distance between
-prediction and observation, pixels. Too small a K cannot represent the deformation (the error
-stays high); too large a K has the freedom to fit noise and the ambiguities of orthographic
-factorisation, and its predictions of unseen entries get worse. The training residual alone
-would always fall with K, so it cannot choose.
-
-Rule: the smallest K whose mean held-out error is within one standard error (over the folds) of
-the lowest mean, Breiman's "one standard error" rule, which prefers the simpler model when the
-data cannot tell them apart. The curve is returned so that it can be plotted and checked.
+For each K a fraction of the visible entries is hidden, the model fitted to the rest and the
+hidden positions predicted (RMS 2D error, pixels); the training residual always falls with K, so
+it cannot choose. The rule is Breiman's "one standard error": the smallest K whose mean held-out
+error is within one standard error (over the folds) of the lowest. The curve is returned for
+plots and checks. Reasoning: docs/nrsfm.md.
 """
 
 from __future__ import annotations

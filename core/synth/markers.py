@@ -1,29 +1,12 @@
 """Synthetic skin-marker trials with known bone motion: knee flexion-extension and gait.
 
-Lab frame: Z up, X forward (direction of progression), Y to the subject's left; mm and seconds.
-
-Bone frames are ISB anatomical frames (Wu et al. 2002), the same axes for either leg: x anterior,
-y proximal, z to the subject's right. The thigh frame has its origin at the hip centre and the
-knee centre at ``(0, -THIGH_LENGTH_MM, 0)``; the shank frame has its origin at the knee (the
-tibial reference point). The knee is driven in the Grood & Suntay joint coordinate system
-(``R_thigh_shank = R_z(-flexion) R_x(+-adduction) R_y(+-internal rotation)``, the signs of
-`skel.mocap.kinematics`), with small translations, so the true knee angles are known exactly.
-
-Skin artefact, in each bone frame, has four parts (all optional, all seeded):
-
-* skin sliding tied to knee flexion: per marker a linear plus a quadratic term in the normalised
-  flexion, along a random, mostly tangential direction, larger near the knee;
-* muscle activity: per-muscle activation curves (quadriceps, hamstrings, triceps surae, tibialis
-  anterior) bulge the skin under each marker by an amount that depends on how close the marker is
-  to the muscle belly;
-* a common-mode part, as real soft tissue artefact has: the whole cluster slides along the bone
-  and twists about it with flexion and muscle activity (a rigid motion a rigid fit cannot see);
-* skin jiggle after every heel strike: damped oscillations (10-16 Hz, time constant 30-60 ms),
-  partly common to the cluster, partly per marker;
-
-and white measurement noise is added on top. ``artefact_mm`` is the exact peak displacement
-(over markers and frames) of the systematic part (sliding + muscle + common mode) on the thigh,
-``shank_artefact_mm`` the same on the shank; ``jiggle_mm`` likewise for the jiggle.
+Lab frame: Z up, X forward, Y to the subject's left; mm and seconds. Bone frames are ISB frames
+(x anterior, y proximal, z to the subject's right); the knee is driven in the Grood & Suntay
+joint coordinate system with the signs of `skel.mocap.kinematics`, so the true knee angles are
+known exactly. Skin artefact in each bone frame (all optional, seeded): sliding tied to flexion,
+muscle bulging, a common-mode slide and twist of the whole cluster, and jiggle after heel
+strikes, plus white noise. ``artefact_mm`` is the exact peak of the systematic part on the thigh.
+The artefact model in full: docs/synth.md.
 """
 
 from __future__ import annotations

@@ -1,24 +1,11 @@
 """Synthetic knee MRI with ground truth: a protocol phantom and a semi-synthetic DESS from labels.
 
-Two generators, both deterministic from a seed:
-
-* `knee_phantom`: an analytic knee in the protocol of the paper's section 3.1 (GE Signa 1.5 T,
-  3D SPGR with fat saturation, matrix 256x160 over a 16x12 cm field of view, 1.3 mm slices, 128
-  slices), with femur, tibia and patella, cartilage shells, a skin envelope and gadolinium skin
-  markers; the true labels (OAI codes), marker centres and cartilage thicknesses come with it.
-* `dess_from_labels`: intensities of a water-excitation DESS scan (the OAI protocol) painted onto
-  a manual label map, so that the MRI pipeline can be scored on real anatomy.
-
-Image model (both): ``m(x) = | B(x) * (h * s)(x) + n_re + i n_im |``: the tissue signal ``s``
-(piecewise constant, with partial volume at edges) blurred by the scanner's point spread ``h``
-(a Gaussian of FWHM one voxel per axis unless told otherwise; the main lobe of the sinc of a
-Fourier-encoded acquisition is one voxel wide), times a smooth receive-coil bias ``B = 1 + b p``
-(``p`` a random quadratic polynomial over the field of view scaled to max |p| = 1, so the
-intensity varies by +-b), plus complex white Gaussian noise of sigma ``cartilage / snr`` in each
-channel; the magnitude makes the noise Rician (Gudbjartsson & Patz 1995). Intensities are in
-arbitrary units with cartilage at 1.0 (SPGR) or 0.7 (DESS, where fluid is 1.0).
-
-Units: mm. World frame RAS+ (x right, y anterior, z superior), as `skel.types.Volume`.
+`knee_phantom` is an analytic knee in the protocol of the paper's section 3.1 (3D SPGR with fat
+saturation) with bones, cartilage, skin and gadolinium markers, and its true labels, marker
+centres and cartilage thicknesses; `dess_from_labels` paints DESS intensities onto a manual label
+map. Image model: piecewise constant tissue signal blurred by the point spread, times a smooth
+coil bias, plus complex Gaussian noise, magnitude (Rician). Units mm, world RAS+ as
+`skel.types.Volume`. The protocol and image model: docs/synth.md.
 """
 
 from __future__ import annotations

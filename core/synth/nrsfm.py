@@ -1,78 +1,13 @@
 """Synthetic non-rigid scenes with known ground truth for the image-based factorisations
 (`skel.nrsfm`): a shoe, a torso and a face, as in the paper's Table 2.
 
-Each scene is a surface sampled at P points that deforms in a K-dimensional linear space,
-``points[f] = sum_k coeffs[f, k] basis[k]`` exactly (``basis[0]`` the rest shape,
-``coeffs[:, 0] = 1``), moves rigidly with large rotations and is seen by one or two scaled
-orthographic cameras::
-
-    uv[c, f, p] = rotations[c, f] @ points[f, p] + translations[c, f]
-
-the conventions of `skel.nrsfm.common`. So the centred, noise-free measurement matrix of one
-camera has rank 3K exactly.
-
-Object frame
-------------
-mm; x forward (the toe, the chest, the nose), y to the object's left, z up. The rest shape is
-centred on the centroid of its points and every deformation mode has zero mean, so every frame's
-shape is centred and ``translations`` is the image centroid of the points (with all of them
-seen). The deformations are sizeable: 3-20 % of the object's size at full activation.
-
-* ``shoe``: a 280 mm shoe, sole plus upper (K = 3). The forefoot bends up about the toe joint
-  (70 % of the length from the heel, 8 mm above the sole) during three push-offs. A rotation by
-  theta is ``d + sin(theta) (w x d) + (1 - cos(theta)) w x (w x d)`` (Rodrigues), so the
-  bending is exact in two modes: mode 1 (coefficient ``sin theta / sin theta_max``) carries the
-  first-order term, the outward bulging of the upper's sides at the joint (8 mm) and the splay
-  of the sole (4 mm); mode 2 (coefficient ``(1 - cos theta) / (1 - cos theta_max)``) the
-  second-order term and the creases across the vamp (8 mm), which deepen only as the bend gets
-  large. A hinge alone moves points in the plane normal to its axis (two of the three
-  directions, shared by both terms); the bulge, splay and creases make the modes 3D, so that
-  the measurement matrix has its full rank 3K.
-* ``torso``: a 450 mm trunk from waist to shoulders, the elliptic-cylinder-like surface of a
-  jersey with pectoral and scapular bulges (K = 4). Mode 1: axial twist of the shoulders against
-  the pelvis (little in the lumbar spine, most in the thoracic: the angle grows as a smoothstep
-  of height) with diagonal jersey folds; mode 2: lateral bending (constant curvature) with its
-  coupled axial rotation (6 deg at the shoulders); mode 3: breathing (the rib cage expands,
-  mostly in front, and rises; the belly moves out). Twist and side bending swing both
-  ways (coefficients in [-1, 1]), breathing is in [0, 1].
-* ``face``: the front of a head, about 150 x 200 mm, with nose, eye sockets, brows, cheeks, lips
-  and chin (K = 4). Mode 1: the jaw opens (first-order rotation about the jaw joint of everything
-  below the mouth, the cheeks drawing in); mode 2: smile (mouth corners back, out and up, cheeks
-  raised); mode 3: brow raise (brows and forehead slide up the curved forehead, which
-  wrinkles). Each expression comes and goes three times, at seeded times.
-
-Modes are ordered by size, so ``k < K`` keeps the largest ones and ``k = 1`` gives the rigid
-rest shape. The split of a mode's motion between deformation and rigid motion is the physical
-one above (the pelvis, the rear of the shoe and the skull stay fixed in the object frame);
-orthographic factorisations recover shapes only up to that gauge (and the depth flip).
-
-Cameras
--------
-The world has Z up. Camera 0 looks horizontally along world +Y (image x = world X, image y =
-down); the object turns about the vertical by ``rotation_deg`` either side of facing it (the
-shoe shows its side, the torso and the face their front at zero), tilts by ``tilt_deg`` about the
-camera's horizontal axis and rolls by half that, all smooth (sinusoids of about one and two
-cycles over the sequence), and wanders a little. Camera 1 (``cameras=2``) is a fixed rig offset:
-turned ``rig_deg`` about the vertical from camera 0 and looking down ``rig_elevation_deg``, so
-the relative rotation of the two cameras is the same in every frame. Both cameras are scaled
-orthographic (weak perspective at 20 object radii): a scale of pixels per mm that follows the
-object's depth, the object filling ``fill`` of the half height of the image. Every point of
-every frame lies inside the image without noise.
-
-Occlusion and noise (all optional, all seeded)
-----------------------------------------------
-* ``self_occlusion``: a point is unseen when its surface normal faces away from the camera (seen
-  at more than `GRAZING_DEG` from its normal); ``normals`` are the true unit normals per frame.
-* ``missing``: a fraction of the entries of ``visible`` dropped at random (tracker losses).
-* ``block_frames``, ``block_points``: in each camera, a contiguous run of that fraction of the
-  frames in which a group of that fraction of the points (the nearest neighbours on the rest
-  shape of a random point, as a hand or an arm would hide them) is unseen.
-* ``noise_px``: Gaussian pixel noise (standard deviation per coordinate) on the seen positions.
-
-``uv`` is NaN where unseen, as a tracker would leave it; `NrsfmScene.reproject` gives the true
-positions everywhere. The seed drives independent streams for the point layout, the motion, the
-deformation time courses, the noise and the occlusion, so that turning on noise or occlusion does
-not change the geometry.
+Each scene is a surface of P points deforming in a K-dimensional linear space
+(``points[f] = sum_k coeffs[f, k] basis[k]`` exactly, ``basis[0]`` the rest shape), moving rigidly
+with large rotations, seen by one or two scaled orthographic cameras with the conventions of
+`skel.nrsfm.common`: the centred, noise-free measurement matrix of one camera has rank 3K. Object
+frame in mm, x forward, y left, z up; modes ordered by size. Self-occlusion, random and block
+missing entries and pixel noise are optional and seeded in independent streams, so turning them
+on does not change the geometry. The shapes, modes and cameras: docs/synth.md.
 """
 
 from __future__ import annotations

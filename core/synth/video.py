@@ -1,40 +1,12 @@
 """Synthetic videos of the deforming shoe, torso and face, with the true 2D position of every
 feature, for the trackers of `skel.track` (paper section 3.2, Figure 4).
 
-The surfaces, their deformation and the cameras are those of `skel.synth.nrsfm` (same shapes,
-same ground-truth 3D points); this module textures the surface and renders it.
-
-Features
---------
-The scene's surface points that face every camera in the first frame (at less than
-`FACING_DEG` from their normal) are thinned by farthest-point sampling on the rest shape to
-``reliable + edge`` features, the first ``reliable`` of them well textured, the others on 1D
-texture (the aperture problem):
-
-* a reliable feature carries a 2D pattern: a few Gaussian blobs of random sign (shoe, face) or a
-  letter (the text on the torso's jersey);
-* an edge feature sits on a straight edge (a smoothed step of random orientation) that is long
-  along itself and fades out only beyond the tracking window, so its neighbourhood is 1D.
-
-Patterns are drawn in the surface's tangent plane in mm, sized from the spacing of the features:
-a blob pattern has a radius of 0.4 of the distance to the nearest other feature, an edge is 1.2
-of that distance long and 0.64 wide, so that patterns barely touch.
-
-Rendering
----------
-Each surface patch is a grid mesh in its parameters (u, v), cells of at most `CELL_PX` pixels,
-deformed with the scene's coefficients, projected by the scene's scaled orthographic cameras
-and rasterised with a z-buffer (numpy, vectorised over triangles). Texture coordinates are
-interpolated barycentrically (exact for the affine projection of a triangle) into a texture atlas
-in (u, v) evaluated once per scene, sampled bilinearly (cv2.remap). The shading is Lambertian
-with an ambient term (back faces are culled); the light turns and dims over the sequence
-(``lighting``); Gaussian camera noise (``noise``, grey levels) and 8-bit quantisation follow.
-A pixel's centre is at integer coordinates (x = column, y = row), the convention of OpenCV and
-of the true ``uv``.
-
-The true position of a feature is the projection of the scene's exact surface point; the mesh
-puts its texture at the projection of the piecewise-linear surface, which differs by about
-h^2 kappa / 8 (cells h of about 1.5 mm, curvatures kappa below 1/20 mm: ~0.01 mm, ~0.02 px).
+The surfaces, deformations and cameras are those of `skel.synth.nrsfm`; this module textures the
+surface and renders it. Features facing every camera are thinned by farthest-point sampling into
+well-textured ones (blobs, letters) and edge ones (1D texture: the aperture problem). Each patch
+is a grid mesh projected by the scene's cameras and rasterised with a z-buffer; texture from an
+atlas, Lambertian shading with a moving light, camera noise and 8-bit quantisation. Pixel centres
+are at integer coordinates (OpenCV's convention). Details: docs/synth.md.
 """
 
 from __future__ import annotations
