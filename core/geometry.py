@@ -1,4 +1,5 @@
-"""Rigid transforms and the least-squares rigid fit of Spoor & Veldpaus (1980).
+"""Rigid transforms, the least-squares rigid fit of Spoor & Veldpaus (1980), rotations, and the
+low-rank fill of a matrix with missing entries that the trackers and factorisations share.
 
 Transforms are 4x4 column-vector matrices stacked over frames, ``(N, 4, 4)``, named after the
 two frames they relate: ``p_world = T_world_bone @ p_bone``. Rotation conversions go through
@@ -100,6 +101,64 @@ def skew(v) -> np.ndarray:
     return np.stack([np.stack([z, -v[..., 2], v[..., 1]], -1),
                      np.stack([v[..., 2], z, -v[..., 0]], -1),
                      np.stack([-v[..., 1], v[..., 0], z], -1)], -2)
+
+
+def low_rank_fill(W: np.ndarray, mask: np.ndarray, rank: int, *, iterations: int = 300,
+                  tol: float = 1e-6, ridge: float = 1e-9):
+    """Rank-``rank`` factors of a matrix with missing entries, by alternating least squares.
+
+    Starts from the SVD of the matrix with each column's missing entries set to its known mean,
+    then solves in turn for the rows of Q and the columns of B on the known entries only
+    (a ``ridge`` relative to the normal matrices keeps rows and columns with few entries
+    determined).
+
+    Parameters
+    ----------
+    W : ndarray of shape (M, N)
+        The matrix; entries where ``mask`` is False are ignored.
+    mask : ndarray of bool, shape (M, N)
+    rank : int
+
+    Returns
+    -------
+    Q : ndarray of shape (M, rank)
+    B : ndarray of shape (rank, N)
+        ``Q @ B`` fits the known entries and fills the others.
+    """
+    if rank > min(W.shape):
+        raise SkelError(f"expected a rank of at most {min(W.shape)} (the reliable features and "
+                        f"frames available), got {rank}", field="rank")
+    counts = mask.sum(axis=0)
+    if (counts == 0).any():
+        raise SkelError("a reliable feature is seen in no frame", field="tracks")
+    known = np.where(mask, W, 0.0)
+    filled = np.where(mask, W, (known.sum(axis=0) / counts)[None])
+    U, s, Vt = np.linalg.svd(filled, full_matrices=False)
+    Q, B = U[:, :rank] * s[:rank], Vt[:rank]
+    M = mask.astype(float)
+    eye = np.eye(rank)
+    scale = float(np.mean(W[mask] ** 2)) or 1.0
+    previous = np.inf
+    n = W.shape[1]
+    # rows with the same mask share the normal matrix of their row of Q (the x and y rows of a
+    # frame always; the frames where the same features are known): one inverse per pattern
+    patterns, which = np.unique(mask, axis=0, return_inverse=True)
+    Mu = patterns.astype(float)
+    for _ in range(iterations):
+        # the normal matrices sum_m M_mn q_m q_m^T (and over n for Q) as one matrix product
+        # of the mask with the outer products (einsum over three operands is far slower)
+        G = (M.T @ (Q[:, :, None] * Q[:, None, :]).reshape(len(Q), -1)).reshape(n, rank, rank)
+        G += (ridge * np.trace(G, axis1=1, axis2=2) / rank + 1e-12)[:, None, None] * eye
+        B = np.linalg.solve(G, (Q.T @ known).T[..., None])[..., 0].T
+        Bt = B.T
+        G = (Mu @ (Bt[:, :, None] * Bt[:, None, :]).reshape(n, -1)).reshape(-1, rank, rank)
+        G += (ridge * np.trace(G, axis1=1, axis2=2) / rank + 1e-12)[:, None, None] * eye
+        Q = np.einsum("mij,mj->mi", np.linalg.inv(G)[which], known @ Bt)
+        cost = float(np.sum(M * (Q @ B - W) ** 2)) / max(M.sum(), 1) / scale
+        if previous - cost < tol * cost:
+            break
+        previous = cost
+    return Q, B
 
 
 def _horn_quaternions(H, e0):
@@ -287,4 +346,4 @@ def _fit_rigid_frames(source, target, w, min_points):
 
 __all__ = ["make_transform", "invert_transform", "transform_points", "fit_rigid",
            "rotation_from_quaternion", "quaternion_from_rotation", "rotation_angle_deg",
-           "nearest_rotation", "skew"]
+           "nearest_rotation", "skew", "low_rank_fill"]

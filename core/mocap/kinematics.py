@@ -142,7 +142,7 @@ def knee_angles(T_world_femur, T_world_tibia, side: str, *, femur_point=None, ti
         Which knee; the left is mirrored so that the signs mean the same for both.
     femur_point, tibia_point : array_like of shape (3,), optional
         The reference points of the translations, in femur and tibia coordinates (mm); the
-        frame origins by default. See the module notes.
+        frame origins by default. See docs/kinematics.md.
     axes : str or sequence of str
         Input axes pointing anterior, proximal and right (see `axes_matrix`); ISB by default.
 

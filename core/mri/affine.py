@@ -1,24 +1,11 @@
 """Affine pre-alignment of two scans by intensity least squares, coarse to fine.
 
-The elastic registration (`skel.mri.elastic`) captures displacements up to about its coarsest
-voxel (8 mm); two knees in two scanners differ by more: position in the field of view, size
-(5-10% between adults) and a few degrees of flexion and rotation. This step removes that part.
-
-The model
----------
-For fixed-image points x (world mm) the moving image is sampled at ``y = A (x - c_f) + c_m + u``:
-``A`` is a rotation (rotation vector w) for the rigid stage and a general 3 x 3 matrix for the
-affine stage, ``c_f`` and ``c_m`` the images' foreground centroids (Otsu), ``u`` a translation.
-Both images are averaged over blocks of the level's voxel size and standardised (median and MAD
-of the fixed foreground; the moving histogram matched to the fixed one), and
-
-    min  sum_x rho( M_s(y(x)) - F_s(x) )
-
-over a grid of the level's spacing on the fixed foreground grown by 10 mm, rho a soft-L1 loss
-of scale 1 (robust to tissue that one scan has and the other lacks), by
-`scipy.optimize.least_squares` ("trf", finite-difference Jacobian: 6 or 12 parameters). Levels:
-rigid at 6 mm then 3 mm, affine at 3 mm. The result is ``T_fixed_moving``, the inverse map
-(moving world -> fixed world), as `skel.mri.elastic.resample` expects.
+Position, size and a few degrees of rotation, which the elastic registration cannot take out:
+the moving image sampled at ``y = A (x - c_f) + c_m + u`` (``A`` a rotation, then a general
+3 x 3 matrix; ``c_f``, ``c_m`` the foreground centroids) is fitted to the fixed one on blocks of
+the level's voxel size with a soft-L1 loss (`scipy.optimize.least_squares`). The result is
+``T_fixed_moving`` (moving world -> fixed world, mm), as `skel.mri.elastic.resample` expects.
+The model and its levels: docs/mri.md.
 """
 
 from __future__ import annotations
@@ -73,7 +60,7 @@ def _matrix(params: np.ndarray, stage: str) -> np.ndarray:
 
 def register_affine(moving: Volume, fixed: Volume, *, levels=LEVELS,
                     return_cost: bool = False):
-    """``T_fixed_moving`` (4 x 4) aligning ``moving`` to ``fixed`` (module notes); with
+    """``T_fixed_moving`` (4 x 4) aligning ``moving`` to ``fixed`` (docs/mri.md); with
     ``return_cost`` also the final robust cost per sample point (to compare candidates)."""
     mask_m, mask_f = _foreground(moving), _foreground(fixed)
     c_m, c_f = _centroid_mm(moving, mask_m), _centroid_mm(fixed, mask_f)

@@ -1,21 +1,11 @@
-"""Cartilage: the outer surface by a Gaussian prior on the edge along each normal (section 2.1).
+"""Cartilage: the template's interface carried into the subject, and the outer surface by a
+Gaussian prior on the edge along each normal (paper section 2.1).
 
-The model (the paper's "Gaussian probability distribution function" and modified Canny step)
--------------------------------------------------------------------------------------------
-The template's inner cartilage surface (the bone-cartilage interface) and its outward normals are
-carried into the subject by the registration. Along the ray ``p(s) = x_i + s n_i`` of each inner
-point, ``0 <= s <= s_max``, the edge strength is the directional derivative of the subject's
-Gaussian-smoothed image, ``e(s) = |grad I(p(s)) . n_i|`` (or only its falling or rising part).
-Only local maxima of e along the ray count (non-maximum suppression, Canny's step in 1D). Each is
-weighted by the prior that the outer surface lies where the template's did::
-
-    w(s) = exp(-(s - t_i)^2 / (2 sigma_i^2)),    sigma_i = t_i / 3,
-
-with t_i the template's thickness at that point, and the outer surface is at the maximum of
-``w(s) e(s)`` over the suppressed maxima. A ray without any maximum (no edge, e.g. cartilage in
-contact with cartilage and no contrast between) keeps the prior thickness and is flagged.
-Positions along the ray are refined to sub-sample precision by a parabola through the maximum
-and its neighbours.
+`interface` marches rays along the template bone's normals through its cartilage mask (where the
+cartilage starts and ends); `carry_interface` takes those points through the registration, and
+`onto_surface` onto the subject's bone vertices. `find_outer_surface` picks, along each normal,
+the edge maximum (non-maximum suppressed directional derivative) weighted by a Gaussian about the
+template's thickness; `shell_mask` labels the voxels between. The model: docs/mri.md.
 """
 
 from __future__ import annotations
@@ -27,7 +17,8 @@ from scipy import ndimage
 from scipy.spatial import cKDTree
 
 from ..errors import SkelError
-from ..types import Volume
+from ..types import Mesh, Volume
+from .elastic import warp_normals, warp_points
 from .segment import gaussian_derivatives
 
 #: Gaussian derivative scale, in voxels of the finest axis.
@@ -96,7 +87,7 @@ def _check(inner_mm, normals, prior_mm):
 
 def find_outer_surface(volume: Volume, inner_mm, normals, prior_mm, *, max_mm=None,
                        polarity: str = "both", sigma_vox: float = EDGE_SIGMA_VOX) -> OuterSurface:
-    """The outer cartilage surface along the normals of the inner one (module notes).
+    """The outer cartilage surface along the normals of the inner one (docs/mri.md).
 
     Parameters
     ----------
@@ -185,6 +176,65 @@ def shell_mask(grid: Volume, inner_mm, normals, thickness_mm, *, outside=None) -
     return mask
 
 
+def interface(bone: Mesh, cartilage: np.ndarray, grid: Volume, max_mm: float = 8.0):
+    """The bone vertices that carry cartilage, and its thickness along their normals (mm).
+
+    Along each outward vertex normal the cartilage mask is sampled (nearest voxel, steps of a
+    quarter of the finest voxel): a vertex is on the interface when cartilage starts within one
+    voxel of it; the thickness is where it ends. Returns (points (N, 3), normals, thickness)."""
+    step = 0.25 * float(grid.spacing.min())
+    s = np.arange(0.0, max_mm, step)
+    # only vertices with cartilage within two voxels can start a run within one voxel
+    near = ndimage.binary_dilation(cartilage, iterations=2)
+    candidate = ndimage.map_coordinates(near.astype(np.uint8), grid.index(bone.vertices).T,
+                                        order=0, mode="constant").astype(bool)
+    vertices, normals = bone.vertices[candidate], bone.normals[candidate]
+    rays = vertices[:, None, :] + s[None, :, None] * normals[:, None, :]
+    index = grid.index(rays.reshape(-1, 3))
+    inside = ndimage.map_coordinates(cartilage.astype(np.uint8), index.T, order=0,
+                                     mode="constant").reshape(rays.shape[:2]).astype(bool)
+    start_limit = int(np.ceil(float(grid.spacing.max()) / step))
+    starts = inside[:, :start_limit + 1].any(axis=1)
+    first = np.argmax(inside, axis=1)
+    # end of the first run of cartilage along the ray
+    after = np.where(np.arange(len(s))[None, :] >= first[:, None], ~inside, False)
+    end = np.where(after.any(axis=1), np.argmax(after, axis=1), len(s) - 1)
+    thickness = s[end]
+    # a ray that never leaves the cartilage (tangent to it) measures nothing
+    keep = starts & (thickness > step) & after.any(axis=1)
+    return vertices[keep], normals[keep], thickness[keep]
+
+
+def carry_interface(points, normals, T, deformation):
+    """Interface points and normals (N, 3) of the template into the subject: the pre-alignment
+    ``T`` (4, 4, ``T_subject_template``), then the elastic ``deformation``."""
+    moved = points @ T[:3, :3].T + T[:3, 3]
+    turned = normals @ np.linalg.inv(T[:3, :3])          # normals go by the inverse transpose
+    turned /= np.linalg.norm(turned, axis=1, keepdims=True)
+    warped = warp_points(moved, deformation)
+    return warped, warp_normals(moved, turned, deformation, warped_points_mm=warped)
+
+
+def onto_surface(carried, carried_normals, bone: Mesh, prior, *, match_mm: float,
+                 lateral_mm: float):
+    """The subject's bone vertices under the carried interface: each vertex whose nearest
+    carried point is within ``match_mm``, off its normal line by at most ``lateral_mm`` (the
+    carried points' spacing, so the interface does not grow sideways) and with a normal within
+    60 deg of its own takes that point's prior thickness (the subject's interface is then as
+    dense as its own mesh, whatever the template's resolution). Returns the vertices, their
+    normals and their prior thickness."""
+    distance, nearest = cKDTree(carried).query(bone.vertices, distance_upper_bound=match_mm)
+    hit = np.isfinite(distance)
+    vertex, source = np.flatnonzero(hit), nearest[hit]
+    offset = carried[source] - bone.vertices[vertex]
+    along = np.einsum("ij,ij->i", offset, bone.normals[vertex])
+    lateral = np.linalg.norm(offset - along[:, None] * bone.normals[vertex], axis=1)
+    agree = (np.einsum("ij,ij->i", bone.normals[vertex], carried_normals[source]) > 0.5) \
+        & (lateral <= lateral_mm)
+    vertex, source = vertex[agree], source[agree]
+    return bone.vertices[vertex], bone.normals[vertex], prior[source]
+
+
 def thickness_summary(thickness_mm) -> dict:
     """Mean, SD and percentiles (5, 25, 50, 75, 95) of a thickness map, mm."""
     t = np.asarray(thickness_mm, float)
@@ -196,4 +246,5 @@ def thickness_summary(thickness_mm) -> dict:
             **{f"p{q}_mm": float(v) for q, v in zip((5, 25, 50, 75, 95), p)}}
 
 
-__all__ = ["find_outer_surface", "shell_mask", "thickness_summary", "OuterSurface", "POLARITIES"]
+__all__ = ["find_outer_surface", "shell_mask", "thickness_summary", "interface", "carry_interface",
+           "onto_surface", "OuterSurface", "POLARITIES"]

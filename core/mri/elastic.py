@@ -1,36 +1,11 @@
-"""Elastic registration of a template scan to a subject scan (paper section 2.1, issue B step 3).
+"""Elastic registration of a template scan to a subject scan (paper section 2.1).
 
-The model. M is the moving (template) image already resampled onto the grid of S, the fixed
-(subject) image, by a rigid or affine pre-alignment (:func:`resample`). A dense displacement field
-d(u), world mm on the fixed grid, is sought so that::
-
-    M(u - d(u)) ~ S(u)            for every voxel centre u (world mm)
-
-The engine is diffeomorphic demons with symmetric (ESM) forces, Vercauteren, Pennec, Perchant and
-Ayache, NeuroImage 45 (2009) S61-S72, run coarse to fine over a Gaussian pyramid (Dengler-style).
-Write phi(u) = u + v(u) = u - d(u) for the map from the subject into the template. Each iteration
-
-1. warps the template, W(u) = M(phi(u)), and takes the demons update (eq. 7 of the paper)::
-
-       w(u) = (S - W) J / (|J|^2 + (S - W)^2 / sigma_x^2),     J = (grad S + grad W) / 2,
-
-   whose length is at most sigma_x / 2 = half a voxel of the level (ITK's default step);
-2. smooths w with a Gaussian of ``sigma_fluid_mm`` (fluid regularisation);
-3. composes, phi <- phi o (Id + w), i.e. v(u) <- w(u) + v(u + w(u)) (a composition of maps
-   close to the identity, so phi stays invertible; the update is below half a voxel and smooth,
-   which is why the first-order exponential Id + w stands in for exp(w));
-4. smooths v with a Gaussian of ``sigma_diffusion_mm`` (diffusion regularisation).
-
-Why demons and not scikit-image's optical flow: ``optical_flow_tvl1`` / ``optical_flow_ilk``
-work in voxel units with isotropic windows, have no composition (so no invertibility argument)
-and no mm regularisation scale; demons is the standard for intra-modality MRI, is a few lines of
-scipy.ndimage, and its sigmas are stated in mm so anisotropic voxels are handled exactly.
-
-Everything is computed in world mm: gradients are A^-T grad_ijk, displacements are stored in mm,
-Gaussian sigmas are converted per axis to voxels of each level (exact for grids with orthogonal
-voxel axes; for a slightly sheared grid such as OAI's the smoothing is in the nearest axis-aligned
-approximation). The finest level runs on a grid of ``spacing_mm`` (never finer than the scan along
-any axis), and the field is upsampled to the fixed grid at the end.
+Diffeomorphic demons with symmetric (ESM) forces (Vercauteren, Pennec, Perchant & Ayache,
+NeuroImage 2009), coarse to fine over a Gaussian pyramid: a dense displacement field d(u), world
+mm on the fixed grid, with ``M(u - d(u)) ~ S(u)`` for the moving (template) image M already
+resampled onto the grid of the fixed (subject) image S (`resample`). Fluid and diffusion
+regularisation are Gaussians whose sigmas are in mm, so anisotropic voxels are handled exactly.
+The update, the composition and why demons rather than optical flow: docs/mri.md.
 """
 
 from __future__ import annotations

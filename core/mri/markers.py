@@ -1,28 +1,13 @@
 """Gadolinium skin markers in an MRI: centres in world mm with sub-voxel accuracy.
 
-The markers of the paper's Table 1 correspondence (section 2.3 and 3.1) are small spheres of
-Gd-DTPA doped water, far brighter than any tissue in a T1-weighted (SPGR) scan. They are found in
-three steps:
-
-1. Candidates: a band-pass (difference of Gaussians, DoG) image ``G(s1) * m - G(s2) * m`` with
-   ``s1 = r_min / sqrt(3)`` (the scale at which a sphere of the smallest radius responds most) and
-   ``s2 = 1.6 r_max`` (removes the background), sigmas in mm turned into voxels per axis so that
-   anisotropic voxels are handled; its local maxima, strongest first.
-2. Validation of each candidate on a window of 1.5 diameters: background ``b`` = the 20th
-   percentile of the window (a sphere fills at most 16 % of it), peak ``p`` = the lightly smoothed
-   image at the maximum; the connected region above the half level ``(b + p) / 2`` that holds the
-   maximum must not reach the window's border, its equivalent diameter ``(6 V / pi)^(1/3)`` (V in
-   mm^3 from the affine) must lie in ``diameter_mm``, it must be round (the smallest over the
-   largest principal second moment in mm^2 >= 0.5; a sphere gives 1), and its contrast ``p - b``
-   must exceed ``6 sigma`` of the image noise (sigma from the median absolute difference of
-   neighbouring voxels).
-3. Centre: the intensity-weighted centroid of ``clip(m - b, 0, p - b)`` over that region grown by
-   one voxel (which holds the partial-volume rim), mapped to world mm by the affine. The centroid
-   of any centrally symmetric blur of a sphere is its centre, so partial volume and the point
-   spread do not bias it; noise enters as its weighted mean, a small fraction of a voxel.
-
-Output order: by world z descending (superior first), ties by x then y: deterministic and
-independent of the scan's voxel order.
+The markers (small spheres of Gd-DTPA doped water, far brighter than any tissue in a T1-weighted
+scan) are found in three steps: candidates at the local maxima of one difference of Gaussians
+(sigmas in mm, per axis); each validated on a window of 1.5 diameters (its half-level region
+must not touch the window, be of a diameter in ``diameter_mm``, round by its principal second
+moments, `skimage.measure.regionprops` with the voxel spacing, and of a contrast above the
+noise); its centre the intensity-weighted centroid of the region grown by one voxel. Output
+order: superior first (world z descending), ties by x then y. The steps, and why one DoG rather
+than `skimage.feature.blob_dog`: docs/mri.md.
 """
 
 from __future__ import annotations
@@ -31,6 +16,7 @@ from dataclasses import dataclass
 
 import numpy as np
 from scipy import ndimage as ndi
+from skimage.measure import regionprops
 from skimage.transform import downscale_local_mean
 
 from ..errors import SkelError
@@ -107,19 +93,23 @@ def _validate(data, light, affine, spacing, peak_ijk, d_range, noise):
     if label == 0:
         return None
     region = regions == label
-    pos = np.argwhere(region)
-    if (pos.min(axis=0) == 0).any() or (pos.max(axis=0) == np.array(win.shape) - 1).any():
+    props = regionprops(region.astype(np.uint8), spacing=spacing)[0]
+    bbox = np.array(props.bbox)
+    if (bbox[:3] == 0).any() or (bbox[3:] == np.array(win.shape)).any():
         return None  # touches the window: larger than a marker or part of a bigger structure
     voxel_mm3 = abs(np.linalg.det(affine[:3, :3]))
-    diameter = (6.0 * len(pos) * voxel_mm3 / np.pi) ** (1.0 / 3.0)
+    diameter = (6.0 * props.num_pixels * voxel_mm3 / np.pi) ** (1.0 / 3.0)
     if not (d_range[0] <= diameter <= d_range[1]):
         return None
-    moments = np.linalg.eigvalsh(np.cov((pos @ affine[:3, :3].T).T)) if len(pos) > 3 else [0, 1]
+    # principal second moments (mm^2) from those of inertia: m_i = trace(I) / 2 - I_i
+    inertia = np.asarray(props.inertia_tensor_eigvals)
+    moments = np.sort(0.5 * inertia.sum() - inertia) if props.num_pixels > 3 else [0, 1]
     if moments[0] < MIN_ROUNDNESS * moments[-1]:
         return None
     grown = ndi.binary_dilation(region)
-    weight = np.clip(win - background, 0.0, contrast) * grown
-    ijk = (np.argwhere(grown) * weight[grown][:, None]).sum(axis=0) / weight.sum() + lo
+    weight = np.clip(win - background, 0.0, contrast).astype(float) * grown
+    ijk = np.array(regionprops(grown.astype(np.uint8), intensity_image=weight)[0]
+                   .centroid_weighted) + lo
     centre = affine[:3, :3] @ ijk + affine[:3, 3]
     return centre, diameter / 2.0, contrast
 
@@ -146,7 +136,7 @@ def _check(volume, n, diameter_mm):
 
 def detect_markers(volume: Volume, *, n: int | None = None,
                    diameter_mm: tuple[float, float] = (4.0, 15.0)) -> MarkerDetection:
-    """Bright spherical markers of a diameter in ``diameter_mm`` (see the module notes).
+    """Bright spherical markers of a diameter in ``diameter_mm`` (docs/mri.md).
 
     Parameters
     ----------

@@ -1,29 +1,12 @@
 """Rigid surface registration of a template bone to the subject's (paper section 2.1).
 
-Point-to-plane ICP solved by Levenberg-Marquardt. Each outer iteration pairs every moving point
-p_i (already carried by the current estimate T) with its nearest fixed point q_i (k-d tree on the
-fixed points), keeps the pair if the normals agree (angle below ``max_normal_angle_deg``) and the
-distance is below an adaptive gate, and then solves::
-
-    min over (w, tau)   sum_i  u_i * ( n_i . (R(w) (p_i - c) + c + tau - q_i) )^2
-
-with ``scipy.optimize.least_squares(method="lm")`` and the analytic Jacobian. ``n_i`` is the fixed
-normal, ``R(w)`` the rotation of the rotation vector ``w``, ``c`` the centroid of the paired moving
-points (rotating about it decouples rotation from translation), and ``u_i`` the robust weight.
-
-Robust loss by iteratively reweighted least squares: MINPACK's LM (``method="lm"``) accepts no
-robust loss, so the weights u_i of the Huber (or Cauchy) M-estimator are recomputed from the
-residuals at the start of every outer iteration, where the correspondences are recomputed anyway;
-at the fixed point of ICP the weights are those of the final residuals, i.e. the M-estimate. LM on
-sqrt(u)-scaled residuals is used rather than ``method="trf"`` with ``loss=`` because the inner
-problem is a small dense 6-parameter one, where MINPACK's QR is the cheapest solver, and because
-the correspondences change every outer iteration anyway, so exact inner robust convergence is
-wasted work.
-
-Initialisation: ``"moments"`` races several starts (the identity, and the principal axes of
-inertia of the two clouds aligned in the 24 proper ways, see `moment_starts`) with a few cheap ICP
-iterations on a subset and keeps the lowest truncated cost; ``"identity"``; or ``T_init``. The
-winner is refined coarse to fine: first on a random subset of the moving points, then on all.
+Point-to-plane ICP: each outer iteration pairs the moving points with their nearest fixed points
+(k-d tree; normals must agree, distances under an adaptive gate) and solves the weighted
+point-to-plane least squares about the pairs' centroid by Levenberg-Marquardt
+(`scipy.optimize.least_squares`, analytic Jacobian), with Huber or Cauchy weights recomputed per
+outer iteration (IRLS). ``init="moments"`` races the identity and the 24 principal-axes
+alignments (`moment_starts`) on a subset; the winner is refined on a subset, then on all points.
+Why LM with IRLS rather than a robust loss: docs/mri.md.
 """
 
 from __future__ import annotations

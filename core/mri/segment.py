@@ -1,30 +1,10 @@
 """Bone segmentation by seeded region growing (paper section 2.1).
 
-The model
----------
-A bone's marrow is a connected region of similar intensity bounded by a sharp edge (the dark
-cortex in fat-suppressed and DESS images). From seed voxels inside it:
-
-1. the intensity window is the seeds' robust statistics, ``median +- tolerance * sd`` with
-   ``sd = 1.4826 MAD`` over the seeds and their 26 neighbours (a Gaussian's sd when the seeds are
-   marrow and the noise Gaussian), sigma-clipped: seeds outside the window are dropped and the
-   statistics recomputed until they settle, so that seeds a registration put in the wrong tissue
-   (cartilage, another bone) do not widen the window;
-2. a voxel may join when its intensity is in the window and, with a gradient stop, the image
-   gradient there (Gaussian derivatives at one voxel, in intensity per mm) is below
-   ``gradient_stop``; the default stop is a change of the whole window width within 1 mm, an edge
-   sharper than any intensity variation inside marrow that the window admits;
-3. the region is the union of the 6-connected components of the admitted voxels that hold a
-   seed (a seed on an edge moves to the nearest admitted voxel within one voxel); the voxels
-   in the window within the gradient's reach (two voxels) of that region are given back, so the
-   stop does not erode the region's border;
-4. holes are filled: a morphological closing by a ball of ``close_mm`` (vessels, noise) and
-   ``binary_fill_holes`` (enclosed cavities);
-5. optionally the cortex is added: the region grows by up to ``cortex_mm`` into voxels darker
-   than the window (the cortical shell is dark in these contrasts).
-
-Only voxels inside ``within`` (e.g. the dilated bone of a registered template) are considered,
-which is how the template keeps the growth from leaking through a gap in the cortex.
+From seed voxels inside a bone's marrow, the region takes the connected voxels whose intensity
+lies in the seeds' robust window (median +- tolerance * 1.4826 MAD, sigma-clipped) and, with a
+gradient stop, whose edge strength is below it; holes are closed and filled, and the dark cortex
+is optionally added. Only voxels inside ``within`` (e.g. a registered template's dilated bone)
+are considered. The steps in full: docs/mri.md.
 """
 
 from __future__ import annotations
@@ -145,7 +125,7 @@ def grow_region(volume: Volume, seeds, *, tolerance: float = TOLERANCE,
                 gradient_stop: float | None = None, use_gradient: bool = True,
                 within: np.ndarray | None = None, close_mm: float = CLOSE_MM,
                 cortex_mm: float = 0.0) -> np.ndarray:
-    """The region grown from ``seeds`` (see the module notes), a boolean mask of the volume.
+    """The region grown from ``seeds`` (docs/mri.md), a boolean mask of the volume.
 
     Parameters
     ----------

@@ -1,22 +1,14 @@
 """What the image-based factorisations share: checked tracks, the measurement matrix, low-rank
 tools and the result type.
 
-Conventions
------------
 Tracks are ``uv`` (C, F, P, 2): pixel x, y of P points in F frames of C cameras, with ``visible``
-(C, F, P). Every method models them as scaled orthographic projections of one shape per frame::
-
-    uv[c, f, p] ~ rotations[c, f] @ points[f, p] + translations[c, f]
-
-``rotations[c, f]`` (2 x 3) has orthogonal rows of equal norm (the scale of a scaled
-orthographic camera), ``points[f] = sum_k coeffs[f, k] basis[k]`` lives in the object's own frame
-(a rigid object gives the same points in every frame). Orthographic projection cannot tell a shape
-from its mirror image (depth flip, z -> -z with the cameras' third columns negated): a method
-returns one of the two, and `skel.nrsfm.metrics` aligns with an orthogonal matrix that allows the
-reflection, as the standard error does.
-
-The measurement matrix ``W`` (2CF x P) stacks, per frame, the x and y rows of every camera:
-row ``2 (f C + c) + j`` holds ``uv[c, f, :, j]``.
+(C, F, P), modelled as scaled orthographic projections of one shape per frame,
+``uv[c, f, p] ~ rotations[c, f] @ points[f, p] + translations[c, f]``: ``rotations[c, f]``
+(2 x 3) has orthogonal rows of equal norm, ``points[f] = sum_k coeffs[f, k] basis[k]`` lives in
+the object's frame. A method returns one of a shape and its mirror image (the depth flip), and
+`skel.nrsfm.metrics` aligns allowing the reflection. The measurement matrix ``W`` (2CF x P)
+stacks, per frame, the x and y rows of every camera: row ``2 (f C + c) + j`` holds
+``uv[c, f, :, j]``.
 """
 
 from __future__ import annotations
@@ -140,7 +132,7 @@ def check_tracks(uv, visible=None, *, k: int | None = None, name: str = "uv"):
 
 
 def to_matrix(uv: np.ndarray) -> np.ndarray:
-    """``uv`` (C, F, P, 2) -> W (2CF x P), frame-major (see the module notes)."""
+    """``uv`` (C, F, P, 2) -> W (2CF x P), frame-major (row ``2 (f C + c) + j``)."""
     return np.transpose(uv, (1, 0, 3, 2)).reshape(-1, uv.shape[2])
 
 

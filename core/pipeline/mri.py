@@ -2,23 +2,11 @@
 
 The template is another knee: a scan with manual labels in the OAI codes (1 femur, 2 femoral
 cartilage, 3 tibia, 4 tibial cartilage, 5 patella, 6 patellar cartilage). The steps, each in
-`skel.mri`:
-
-1. pre-alignment: an affine registration of the template scan to the subject's by intensity
-   least squares, coarse to fine (`skel.mri.affine`), which takes out position, size and a few
-   degrees of rotation (a template of the other side is mirrored first, on request);
-2. elastic registration of the template scan to the subject's (`skel.mri.elastic`), and the
-   template's labels warped with it;
-3. each bone by region growing in the subject (`skel.mri.segment`): seeds are the warped bone
-   eroded by ``SEED_DEPTH_MM``, growth is confined to the warped bone dilated by ``MARGIN_MM``
-   (the registration's expected error), and the dark cortex is added up to ``CORTEX_MM``;
-4. each bone's surface by marching cubes (`skel.mri.surface`) and a rigid point-to-plane
-   registration of the template's bone surface onto it (`skel.mri.rigid`), whose residual says
-   how well the two bones agree;
-5. cartilage (`skel.mri.cartilage`): the template's bone-cartilage interface and its thickness
-   are carried through the registration onto the subject's bone surface; along each normal the
-   Gaussian prior picks the outer edge; the shell between is the cartilage;
-6. gadolinium skin markers (`skel.mri.markers`) when the scan has them.
+`skel.mri`: markers (`markers`), affine pre-alignment (`affine`), elastic registration
+(`elastic`) that warps the template's labels, each bone by region growing (`segment`), its
+surface (`surface`) and a rigid fit of the template's bone to it (`rigid`), and the cartilage
+carried from the template and fitted to the subject's edges (`cartilage`). What each step does
+and why: docs/mri.md.
 """
 
 from __future__ import annotations
@@ -34,7 +22,6 @@ from typing import Callable
 
 import numpy as np
 from scipy import ndimage
-from scipy.spatial import cKDTree
 
 from ..errors import SkelError
 from ..geometry import nearest_rotation
@@ -130,7 +117,7 @@ def rigid_part(T: np.ndarray, centre) -> np.ndarray:
 
 
 def grow_bone(subject: Volume, warped: np.ndarray, others: np.ndarray) -> np.ndarray:
-    """One bone by region growing from the warped template bone (module notes, step 3)."""
+    """One bone by region growing from the warped template bone (docs/mri.md, step 3)."""
     from ..mri.segment import dilate_mm, grow_region
     from ..mri.surface import crop_box
 
@@ -154,68 +141,10 @@ def grow_bone(subject: Volume, warped: np.ndarray, others: np.ndarray) -> np.nda
     return region
 
 
-def interface(bone: Mesh, cartilage: np.ndarray, grid: Volume, max_mm: float = 8.0):
-    """The bone vertices that carry cartilage, and its thickness along their normals.
-
-    Along each outward vertex normal the cartilage mask is sampled (nearest voxel, steps of a
-    quarter of the finest voxel): a vertex is on the interface when cartilage starts within one
-    voxel of it; the thickness is where it ends. Returns (points (N, 3), normals, thickness)."""
-    step = 0.25 * float(grid.spacing.min())
-    s = np.arange(0.0, max_mm, step)
-    # only vertices with cartilage within two voxels can start a run within one voxel
-    near = ndimage.binary_dilation(cartilage, iterations=2)
-    candidate = ndimage.map_coordinates(near.astype(np.uint8), grid.index(bone.vertices).T,
-                                        order=0, mode="constant").astype(bool)
-    vertices, normals = bone.vertices[candidate], bone.normals[candidate]
-    rays = vertices[:, None, :] + s[None, :, None] * normals[:, None, :]
-    index = grid.index(rays.reshape(-1, 3))
-    inside = ndimage.map_coordinates(cartilage.astype(np.uint8), index.T, order=0,
-                                     mode="constant").reshape(rays.shape[:2]).astype(bool)
-    start_limit = int(np.ceil(float(grid.spacing.max()) / step))
-    starts = inside[:, :start_limit + 1].any(axis=1)
-    first = np.argmax(inside, axis=1)
-    # end of the first run of cartilage along the ray
-    after = np.where(np.arange(len(s))[None, :] >= first[:, None], ~inside, False)
-    end = np.where(after.any(axis=1), np.argmax(after, axis=1), len(s) - 1)
-    thickness = s[end]
-    # a ray that never leaves the cartilage (tangent to it) measures nothing
-    keep = starts & (thickness > step) & after.any(axis=1)
-    return vertices[keep], normals[keep], thickness[keep]
-
-
-def _carry(points, normals, T, deformation):
-    """Template interface points and normals into the subject: pre-alignment, then the field."""
-    from ..mri.elastic import warp_normals, warp_points
-
-    moved = points @ T[:3, :3].T + T[:3, 3]
-    turned = normals @ np.linalg.inv(T[:3, :3])          # normals go by the inverse transpose
-    turned /= np.linalg.norm(turned, axis=1, keepdims=True)
-    warped = warp_points(moved, deformation)
-    return warped, warp_normals(moved, turned, deformation, warped_points_mm=warped)
-
-
-def _onto_subject(carried, carried_normals, bone: Mesh, prior, lateral_mm: float):
-    """The subject's bone vertices under the carried interface: each vertex whose nearest
-    carried point is within MATCH_MM, off its normal line by at most ``lateral_mm`` (the
-    carried points' spacing, so the interface does not grow sideways) and with a normal within
-    60 deg of its own takes that point's prior thickness (the subject's interface is then as
-    dense as its own mesh, whatever the template's resolution)."""
-    distance, nearest = cKDTree(carried).query(bone.vertices, distance_upper_bound=MATCH_MM)
-    hit = np.isfinite(distance)
-    vertex, source = np.flatnonzero(hit), nearest[hit]
-    offset = carried[source] - bone.vertices[vertex]
-    along = np.einsum("ij,ij->i", offset, bone.normals[vertex])
-    lateral = np.linalg.norm(offset - along[:, None] * bone.normals[vertex], axis=1)
-    agree = (np.einsum("ij,ij->i", bone.normals[vertex], carried_normals[source]) > 0.5) \
-        & (lateral <= lateral_mm)
-    vertex, source = vertex[agree], source[agree]
-    return bone.vertices[vertex], bone.normals[vertex], prior[source]
-
-
 def segment_knee(subject: Volume, template: Volume, template_labels: Volume, *,
                  markers: int | None = None, mirror_template: bool = False,
                  progress: Callable[[str, int, int], None] | None = None) -> MriResult:
-    """Bones, cartilage and markers of ``subject`` (module notes).
+    """Bones, cartilage and markers of ``subject`` (docs/mri.md).
 
     Parameters
     ----------
@@ -233,7 +162,8 @@ def segment_knee(subject: Volume, template: Volume, template_labels: Volume, *,
     progress : callable, optional
         ``progress(step, done, total)``.
     """
-    from ..mri.cartilage import find_outer_surface, shell_mask, thickness_summary
+    from ..mri.cartilage import (carry_interface, find_outer_surface, interface, onto_surface,
+                                 shell_mask, thickness_summary)
     from ..mri.affine import mirrored, register_affine
     from ..mri.elastic import register_elastic, resample, warp_volume
     from ..mri.rigid import register_rigid, surface_points
@@ -297,9 +227,10 @@ def segment_knee(subject: Volume, template: Volume, template_labels: Volume, *,
         if len(points) == 0:
             raise SkelError(f"the template's {name} touches no {STRUCTURES[code]} surface",
                             field="--template-labels")
-        carried, carried_normals = _carry(points, normals, T_subject_template, deformation)
-        inner, inner_normals, prior = _onto_subject(
-            carried, carried_normals, meshes[STRUCTURES[code]], prior,
+        carried, carried_normals = carry_interface(points, normals, T_subject_template,
+                                                   deformation)
+        inner, inner_normals, prior = onto_surface(
+            carried, carried_normals, meshes[STRUCTURES[code]], prior, match_mm=MATCH_MM,
             lateral_mm=float(template.spacing.max()))
         if len(inner) == 0:
             raise SkelError(f"no {name} interface point reached the subject's "
@@ -320,6 +251,14 @@ def segment_knee(subject: Volume, template: Volume, template_labels: Volume, *,
     _progress(progress, "done", total, total)
     return MriResult(labels=Volume(labels, subject.affine), meshes=meshes, thickness=thickness,
                      thickness_maps=maps, markers_mm=markers_mm, registration=registration)
+
+
+def __getattr__(name):
+    # `interface` moved to skel.mri.cartilage; still reachable here, imported when asked for
+    if name == "interface":
+        from ..mri.cartilage import interface
+        return interface
+    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
 
 
 def _markers(subject: Volume, expected: int | None) -> np.ndarray:
@@ -390,5 +329,5 @@ def write_outputs(out_dir, result: MriResult, *, overwrite: bool = False) -> lis
     return sorted(out_dir.iterdir())
 
 
-__all__ = ["segment_knee", "write_outputs", "check_inputs", "structure_codes", "interface",
+__all__ = ["segment_knee", "write_outputs", "check_inputs", "structure_codes",
            "MriResult", "STRUCTURES", "CARTILAGE_OF"]

@@ -1,20 +1,12 @@
 """Lucas-Kanade tracking of well-textured features with affine patches (paper section 3.2).
 
-Each frame, OpenCV's pyramidal Lucas-Kanade (`cv2.calcOpticalFlowPyrLK`) moves every feature by
-translation from the previous frame, and tracks it back: a feature whose backward track misses
-its start by more than ``fb_px`` is lost (the forward-backward check, Kalal et al. 2010). The
-translation is then refined, with the patch's affine warp, against the feature's reference
-patch by Gauss-Newton (`align`), with a gain and an offset for the lighting. The reference patch
-is taken anew every ``refresh`` frames, to follow the changing appearance; before it is, the
-feature is aligned once more against its first patch (drift correction, Matthews, Ishikawa &
-Baker 2004): the correction is kept when that patch still matches (normalised correlation at
-least ``min_ncc``) and the correction is less than ``drift_px``; where it is not, the old
-reference patch is kept (``strict``), so that an error is not carried into the new reference.
-A feature whose patch stops matching its reference (correlation below ``min_ncc``) is lost too.
-A lost feature is followed on by pyramidal LK alone and is seen again when its patch passes the
-checks again (``reacquire``); it is dropped for good when LK loses it or it leaves the image.
-
+Each frame, OpenCV's pyramidal Lucas-Kanade moves every feature from the previous frame, with a
+forward-backward check; the position is refined, with the patch's affine warp, a gain and an
+offset, against the feature's reference patch by Gauss-Newton (`align`). The reference is taken
+anew every ``refresh`` frames after a drift correction against the first patch; a feature whose
+patch stops matching is lost, followed by LK alone, and seen again when it matches again.
 Positions are pixels, x = column and y = row, pixel centres at integers (OpenCV's convention).
+The checks and their parameters: docs/track.md.
 """
 
 from __future__ import annotations
@@ -190,7 +182,7 @@ def track_affine(frames, points, *, window: int = 15, levels: int = 3, refresh: 
                  fb_px: float = 1.0, min_ncc: float = 0.8, drift_px: float = 2.0,
                  sigma: float = 0.0, reacquire: bool = True, strict: bool = True,
                  progress=None) -> LkResult:
-    """Track features through a video with affine Lucas-Kanade (see the module notes).
+    """Track features through a video with affine Lucas-Kanade (docs/track.md).
 
     Parameters
     ----------

@@ -1,46 +1,14 @@
 """Rank-constrained multi-frame flow (Irani 1999; Torresani, Yang, Alexander & Bregler 2001;
 paper section 3.2).
 
-The image tracks of a non-rigid object seen by scaled orthographic cameras span a space of low
-rank r (3K + 1 for K basis shapes, the translation included): stacking the x and y rows of
-every frame of every camera, the trajectory of feature p is ``W[:, p] = Q b_p`` with Q (2CF x r)
-shared by all features. So a feature whose own patch cannot fix its motion (1D texture: the
-aperture problem) needs only its r coefficients b_p, which every frame's brightness constrains
-a little.
-
-1. Q from the reliable tracks (affine Lucas-Kanade): a rank-r factorisation of their matrix,
-   missing entries (lost features) filled by alternating least squares (`low_rank_fill`);
-   entries far from the fit (a track that drifted) are dropped and the fit repeated. The rank
-   is given, or chosen by held-out prediction of hidden stretches of the tracks
-   (`choose_rank`).
-2. b_p of every other feature by Gauss-Newton on the brightness constancy of its patch over all
-   frames, coarse to fine on an image pyramid::
-
-       min_b  sum_{c,f} w_cfp sum_n (alpha_cfp I_cf(Q_cf b + A_cfp d_n) + beta_cfp - T_cp(d_n))^2
-
-   with T_cp the feature's patch in the first frame of camera c, a gain and an offset per frame
-   for the lighting (eliminated in closed form), and A_cfp the patch's affine warp, which the
-   low-rank model itself gives: b varies smoothly over the surface, so a weighted linear fit of
-   the neighbours' coefficients about the feature, ``b(x) ~ b_p + G_p (x - x_p)``, gives the
-   local Jacobian ``J_cf = Q_cf G_p`` and ``A_cfp = J_cf J_c0^-1``. The same fit over the reliable
-   features starts b_p (the paper's linear extrapolation from the reliable points). w_cfp is 1
-   where the warped patch still correlates with T_cp (at least ``min_ncc`` at the finest level)
-   and 0 elsewhere (occluded, out of the image).
-   Every feature's first position is given and pins it (a neighbour on the same 1D texture
-   is as bright, and of rank r too).
-3. Q re-estimated with all features: per frame, a Gauss-Newton step on the brightness terms of
-   every feature plus the positions of the reliable ones, at the finest level; steps 3 and 2
-   then alternate. The reliable features take part in step 2 as well (their brightness plus
-   their tracked positions, each position weighted like one well-matched patch), so that a
-   reliable feature that Lucas-Kanade lost is found again in the frames where it shows.
-
-The output keeps the reliable features' own tracks where they have them; every other entry,
-seen or not, is the low-rank model ``Q_cf b_p`` (frames where a feature was not seen are filled
-from it). A weak prior keeps each trajectory near the one its neighbours' coefficients predict
-(``smooth``), for the directions of b that no frame decides.
-
-Positions are pixels, pixel centres at integers (OpenCV's convention); pyramid level l has
-coordinates x / 2^l.
+The tracks of a non-rigid object seen by scaled orthographic cameras span a space of low rank r:
+``W[:, p] = Q b_p`` with Q (2CF x r) shared by all features. Q comes from the reliable tracks
+(`low_rank_fill`, the rank given or chosen by held-out prediction, `choose_rank`); every other
+feature's coefficients b_p are fitted by Gauss-Newton on the brightness constancy of its patch
+over all frames, coarse to fine, with an affine warp that the low-rank model itself gives; then
+Q and the b_p alternate. The output keeps the reliable features' own tracks where they have
+them, the model ``Q_cf b_p`` elsewhere. Positions are pixels, pixel centres at integers;
+pyramid level l has coordinates x / 2^l. The steps and the cost: docs/track.md.
 """
 
 from __future__ import annotations
@@ -51,6 +19,7 @@ import cv2
 import numpy as np
 
 from ..errors import SkelError
+from ..geometry import low_rank_fill
 
 
 @dataclass(frozen=True)
@@ -76,64 +45,6 @@ class RankResult:
     Q: np.ndarray
     B: np.ndarray
     history: tuple = ()
-
-
-def low_rank_fill(W: np.ndarray, mask: np.ndarray, rank: int, *, iterations: int = 300,
-                  tol: float = 1e-6, ridge: float = 1e-9):
-    """Rank-``rank`` factors of a matrix with missing entries, by alternating least squares.
-
-    Starts from the SVD of the matrix with each column's missing entries set to its known mean,
-    then solves in turn for the rows of Q and the columns of B on the known entries only
-    (a ``ridge`` relative to the normal matrices keeps rows and columns with few entries
-    determined).
-
-    Parameters
-    ----------
-    W : ndarray of shape (M, N)
-        The matrix; entries where ``mask`` is False are ignored.
-    mask : ndarray of bool, shape (M, N)
-    rank : int
-
-    Returns
-    -------
-    Q : ndarray of shape (M, rank)
-    B : ndarray of shape (rank, N)
-        ``Q @ B`` fits the known entries and fills the others.
-    """
-    if rank > min(W.shape):
-        raise SkelError(f"expected a rank of at most {min(W.shape)} (the reliable features and "
-                        f"frames available), got {rank}", field="rank")
-    counts = mask.sum(axis=0)
-    if (counts == 0).any():
-        raise SkelError("a reliable feature is seen in no frame", field="tracks")
-    known = np.where(mask, W, 0.0)
-    filled = np.where(mask, W, (known.sum(axis=0) / counts)[None])
-    U, s, Vt = np.linalg.svd(filled, full_matrices=False)
-    Q, B = U[:, :rank] * s[:rank], Vt[:rank]
-    M = mask.astype(float)
-    eye = np.eye(rank)
-    scale = float(np.mean(W[mask] ** 2)) or 1.0
-    previous = np.inf
-    n = W.shape[1]
-    # rows with the same mask share the normal matrix of their row of Q (the x and y rows of a
-    # frame always; the frames where the same features are known): one inverse per pattern
-    patterns, which = np.unique(mask, axis=0, return_inverse=True)
-    Mu = patterns.astype(float)
-    for _ in range(iterations):
-        # the normal matrices sum_m M_mn q_m q_m^T (and over n for Q) as one matrix product
-        # of the mask with the outer products (einsum over three operands is far slower)
-        G = (M.T @ (Q[:, :, None] * Q[:, None, :]).reshape(len(Q), -1)).reshape(n, rank, rank)
-        G += (ridge * np.trace(G, axis1=1, axis2=2) / rank + 1e-12)[:, None, None] * eye
-        B = np.linalg.solve(G, (Q.T @ known).T[..., None])[..., 0].T
-        Bt = B.T
-        G = (Mu @ (Bt[:, :, None] * Bt[:, None, :]).reshape(n, -1)).reshape(-1, rank, rank)
-        G += (ridge * np.trace(G, axis1=1, axis2=2) / rank + 1e-12)[:, None, None] * eye
-        Q = np.einsum("mij,mj->mi", np.linalg.inv(G)[which], known @ Bt)
-        cost = float(np.sum(M * (Q @ B - W) ** 2)) / max(M.sum(), 1) / scale
-        if previous - cost < tol * cost:
-            break
-        previous = cost
-    return Q, B
 
 
 def choose_rank(tracks: np.ndarray, known: np.ndarray, *, ranks=None, runs: float = 0.1,
@@ -384,7 +295,7 @@ def rank_flow(frames, x0, tracks, known, free, *, rank: int, window: int = 11,
               levels: int = 3, iterations: int = 3, alternations: int = 2,
               min_ncc: float = 0.7, smooth: float = 0.05, outlier_px: float = 1.0,
               progress=None) -> RankResult:
-    """Rank-constrained tracks of all features (see the module notes).
+    """Rank-constrained tracks of all features (docs/track.md).
 
     Parameters
     ----------
