@@ -103,6 +103,22 @@ def skew(v) -> np.ndarray:
                      np.stack([-v[..., 1], v[..., 0], z], -1)], -2)
 
 
+def left_jacobian(omega) -> np.ndarray:
+    """SO(3) left Jacobians ``(..., 3, 3)`` of rotation vectors ``omega (..., 3)`` (radians):
+    ``exp([w + d]x) ~ exp([J_l(w) d]x) exp([w]x)`` for small d,
+    ``J_l = I + (1 - cos t) / t^2 [w]x + (t - sin t) / t^3 [w]x^2`` with t = |w|, by its series
+    below t = 1e-4 (where the closed form loses digits)."""
+    omega = np.asarray(omega, dtype=float)
+    theta2 = np.einsum("...i,...i->...", omega, omega)
+    theta = np.sqrt(theta2)
+    small = theta < 1e-4
+    safe = np.where(small, 1.0, theta)
+    a = np.where(small, 0.5 - theta2 / 24.0, (1.0 - np.cos(safe)) / safe**2)
+    b = np.where(small, 1.0 / 6.0 - theta2 / 120.0, (safe - np.sin(safe)) / safe**3)
+    W = skew(omega)
+    return np.eye(3) + a[..., None, None] * W + b[..., None, None] * (W @ W)
+
+
 def low_rank_fill(W: np.ndarray, mask: np.ndarray, rank: int, *, iterations: int = 300,
                   tol: float = 1e-6, ridge: float = 1e-9):
     """Rank-``rank`` factors of a matrix with missing entries, by alternating least squares.
@@ -346,4 +362,4 @@ def _fit_rigid_frames(source, target, w, min_points):
 
 __all__ = ["make_transform", "invert_transform", "transform_points", "fit_rigid",
            "rotation_from_quaternion", "quaternion_from_rotation", "rotation_angle_deg",
-           "nearest_rotation", "skew", "low_rank_fill"]
+           "nearest_rotation", "skew", "left_jacobian", "low_rank_fill"]

@@ -252,3 +252,22 @@ def test_quaternion_orders_are_the_scalar_last_quaternion_rolled():
     np.testing.assert_allclose(rotation_from_quaternion(np.roll(last, 1, axis=-1),
                                                         scalar_first=True), R, atol=1e-15)
     np.testing.assert_allclose(rotation_from_quaternion(last, scalar_first=False), R, atol=1e-15)
+
+
+def test_left_jacobian_is_the_closed_form_and_the_first_order_rotation_update():
+    from skel.geometry import left_jacobian, skew
+
+    rng = np.random.default_rng(13)
+    w = rng.normal(size=(50, 3)) * rng.choice([1e-7, 1e-5, 1e-3, 0.5, 2.0], (50, 1))
+    t = np.linalg.norm(w, axis=1)[:, None, None]
+    K = skew(w)
+    closed = np.eye(3) + (1 - np.cos(t)) / t**2 * K + (t - np.sin(t)) / t**3 * K @ K
+    big = t[:, 0, 0] > 1e-3           # where the closed form keeps its digits
+    np.testing.assert_allclose(left_jacobian(w)[big], closed[big], atol=1e-12)
+    np.testing.assert_allclose(left_jacobian(w)[~big], np.eye(3) + 0.5 * K[~big]
+                               + K[~big] @ K[~big] / 6.0, atol=1e-9)
+    np.testing.assert_allclose(left_jacobian(w[0]), left_jacobian(w)[0], atol=0)
+    d = 1e-7 * rng.normal(size=3)
+    R = Rotation.from_rotvec(w[-1])
+    step = (Rotation.from_rotvec(w[-1] + d) * R.inv()).as_rotvec()
+    np.testing.assert_allclose(step, left_jacobian(w[-1]) @ d, atol=1e-13)

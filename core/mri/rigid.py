@@ -19,7 +19,7 @@ from scipy.spatial import cKDTree
 from scipy.spatial.transform import Rotation
 
 from ..errors import SkelError
-from ..geometry import skew
+from ..geometry import left_jacobian
 
 # Six parameters need at least six independent point-to-plane equations.
 MIN_POINTS = 6
@@ -143,18 +143,6 @@ def _check_transform(T) -> np.ndarray:
 
 # --- rotations ----------------------------------------------------------------------------------
 
-def _left_jacobian(w: np.ndarray) -> np.ndarray:
-    """Left Jacobian of SO(3): R(w + d) ~ exp(J_l(w) d) R(w) for small d.
-
-    J_l(w) = I + (1 - cos t) / t^2 [w]x + (t - sin t) / t^3 [w]x^2, t = |w| (series near 0).
-    """
-    t = np.linalg.norm(w)
-    K = skew(w)
-    if t < 1e-6:
-        return np.eye(3) + 0.5 * K + K @ K / 6.0
-    return np.eye(3) + (1 - np.cos(t)) / t**2 * K + (t - np.sin(t)) / t**3 * K @ K
-
-
 def point_to_plane(x, y, normals, base):
     """Point-to-plane residuals and their analytic Jacobian for the 6 parameters ``x``.
 
@@ -184,7 +172,7 @@ def point_to_plane(x, y, normals, base):
     cross[:, 0] = Ry[:, 1] * normals[:, 2] - Ry[:, 2] * normals[:, 1]
     cross[:, 1] = Ry[:, 2] * normals[:, 0] - Ry[:, 0] * normals[:, 2]
     cross[:, 2] = Ry[:, 0] * normals[:, 1] - Ry[:, 1] * normals[:, 0]
-    J[:, :3] = cross @ _left_jacobian(x[:3])
+    J[:, :3] = cross @ left_jacobian(x[:3])
     J[:, 3:] = normals
     return r, J
 
