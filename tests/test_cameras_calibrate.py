@@ -79,7 +79,6 @@ def test_board_specs_parse():
 
 
 def test_charuco_board_is_detected_with_ids():
-    import cv2
     board = parse_board("charuco:7x5:40:30")
     image = board.charuco().generateImage((700, 500), marginSize=20)
     found = detect(image, board)
@@ -89,4 +88,3 @@ def test_charuco_board_is_detected_with_ids():
     # corner ids run row by row like object_points: corner 0 is top left, corner 5 top right
     order = np.argsort(ids)
     assert uv[order][0, 0] < uv[order][5, 0] and uv[order][0, 1] < uv[order][6, 1]
-    assert cv2 is not None

@@ -94,9 +94,14 @@ def test_table3_section_has_the_papers_column_and_a_figure(tmp_path):
     assert "paper (mm)" in table["header"]
     rows = {row[0]: row for row in table["rows"]}
     paper = table["header"].index("paper (mm)")
-    assert rows["rigid (Spoor & Veldpaus)"][paper] == 6.8
-    assert [rows[f"factorisation K={k}"][paper] for k in range(1, 6)] == [7.2, 6.7, 6.4, 6.3,
-                                                                         6.2]
+    # each row's paper column is the paper's entry for that row's model, in the paper's order;
+    # the methods the paper did not run have none
+    assert list(rows) == ["rigid (Spoor & Veldpaus)", *(f"factorisation K={k}" for k in
+                                                        range(1, 6)),
+                          "point cluster technique", "interval deformation (harmonic)"]
+    assert rows["rigid (Spoor & Veldpaus)"][paper] == M.PAPER_TABLE3_RIGID_MM
+    assert [rows[f"factorisation K={k}"][paper] for k in range(1, 6)] == [
+        M.PAPER_TABLE3_FACTOR_MM[k] for k in range(1, 6)]
     assert rows["point cluster technique"][paper] is None
     assert rows["interval deformation (harmonic)"][paper] is None
     rigid = rows["rigid (Spoor & Veldpaus)"]

@@ -35,6 +35,16 @@ def column(table, name):
     return [row[i] for row in table["rows"]]
 
 
+def model_key(label):
+    """The key of a row's model in the paper's tables: "rigid", the K of "K = 3 (bmm)", or None
+    (a row the paper has no number for)."""
+    if label.startswith("rigid"):
+        return "rigid"
+    if label.startswith("K = "):
+        return int(label.split()[2])
+    return None
+
+
 # -- scores ---------------------------------------------------------------------------------------
 
 def test_an_aligned_copy_of_the_truth_scores_zero():
@@ -84,7 +94,10 @@ def test_table2_has_the_papers_column_and_the_non_rigid_model_beats_rigid(tmp_pa
     check_section(sec, tmp_path, "table2")
     assert sec["title"].startswith("Table 2")
     (table,) = sec["tables"]
-    assert column(table, "paper (% of face size)") == [3.18, 3.28, 2.95, 2.65, 2.46, 2.26]
+    # each row's paper column is the paper's entry for that row's model, in the paper's order
+    keys = [model_key(label) for label in column(table, "method")]
+    assert keys == ["rigid", 1, 2, 3, 4, 5]
+    assert column(table, "paper (% of face size)") == [study.PAPER_TABLE2_PCT[k] for k in keys]
     skel = column(table, "Skel error (% of face size)")
     rigid, k1, true_k = skel[0], skel[1], skel[4]
     # rigid and K = 1 are the same model (one rigid shape), fitted by two algorithms
@@ -118,7 +131,11 @@ def test_k_curves_on_the_standard_sequences_sits_beside_dai(tmp_path, data_dir):
     sec = _k_curves(tmp_path, data_dir)
     check_section(sec, tmp_path, "k_curves")
     sequences = sec["tables"][1]
-    assert column(sequences, "Dai et al. 2012 error") == [0.0266, 0.1731, 0.1150, 0.1034]
+    # each sequence is fitted at its published K and shown beside its own published error
+    names = column(sequences, "sequence")
+    assert names == list(study.DAI_2012)
+    assert column(sequences, "K") == [study.DAI_2012[n][0] for n in names]
+    assert column(sequences, "Dai et al. 2012 error") == [study.DAI_2012[n][1] for n in names]
     skel = dict(zip(column(sequences, "sequence"), column(sequences, "Skel BMM error")))
     # BMM is the same method as Dai et al.: within a factor of 1.5 of each published number
     for name, (_, dai) in study.DAI_2012.items():
@@ -130,7 +147,10 @@ def test_table4_has_the_papers_column_and_the_truth_k_beats_rigid(tmp_path):
     check_section(sec, tmp_path, "table4")
     assert sec["title"].startswith("Table 4")
     (table,) = sec["tables"]
-    assert column(table, "paper (mm)") == [2.3, 2.6, 2.3, 2.0, 1.8, 1.7, None]
+    # each row's paper column is the paper's entry for that row's model; triangulation has none
+    keys = [model_key(label) for label in column(table, "model")]
+    assert keys == ["rigid", 1, 2, 3, 4, 5, None]
+    assert column(table, "paper (mm)") == [study.PAPER_TABLE4_MM.get(k) for k in keys]
     skel = column(table, "Skel RMS, triangulated entries (mm)")
     # triangulation of 0.5 px noise at ~1.5 m with a 900 px focal length: ~1 mm
     assert skel[-1] < 2.0
