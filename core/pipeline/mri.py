@@ -11,8 +11,6 @@ and why: docs/mri.md.
 
 from __future__ import annotations
 
-import csv
-import json
 import os
 import shutil
 import tempfile
@@ -278,7 +276,8 @@ def write_outputs(out_dir, result: MriResult, *, overwrite: bool = False) -> lis
     (per cartilage ``<name>_points`` (N, 3) mm on the bone and ``<name>_mm`` (N,) thickness
     there), markers.csv and registration.json, written into a temporary folder beside DIR and
     renamed, so DIR is never half-written."""
-    from ..io import write_mesh, write_volume
+    from ..io import write_mesh, write_points_csv, write_volume
+    from ..io.mri import write_registration, write_thickness_csv, write_thickness_maps
 
     out_dir = Path(out_dir)
     if out_dir.exists() and not overwrite:
@@ -292,24 +291,11 @@ def write_outputs(out_dir, result: MriResult, *, overwrite: bool = False) -> lis
         for name, mesh in result.meshes.items():
             write_mesh(tmp / f"{name}.ply", mesh)
             write_mesh(tmp / f"{name}.stl", mesh)
-        with open(tmp / "thickness.csv", "w", newline="") as handle:
-            keys = ["mean_mm", "sd_mm", "p5_mm", "p25_mm", "p50_mm", "p75_mm", "p95_mm",
-                    "volume_mm3", "edges_found"]
-            writer = csv.writer(handle)
-            writer.writerow(["structure"] + keys)
-            for name, summary in result.thickness.items():
-                writer.writerow([name] + [f"{summary[k]:.4f}" for k in keys])
-        np.savez(tmp / "thickness_maps.npz", **{
-            f"{name}_{part}": array for name, (points, mm) in result.thickness_maps.items()
-            for part, array in (("points", np.asarray(points, float)),
-                                ("mm", np.asarray(mm, float)))})
-        with open(tmp / "markers.csv", "w", newline="") as handle:
-            writer = csv.writer(handle)
-            writer.writerow(["name", "x_mm", "y_mm", "z_mm"])
-            for i, xyz in enumerate(result.markers_mm):
-                writer.writerow([f"MRI{i + 1}"] + [f"{v:.3f}" for v in xyz])
-        with open(tmp / "registration.json", "w") as handle:
-            json.dump(result.registration, handle, indent=1)
+        write_thickness_csv(tmp / "thickness.csv", result.thickness)
+        write_thickness_maps(tmp / "thickness_maps.npz", result.thickness_maps)
+        write_points_csv(tmp / "markers.csv", {f"MRI{i + 1}": xyz
+                                               for i, xyz in enumerate(result.markers_mm)})
+        write_registration(tmp / "registration.json", result.registration)
         os.chmod(tmp, 0o755)
         if out_dir.exists():
             old = Path(tempfile.mkdtemp(prefix=f".{out_dir.name}.", suffix=".old", dir=parent))
