@@ -7,7 +7,7 @@ PY     := $(VENV)/bin/python
 STAMP  := $(VENV)/.skel-installed
 OUT    ?= out
 
-.PHONY: venv test test-blender-versions demo bench extension clean
+.PHONY: venv test test-fast test-blender-versions demo bench extension clean
 
 venv: $(STAMP)
 
@@ -30,6 +30,12 @@ $(STAMP): pyproject.toml constraints.txt
 
 test: $(STAMP)
 	$(PY) -m pytest $(PYTEST_ARGS)
+
+# The loop to run while editing (under 2 minutes on 2 cores): everything but the tests marked slow
+# (tests/conftest.py names them, with their times) and the Blender suite. `make test` and CI still
+# run everything.
+test-fast: $(STAMP)
+	$(PY) -m pytest -m "not slow and not blender" $(PYTEST_ARGS)
 
 # tests/blender under bpy 4.2.23, 4.5.15 and 5.0.1 (or BPY_VERSIONS="..."), one venv per version
 # outside the checkout (BPY_VENVS, default ~/.cache/skel-bpy). Not part of `make test` or CI.

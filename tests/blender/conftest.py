@@ -18,6 +18,15 @@ import pytest
 
 ROOT = Path(__file__).resolve().parents[2]
 ADDON = "bl_ext.user_default.skel"
+HERE = Path(__file__).resolve().parent
+
+
+def pytest_collection_modifyitems(config, items):
+    """Every test of this folder is marked `blender` (`make test-fast` leaves them out: the
+    suite builds and installs the extension, about 5 minutes on 2 cores)."""
+    for item in items:
+        if HERE in Path(item.path).resolve().parents:
+            item.add_marker(pytest.mark.blender)
 
 
 @pytest.fixture(scope="session")
