@@ -59,37 +59,53 @@ def core_modules():
         yield path, (parts[0] if parts else "__init__"), package
 
 
+def violations(path: Path, part: str, package: list[str]) -> list[str]:
+    """The imports of one module of part ``part`` that break the layers, one line each."""
+    bad = []
+    shown = path.relative_to(ROOT) if path.is_relative_to(ROOT) else path
+    for line, target in imports(path, package):
+        where = f"{shown}:{line} imports {target}"
+        top = target.split(".")[0]
+        if top in FOREIGN:
+            bad.append(where)
+        elif top == "skel":
+            reached = target.split(".")[1] if "." in target else "__init__"
+            if reached == part:
+                continue
+            if reached not in LAYER:
+                bad.append(f"{where} (no such part)")
+            elif reached == "synth" and part != "synth":
+                bad.append(f"{where} (the library never imports the generators)")
+            elif LAYER[reached] >= LAYER[part]:
+                bad.append(f"{where} (layer {LAYER[part]} -> {LAYER[reached]})")
+        elif target.startswith("<"):
+            bad.append(where)
+    return bad
+
+
 def test_the_library_imports_only_lower_layers_and_never_synth_the_study_or_blender():
     bad = []
     for path, part, package in core_modules():
         assert part in LAYER, f"{path}: part {part!r} has no layer in this test"
-        for line, target in imports(path, package):
-            where = f"{path.relative_to(ROOT)}:{line} imports {target}"
-            top = target.split(".")[0]
-            if top in FOREIGN:
-                bad.append(where)
-            elif top == "skel":
-                reached = target.split(".")[1] if "." in target else "__init__"
-                if reached == part:
-                    continue
-                if reached not in LAYER:
-                    bad.append(f"{where} (no such part)")
-                elif reached == "synth" and part != "synth":
-                    bad.append(f"{where} (the library never imports the generators)")
-                elif LAYER[reached] >= LAYER[part]:
-                    bad.append(f"{where} (layer {LAYER[part]} -> {LAYER[reached]})")
-            elif target.startswith("<"):
-                bad.append(where)
+        bad += violations(path, part, package)
     assert not bad, "imports that break the layers:\n" + "\n".join(bad)
 
 
 def test_the_checker_sees_an_upward_import(tmp_path):
-    # The rule above must be able to fail: an io module importing pipeline is caught.
+    # The rule above must be able to fail: an io module importing pipeline, the generators, a
+    # part that does not exist, bpy or the study is caught; its own part and lower ones are not.
     module = tmp_path / "bad.py"
-    module.write_text("from ..pipeline.chains import read_study\nfrom .npz import x\n")
+    module.write_text("from ..pipeline.chains import read_study\nfrom .npz import x\n"
+                      "from ..geometry import y\nfrom ..synth import z\nfrom ..nowhere import w\n"
+                      "import bpy\nimport skel_study\nimport numpy\n")
     targets = [t for _, t in imports(module, ["io"])]
-    assert targets == ["skel.pipeline.chains", "skel.io.npz"]
-    assert LAYER["pipeline"] > LAYER["io"]
+    assert targets == ["skel.pipeline.chains", "skel.io.npz", "skel.geometry", "skel.synth",
+                       "skel.nowhere", "bpy", "skel_study", "numpy"]
+    found = violations(module, "io", ["io"])
+    assert [entry.split(":")[1].split()[0] for entry in found] == ["1", "4", "5", "6", "7"]
+    assert found[0].endswith("(layer 2 -> 5)")
+    assert found[1].endswith("(the library never imports the generators)")
+    assert found[2].endswith("(no such part)")
 
 
 @pytest.mark.parametrize("folder", ["sample_scenes", "tests", "bench", "skel_addon"])
