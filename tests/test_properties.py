@@ -112,13 +112,15 @@ def test_homogeneous_factorisation_recovers_noise_free_shapes_and_moves_with_the
 
 # -- units ----------------------------------------------------------------------------------------
 
+MM_PER_UNIT = {"mm": 1.0, "cm": 10.0, "dm": 100.0, "m": 1000.0, "in": 25.4}
+
+
 @settings(max_examples=30, deadline=None,
           suppress_health_check=[HealthCheck.function_scoped_fixture])
 @given(seed=seeds, unit=st.sampled_from(["mm", "cm", "dm", "m", "in"]))
 def test_unit_conversion_is_idempotent(tmp_path, seed, unit):
     """A TRC in any unit reads in mm; writing that (mm) and reading again changes nothing."""
     from skel.io import read_markers, write_markers
-    from skel.io.trc import UNITS_TO_MM
     from skel.types import Markers
 
     rng = np.random.default_rng(seed)
@@ -129,7 +131,8 @@ def test_unit_conversion_is_idempotent(tmp_path, seed, unit):
     text = first.read_text().replace("\tmm\t", f"\t{unit}\t", 1)   # same numbers, other unit
     first.write_text(text)
     in_mm = read_markers(first)
-    np.testing.assert_allclose(in_mm.xyz, values * UNITS_TO_MM[unit], rtol=1e-9)
+    # the factors written out here, not the reader's own table: an inch is 25.4 mm exactly
+    np.testing.assert_allclose(in_mm.xyz, values * MM_PER_UNIT[unit], rtol=1e-9)
     again = tmp_path / f"again_{unit}_{seed}.trc"
     write_markers(again, in_mm, overwrite=True)
     once_more = tmp_path / f"once_more_{unit}_{seed}.trc"
