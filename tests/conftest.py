@@ -36,7 +36,8 @@ def data_dir() -> Path:
 # 2.5 times the time on an idle machine). Where a module-scoped fixture is expensive, every test
 # using it is listed, or the fixture's cost would only move to the next test. A test that is a
 # module's only fast check of its main function is kept even at a few seconds: no module is left
-# without a fast test.
+# without a fast test, though `segment_knee` (pipeline/mri.py) and `calibrate_rig` (cameras/
+# calibrate.py) run only in the full suite.
 SLOW = {
     # the study's sections and the demo chain: several fits per K and per scene
     "tests/test_study_video.py::test_k_curves_on_the_standard_sequences_sits_beside_dai": 173,
