@@ -33,19 +33,23 @@ def atomic_path(path, *, overwrite: bool = False):
                         source=path)
     if not path.parent.is_dir():
         raise SkelError(f"folder {path.parent} does not exist", source=path)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.stem}.", suffix=f".tmp{path.suffix}",
-                               dir=path.parent)
-    os.close(fd)
-    tmp = Path(tmp)
-    # mkstemp creates the file 0600; an output should get the permissions of any new file.
-    umask = os.umask(0)
-    os.umask(umask)
-    os.chmod(tmp, 0o666 & ~umask)
+    # Everything after mkstemp is inside the try: a signal raised as an exception (SIGINT,
+    # SIGTERM in the CLI) at any point after the file exists still removes it.
+    name = None
     try:
+        fd, name = tempfile.mkstemp(prefix=f".{path.stem}.", suffix=f".tmp{path.suffix}",
+                                    dir=path.parent)
+        os.close(fd)
+        tmp = Path(name)
+        # mkstemp creates the file 0600; an output should get the permissions of any new file.
+        umask = os.umask(0)
+        os.umask(umask)
+        os.chmod(tmp, 0o666 & ~umask)
         yield tmp
         os.replace(tmp, path)
     finally:
         # On success the file was renamed away; on any failure (KeyboardInterrupt included) the
         # partial file is removed and the old output stays.
-        with contextlib.suppress(FileNotFoundError):
-            tmp.unlink()
+        if name is not None:
+            with contextlib.suppress(FileNotFoundError):
+                os.unlink(name)
