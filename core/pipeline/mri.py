@@ -251,14 +251,6 @@ def segment_knee(subject: Volume, template: Volume, template_labels: Volume, *,
                      thickness_maps=maps, markers_mm=markers_mm, registration=registration)
 
 
-def __getattr__(name):
-    # `interface` moved to skel.mri.cartilage; still reachable here, imported when asked for
-    if name == "interface":
-        from ..mri.cartilage import interface
-        return interface
-    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
-
-
 def _markers(subject: Volume, expected: int | None) -> np.ndarray:
     """Gadolinium marker centres; none is not an error unless some were expected."""
     from ..mri.markers import find_markers

@@ -52,7 +52,7 @@ def surface_distance(a: Mesh, b: Mesh) -> float:
 def true_thickness(labels: Volume, bone: int, cartilage: int) -> float:
     """Mean cartilage thickness of a label map, mm, measured as the pipeline measures it."""
     from skel.mri.surface import mesh_from_mask
-    from skel.pipeline.mri import interface
+    from skel.mri.cartilage import interface
 
     data = np.asarray(labels.data)
     mesh = mesh_from_mask(data == bone, labels.affine)
