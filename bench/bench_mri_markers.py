@@ -3,7 +3,7 @@
 Accuracy: `find_markers` (n = 8) on `knee_phantom` at the paper's protocol (256 x 160 x 128,
 0.625 x 0.75 x 1.3 mm) for seeds 0-2 of the subject and the template and three cartilage SNRs
 (50, 25, 10; 25 is the default, of the order of a 1.5 T knee SPGR), bias +-20 %; error = distance
-of each true centre to the found one nearest it. Target (every centre within 0.3 mm.
+of each true centre to the found one nearest it. Target: every centre within 0.3 mm.
 No parameter of the detector is set from these scans: its scales come from the diameter range
 (4-15 mm) and its thresholds from the half level and the noise (see skel.mri.markers).
 
