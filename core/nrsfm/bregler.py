@@ -16,11 +16,10 @@ from scipy.optimize import least_squares
 from scipy.spatial.transform import Rotation
 
 from ..errors import SkelError
-from ..geometry import nearest_rotation, skew
+from ..geometry import left_jacobian, nearest_rotation, skew
 from ..types import Shapes
 from .common import (Reconstruction, basis_from_points, centre, check_tracks, complete_rotation,
                      low_rank, project, residual_rms)
-from .homogeneous_refine import left_jacobian
 
 #: Gauss-Newton steps on the rotations per alternation.
 ROTATION_STEPS = 2

@@ -12,11 +12,6 @@ from ..errors import SkelError
 from ..geometry import fit_rigid, invert_transform, nearest_rotation, transform_points
 
 
-def nearest_rotations(A: np.ndarray) -> np.ndarray:
-    """`skel.geometry.nearest_rotation` of each matrix of a stack (n, 3, 3)."""
-    return np.stack([nearest_rotation(a) for a in A])
-
-
 def shapes(coeffs_rest: np.ndarray, basis: np.ndarray) -> np.ndarray:
     """Object-frame shapes (N, P, 3) from l_2..l_K (N, K-1) and the basis (K, P, 3)."""
     return basis[0][None] + np.einsum("nk,kpj->npj", coeffs_rest, basis[1:])
@@ -184,7 +179,7 @@ def factor_init(W, k: int):
     if np.median(np.linalg.det(R0)) < 0:
         G1[:, 0] *= -1.0
         R0 = q @ G1
-    R0 = nearest_rotations(R0)
+    R0 = nearest_rotation(R0)
 
     # (b) all K rotation blocks: R^T q N = lambda I_3.
     C = np.swapaxes(R0, 1, 2) @ q                                # (n, 3, r)
@@ -222,7 +217,7 @@ def factor_init(W, k: int):
     sign[sign == 0] = 1.0
     Rt *= sign[:, None, None]
     lam *= sign[:, None]
-    R = nearest_rotations(Rt)
+    R = nearest_rotation(Rt)
     t = Q[:, :, 3]
     Bj = np.stack([B[c] for c in cols])                          # (k, 3, p)
 

@@ -11,8 +11,7 @@ import scipy.sparse as sp
 from scipy.optimize import least_squares
 from scipy.spatial.transform import Rotation
 
-from ..geometry import skew
-from .homogeneous_init import nearest_rotations
+from ..geometry import left_jacobian, nearest_rotation, skew
 
 #: Weight of the rotation-free-modes rows (one 3-row block per frame, in mm: the deformation's
 #: net rotation about the mean shape, divided by its size). 10 makes the condition hard in
@@ -29,20 +28,6 @@ MEAN_COEFFICIENT_WEIGHT = 100.0
 #: 53 s; capped at 200 it took 12 s and ended at the same 100-evaluation cap within 5% of the
 #: same residual.
 LSMR_MAXITER = 200
-
-
-def left_jacobian(omega: np.ndarray) -> np.ndarray:
-    """SO(3) left Jacobian: exp([w + d]x) ~ exp([J_l(w) d]x) exp([w]x) for small d."""
-    theta2 = np.einsum("ni,ni->n", omega, omega)
-    theta = np.sqrt(theta2)
-    small = theta < 1e-4
-    safe = np.where(small, 1.0, theta)
-    a = np.where(small, 0.5 - theta2 / 24.0, (1.0 - np.cos(safe)) / safe**2)
-    b = np.where(small, 1.0 / 6.0 - theta2 / 120.0, (safe - np.sin(safe)) / safe**3)
-    W = skew(omega)
-    return np.eye(3) + a[:, None, None] * W + b[:, None, None] * (W @ W)
-
-
 
 
 def remove_mode_rotation(R, t, l, B):
@@ -205,5 +190,5 @@ def refine(X, vis, R, t, l, B, *, rotation_free_modes: bool, max_iter: int):
                         ftol=1e-8, xtol=1e-10, gtol=1e-10,
                         tr_options={"atol": 1e-12, "btol": 1e-12, "maxiter": LSMR_MAXITER})
     omega, t, l, B = problem.unpack(sol.x)
-    R = nearest_rotations(problem.rotations(omega))
+    R = nearest_rotation(problem.rotations(omega))
     return R, t, l, B, int(sol.nfev), str(sol.message), bool(sol.status > 0)
