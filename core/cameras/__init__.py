@@ -1,1 +1,1 @@
-"""Calibrated cameras (issue J): rig files, calibration, triangulation, correspondence."""
+"""Calibrated cameras: the camera model and rig, calibration, triangulation, correspondence."""
