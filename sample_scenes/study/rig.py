@@ -1,4 +1,4 @@
-"""Table 4 end to end on rendered video (issue J, item 4): the shoe and a checkerboard rendered
+"""Table 4 end to end on rendered video: the shoe and a checkerboard rendered
 by Blender from a rig of calibrated cameras (`skel.synth.rig_video`, `skel_addon.rig_render`),
 then every step a lab would run on its own footage:
 
