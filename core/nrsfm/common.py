@@ -18,7 +18,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from ..errors import SkelError
-from ..geometry import skew  # noqa: F401  (re-exported: the one copy lives in geometry)
+from ..io.tracks import tracks_arrays
 from ..types import Shapes
 
 
@@ -83,32 +83,8 @@ def check_tracks(uv, visible=None, *, k: int | None = None, name: str = "uv"):
     ``uv`` may be (F, P, 2) for one camera. Without ``visible``, every entry must be finite (a
     NaN without a mask is refused, so that a bad export is not mistaken for occlusion).
     """
-    uv = np.asarray(uv, dtype=float)
-    if uv.ndim == 3:
-        uv = uv[None]
-    if uv.ndim != 4 or uv.shape[-1] != 2:
-        raise SkelError(f"expected image positions of shape (C, F, P, 2) or (F, P, 2), got "
-                        f"{uv.shape}", field=name)
+    uv, visible = tracks_arrays(uv, visible, name=name)
     n_cameras, n_frames, n_points = uv.shape[:3]
-    if visible is None:
-        if not np.isfinite(uv).all():
-            raise SkelError("found NaN or infinite positions but no 'visible' mask: give the "
-                            "mask, or remove the points", field=name)
-        visible = np.ones(uv.shape[:3], dtype=bool)
-    else:
-        visible = np.asarray(visible)
-        if visible.ndim == 2:
-            visible = visible[None]
-        if visible.shape != uv.shape[:3]:
-            raise SkelError(f"expected a mask of shape {uv.shape[:3]}, got {visible.shape}",
-                            field="visible")
-        if visible.dtype != bool:
-            if not np.isin(visible, (0, 1)).all():
-                raise SkelError("expected a boolean mask (or 0/1)", field="visible")
-            visible = visible.astype(bool)
-        if not np.isfinite(uv[visible]).all():
-            raise SkelError("found NaN or infinite positions at entries marked visible",
-                            field=name)
     if n_frames < 2:
         raise SkelError(f"expected at least 2 frames, got {n_frames}", field=name)
     if n_points < 3:
@@ -247,6 +223,6 @@ def basis_from_points(points: np.ndarray, k: int):
 
 
 __all__ = ["Reconstruction", "project", "residual_rms", "check_tracks", "to_matrix",
-           "from_matrix", "low_rank", "impute", "centre", "skew", "complete_rotation",
+           "from_matrix", "low_rank", "impute", "centre", "complete_rotation",
            "scaled_orthographic",
            "basis_from_points"]
