@@ -243,7 +243,7 @@ def real_dess(out, *, data_root, progress=None) -> dict:
     if not abs(volume / PYKNEER["volume_mm3"] - 1) < 0.2:
         text += (" That is a failure, not a disagreement between tools: look at the contours, "
                  "where they leave the cartilage the template was misplaced. Two causes are "
-                 "known (README, Limitations): real water-excitation DESS has dark marrow and "
+                 "known (docs/limitations.md): real water-excitation DESS has dark marrow and "
                  "bright muscle, unlike the template's contrast, and this knee is more flexed "
                  "than the template, so one affine map cannot align femur and tibia together.")
     return section("mri_dess", title, text, tables=[
