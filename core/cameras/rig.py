@@ -144,20 +144,9 @@ def write_rig(path, cameras, *, overwrite: bool = False, metadata: dict | None =
 
 
 def read_rig(path, *, translation_unit: str | None = None) -> list[Camera]:
-    """Read a Pose2Sim / FreeMoCap / Anipose camera TOML file (`skel.io.rig.read_rig`).
-
-    Parameters
-    ----------
-    path : str or os.PathLike
-    translation_unit : {"m", "mm"}, optional
-        The unit of ``translation`` in the file; default: ``[metadata] translation_unit`` if
-        present, else metres (Pose2Sim).
-
-    Returns
-    -------
-    list of Camera
-        In file order, translations in mm.
-    """
+    """The cameras of a Pose2Sim / FreeMoCap / Anipose camera TOML file, in file order,
+    translations in mm (`skel.io.rig.read_rig` reads the file and says what ``translation_unit``
+    means)."""
     cameras = []
     for key, fields in rig_io.read_rig(path, translation_unit=translation_unit):
         try:

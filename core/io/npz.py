@@ -87,6 +87,17 @@ def write_arrays(path, arrays: dict, *, overwrite: bool = False) -> None:
             np.savez(f, **arrays)
 
 
+def known_extras(path, extra: dict | None, allowed: dict, kind: str) -> dict:
+    """``extra`` as a dict, refused if it names an array that ``kind`` files do not document
+    (``allowed``: name -> description)."""
+    extra = dict(extra or {})
+    unknown = sorted(set(extra) - set(allowed))
+    if unknown:
+        raise SkelError(f"unknown {kind} arrays {unknown}; expected some of {list(allowed)}",
+                        source=path, field="extra")
+    return extra
+
+
 def load_arrays(path: Path) -> dict[str, np.ndarray]:
     """Every array of an ``.npz`` archive, never unpickling; a damaged or foreign file, or one
     holding object arrays, is a SkelError naming the file."""

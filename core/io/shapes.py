@@ -10,7 +10,7 @@ import numpy as np
 
 from ..errors import SkelError
 from ..types import Shapes
-from .npz import load_arrays, read_npz, write_arrays
+from .npz import known_extras, load_arrays, read_npz, write_arrays
 
 #: Arrays a writer may add to the model (points, basis, coeffs, method, k) and who writes them.
 EXTRAS = {
@@ -31,11 +31,7 @@ def write_shapes(path, shapes: Shapes, *, method: str, extra: dict | None = None
     """Write SHAPES.npz: ``points`` (F, P, 3), ``basis`` (K, P, 3), ``coeffs`` (F, K),
     ``method``, ``k``, and the arrays of ``extra`` (keys from `EXTRAS`), through a temporary
     file."""
-    extra = dict(extra or {})
-    unknown = sorted(set(extra) - set(EXTRAS))
-    if unknown:
-        raise SkelError(f"unknown SHAPES.npz arrays {unknown}; expected some of {list(EXTRAS)}",
-                        source=path, field="extra")
+    extra = known_extras(path, extra, EXTRAS, "SHAPES.npz")
     arrays = {"points": shapes.points, "basis": shapes.basis, "coeffs": shapes.coeffs,
               "method": np.array(method), "k": np.array(shapes.k)}
     arrays.update(extra)

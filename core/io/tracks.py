@@ -9,7 +9,7 @@ import numpy as np
 
 from ..errors import SkelError
 from ..types import Tracks
-from .npz import load_arrays, read_npz, write_arrays
+from .npz import known_extras, load_arrays, read_npz, write_arrays
 
 #: Arrays a writer may add to ``uv`` and ``visible``, and who writes them.
 EXTRAS = {
@@ -81,11 +81,7 @@ def write_tracks(path, uv, visible, *, extra: dict | None = None,
     """Write TRACKS.npz: ``uv`` (C, F, P, 2) pixels (any values where unseen: `skel track`
     writes its low-rank model's there), ``visible`` (C, F, P) and the arrays of ``extra``
     (keys from `EXTRAS`), through a temporary file."""
-    extra = dict(extra or {})
-    unknown = sorted(set(extra) - set(EXTRAS))
-    if unknown:
-        raise SkelError(f"unknown TRACKS.npz arrays {unknown}; expected some of {list(EXTRAS)}",
-                        source=path, field="extra")
+    extra = known_extras(path, extra, EXTRAS, "TRACKS.npz")
     write_arrays(path, {"uv": uv, "visible": visible, **extra}, overwrite=overwrite)
 
 
