@@ -87,6 +87,40 @@ def _correct(args) -> int:
     return 0
 
 
+def _chain(args) -> int:
+    from .mocap.correspond import parse_marker_map
+    from .pipeline.chains import build_from_files, parse_methods, write_study
+    from .pipeline.correct import parse_segments
+
+    segments = parse_segments(args.segment)
+    methods = parse_methods(args.methods)
+    _refuse_existing(args.out, args.overwrite)       # before the work, not after it
+    options = {"form": args.form, "order": args.order, "basis": args.basis}
+    with _Bar(lambda what: f"chain: {what}") as progress:
+        study, report = build_from_files(
+            args.trial, args.mri, segments, reference=args.reference, methods=methods,
+            landmarks=args.landmarks, marker_map=parse_marker_map(args.marker_map),
+            side=args.side, progress=progress, **options)
+    write_study(args.out, study, overwrite=args.overwrite)
+    for seg, found in report.items():
+        pairs = ", ".join(f"{mri}={mocap}" for mocap, mri in found["pairs"].items())
+        left = f"; not in the scan: {', '.join(found['unmatched'])}" if found["unmatched"] \
+            else ""
+        print(f"{seg} ({found['bone']}): {pairs}; registration RMS {found['rms_mm']:.2f} mm"
+              f"{left}\n  frame: {found['frame']}")
+    for method, knee in study.knee.items():
+        import numpy as np
+
+        flexion = knee["flexion_deg"]
+        seen = np.isfinite(flexion)
+        span = f"{np.min(flexion[seen]):.1f} to {np.max(flexion[seen]):.1f} deg" if seen.any() \
+            else "no frame"
+        print(f"{method}: knee flexion {span}")
+    print(f"wrote {args.out}: {len(study.time)} frames, segments {', '.join(study.segments)}, "
+          f"methods {', '.join(study.methods)}")
+    return 0
+
+
 def _calibrate(args) -> int:
     from .pipeline.cameras import calibrate_sources, write_calibration
 
@@ -362,6 +396,43 @@ def build_parser() -> argparse.ArgumentParser:
                       help="output file (.npz or .csv); repeat for both")
     corr.add_argument("--overwrite", action="store_true", help="replace existing outputs")
     corr.set_defaults(func=_correct)
+
+    chain = commands.add_parser(
+        "chain", help="Table 1 chains of a trial and a knee MRI (CHAINS.npz for Blender)",
+        description="Join a skin-marker trial to what `skel mri` found for the same subject: "
+                    "each MRI marker matched to its skin marker (the cluster's constellation in "
+                    "the reference posture, by a rigid fit over the possible pairings), the "
+                    "femur's and tibia's anatomical frames from their meshes (or LANDMARKS.csv)"
+                    ", and the five links of Table 1 (MRI global -> MRI anatomical -> MRI "
+                    "markers -> mocap markers -> mocap global) for every correction method, "
+                    "with the knee angles (Grood & Suntay). Writes CHAINS.npz for the add-on's "
+                    "Import Chains and `skel render`.")
+    chain.add_argument("trial", type=Path, metavar="TRIAL", help="C3D or TRC trial")
+    chain.add_argument("--mri", type=Path, required=True, metavar="DIR",
+                       help="the output folder of `skel mri` (markers.csv, femur.ply, ...)")
+    chain.add_argument("--segment", action="append", required=True, metavar="NAME=M1,M2,...",
+                       help="thigh (or femur) and shank (or tibia) with their markers")
+    chain.add_argument("--reference", type=int, default=0, metavar="FRAME",
+                       help="frame of the trial in the scan's posture (default 0)")
+    chain.add_argument("--methods", default="rigid,pct,interval,factor,global",
+                       metavar="M1,M2,...",
+                       help="correction methods (default: rigid,pct,interval,factor,global)")
+    chain.add_argument("--landmarks", type=Path, default=None, metavar="LANDMARKS.csv",
+                       help="named points name,x,y,z (scanner frame, mm): medial_epicondyle, "
+                            "lateral_epicondyle, hip_centre, medial_condyle, lateral_condyle, "
+                            "medial_malleolus, lateral_malleolus; override the mesh frames")
+    chain.add_argument("--marker-map", action="append", metavar="MRI1=M1,...",
+                       help="which MRI marker is which skin marker, instead of finding it")
+    chain.add_argument("--side", default="right", choices=["right", "left"])
+    chain.add_argument("--form", default="harmonic", choices=["harmonic", "poly"],
+                       help="functional form of the interval deformation")
+    chain.add_argument("--order", type=int, default=2,
+                       help="harmonics or polynomial order of the interval deformation")
+    chain.add_argument("--basis", type=int, default=2, metavar="K",
+                       help="number of basis shapes of the factorisation")
+    chain.add_argument("--out", type=Path, required=True, metavar="CHAINS.npz")
+    chain.add_argument("--overwrite", action="store_true", help="replace an existing output")
+    chain.set_defaults(func=_chain)
 
     render = commands.add_parser(
         "render", help="a headless MP4 of a chain study or a reconstruction (Blender)",

@@ -519,6 +519,9 @@ class ChainStudy:
     meshes: dict            # segment -> list of Mesh (MR global, mm)
     truth: dict = field(default_factory=dict)   # segment -> (N, 4, 4) T_mocapglobal_mrglobal
     fixed: str = ""
+    # method -> Grood & Suntay knee angles (deg) and translations (mm), (N,) each, keyed like
+    # `skel.mocap.kinematics.KneeAngles.as_dict`, of the MRI anatomical frames in the lab
+    knee: dict = field(default_factory=dict)
 
     @property
     def methods(self) -> tuple[str, ...]:

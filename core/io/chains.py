@@ -25,6 +25,9 @@ def write_study(path, study: ChainStudy, *, overwrite: bool = False) -> None:
         for segment, chain in chains.items():
             for k, (_, poses) in enumerate(chain.links):
                 arrays[f"link/{method}/{segment}/{k}"] = poses.matrix
+    for method, angles in study.knee.items():
+        for key, values in angles.items():
+            arrays[f"knee/{method}/{key}"] = np.asarray(values, dtype=float)
     for segment, T in study.truth.items():
         arrays[f"truth/{segment}"] = np.asarray(T)
     for segment, meshes in study.meshes.items():
@@ -73,8 +76,13 @@ def read_study(path) -> ChainStudy:
                                             name=str(arrays[f"mesh/{segment}/{i}/name"])))
                 i += 1
         truth = {s: arrays[f"truth/{s}"] for s in segments if f"truth/{s}" in arrays}
+        knee = {}
+        for key in arrays:
+            if key.startswith("knee/"):
+                _, method, name = key.split("/", 2)
+                knee.setdefault(method, {})[name] = arrays[key]
         return ChainStudy(str(arrays["name"]), time, chains, meshes, truth,
-                          str(arrays["fixed"]))
+                          str(arrays["fixed"]), knee)
     except KeyError as exc:
         raise SkelError(f"entry {exc.args[0]!r} is missing", source=path) from None
     except SkelError as exc:

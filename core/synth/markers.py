@@ -251,7 +251,9 @@ def _jiggle(rng, time, heel_strikes, local, angle, side_sign, peak_mm):
 
 def _build(*, kind, seed, rng, time, side, hip_position, hip_angles, knee, flex_norm,
            activation, heel_strikes, artefact_mm, shank_artefact_mm, jiggle_mm,
-           shank_jiggle_mm, noise_mm, markers_per_segment, common_fraction, extra):
+           shank_jiggle_mm, noise_mm, markers_per_segment, common_fraction, extra,
+           local=None):
+    given = local                 # the markers' bone-frame positions, if the caller sets them
     s = _side_sign(side)
     for value, name in ((artefact_mm, "artefact_mm"), (jiggle_mm, "jiggle_mm"),
                         (noise_mm, "noise_mm")):
@@ -285,8 +287,12 @@ def _build(*, kind, seed, rng, time, side, hip_position, hip_angles, knee, flex_
     }
     names, segments, local, artefact, observed, clean = [], {}, {}, {}, [], []
     for segment, spec in layout.items():
-        points, angle = _cluster_on_cylinder(rng, markers_per_segment, spec["radius"],
-                                             spec["y_range"], s)
+        if given is not None:
+            points = np.asarray(given[segment], dtype=float).reshape(-1, 3)
+            angle = np.arctan2(s * points[:, 2], points[:, 0])
+        else:
+            points, angle = _cluster_on_cylinder(rng, markers_per_segment, spec["radius"],
+                                                 spec["y_range"], s)
         # The knee end of each cluster moves most: distal thigh markers, proximal shank ones.
         along = -points[:, 1] / spec["length"]
         closeness = along if segment == "thigh" else 1.0 - along
@@ -295,7 +301,7 @@ def _build(*, kind, seed, rng, time, side, hip_position, hip_angles, knee, flex_
         jig = _jiggle(rng, time, heel_strikes, points, angle, s, spec["jiggle"])
         clean.append(transform_points(spec["T"], np.broadcast_to(points, (n,) + points.shape)))
         observed.append(transform_points(spec["T"], points[None] + sysd + jig))
-        seg_names = tuple(f"{segment}_{i + 1}" for i in range(markers_per_segment))
+        seg_names = tuple(f"{segment}_{i + 1}" for i in range(len(points)))
         names += seg_names
         segments[segment] = seg_names
         local[segment] = points
@@ -333,7 +339,7 @@ def knee_flexion(*, seed: int = 0, duration_s: float = 4.0, rate_hz: float = 100
                  artefact_mm: float = 0.0, noise_mm: float = 0.0,
                  markers_per_segment: int = 8, side: str = "right",
                  shank_artefact_mm: float | None = None, common_fraction: float = 0.4,
-                 hip_flexion_deg: float = 10.0) -> SyntheticTrial:
+                 hip_flexion_deg: float = 10.0, local: dict | None = None) -> SyntheticTrial:
     """A standing knee flexion-extension with thigh and shank marker clusters.
 
     The knee flexes as ``max/2 (1 - cos 2 pi c t / T)``, with a little hip flexion, and tibial
@@ -364,6 +370,9 @@ def knee_flexion(*, seed: int = 0, duration_s: float = 4.0, rate_hz: float = 100
         Share of the common-mode (whole-cluster) part in the systematic artefact, 0 to 1.
     hip_flexion_deg : float
         Amplitude of the hip flexion that goes with the knee motion.
+    local : dict of str to (M, 3), optional
+        The markers of each segment in its bone frame (mm) instead of a random cluster (e.g.
+        where a scan's gadolinium markers sit); ``markers_per_segment`` is then ignored.
     """
     if not (duration_s > 0 and rate_hz > 0):
         raise SkelError(f"expected positive duration and rate, got {duration_s} s and "
@@ -389,7 +398,7 @@ def knee_flexion(*, seed: int = 0, duration_s: float = 4.0, rate_hz: float = 100
                   activation=activation, heel_strikes=(), artefact_mm=artefact_mm,
                   shank_artefact_mm=shank_artefact_mm, jiggle_mm=0.0, shank_jiggle_mm=0.0,
                   noise_mm=noise_mm, markers_per_segment=markers_per_segment,
-                  common_fraction=common_fraction,
+                  common_fraction=common_fraction, local=local,
                   extra=dict(duration_s=float(duration_s), rate_hz=float(rate_hz),
                              cycles=float(cycles), max_flexion_deg=float(max_flexion_deg)))
 

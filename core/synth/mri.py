@@ -471,6 +471,36 @@ def _marker_centres_knee(a, n: int, rng) -> np.ndarray:
     return np.array(out).reshape(n, 3)
 
 
+def _distinct_moments(points, fraction: float = 0.1) -> bool:
+    p = np.asarray(points) - np.mean(points, axis=0)
+    moments = np.linalg.eigvalsh(p.T @ p)
+    return bool(np.min(np.diff(moments)) >= fraction * moments[-1])
+
+
+def _marker_centres_random(a, n: int, rng) -> np.ndarray:
+    """``n`` markers as a lab places a cluster: the thigh's half (first) at random heights 35-65
+    mm above the joint line, the shank's below, at random angles -80 to 80 deg off anterior;
+    no two closer than 20 mm, and principal moments at least 10% of the largest apart (the
+    point cluster technique needs them distinct). Asymmetric, so that each constellation has
+    one rigid match."""
+    ex, ey = a["skin_semi"]
+    out = []
+    for segment, count in ((1.0, (n + 1) // 2), (-1.0, n // 2)):
+        placed, tries = [], 0
+        while len(placed) < count or (count >= 3 and not _distinct_moments(placed)):
+            tries += 1
+            if len(placed) == count or tries > 200:        # start again: unusable or jammed
+                placed, tries = [], 0
+            theta, z = np.radians(rng.uniform(-80.0, 80.0)), segment * rng.uniform(35.0, 65.0)
+            skin = np.array([ex * np.sin(theta), a["skin_y"] + ey * np.cos(theta), z])
+            normal = np.array([np.sin(theta) / ex, np.cos(theta) / ey, 0.0])
+            centre = skin + (MARKER_RADIUS_MM + HOUSING_MM) * normal / np.linalg.norm(normal)
+            if all(np.linalg.norm(centre - p) >= 20.0 for p in placed):
+                placed.append(centre)
+        out += placed
+    return np.array(out).reshape(n, 3)
+
+
 def _protocol_grid(scale: float) -> tuple[tuple[int, int, int], np.ndarray]:
     """Shape and affine: i superior (readout), j anterior, k right (sagittal slices); the centre
     of the field of view at the world origin."""
@@ -528,8 +558,8 @@ def _paint_markers(image, affine, centres_mm, contrast, supersample: int = 4) ->
 
 
 def knee_phantom(*, seed: int = 0, variant: str = "subject", scale: float = 1.0,
-                 markers: int = 8, snr: float = 25.0, bias: float = 0.2,
-                 psf_mm: float | None = None) -> KneePhantom:
+                 markers: int = 8, marker_layout: str = "rows", snr: float = 25.0,
+                 bias: float = 0.2, psf_mm: float | None = None) -> KneePhantom:
     """A synthetic knee MRI in the paper's protocol, with its labels and marker centres.
 
     Anatomy (knee frame, extended knee): femur = two condyle ellipsoids smoothly joined to a
@@ -557,6 +587,10 @@ def knee_phantom(*, seed: int = 0, variant: str = "subject", scale: float = 1.0,
         same field of view (0.5 gives a fast, coarse phantom).
     markers : int
         Number of gadolinium markers, 0-16.
+    marker_layout : {"rows", "random"}
+        "rows": two rows on each side of the joint, spread evenly over the front (the thigh's
+        mirror the shank's); "random": a lab's clusters, random and asymmetric (the first half
+        on the thigh).
     snr, bias, psf_mm
         As in `dess_from_labels`; ``snr`` is the cartilage's.
 
@@ -570,6 +604,9 @@ def knee_phantom(*, seed: int = 0, variant: str = "subject", scale: float = 1.0,
         raise SkelError(f"expected a grid scale in [0.1, 2], got {scale}", field="scale")
     if not (isinstance(markers, (int, np.integer)) and 0 <= markers <= 16):
         raise SkelError(f"expected 0-16 markers, got {markers!r}", field="markers")
+    if marker_layout not in ("rows", "random"):
+        raise SkelError(f"expected 'rows' or 'random', got {marker_layout!r}",
+                        field="marker_layout")
     _check_noise(snr, bias, psf_mm)
     rng = np.random.default_rng(seed)
     a = _anatomy(variant, rng)
@@ -609,7 +646,8 @@ def knee_phantom(*, seed: int = 0, variant: str = "subject", scale: float = 1.0,
         _paint(image, _ramp(d + CORTEX_MM, width), c["marrow"])
         labels[d < 0] = code
     del p, d_fem, d_tib, d_pat, regions
-    centres_knee = _marker_centres_knee(a, int(markers), rng)
+    place = _marker_centres_knee if marker_layout == "rows" else _marker_centres_random
+    centres_knee = place(a, int(markers), rng)
     markers_mm = centres_knee @ T_world_knee[:3, :3].T + T_world_knee[:3, 3]
     _paint_markers(image, affine, markers_mm, c)
     image = _acquire(image, spacing, snr=snr, bias=bias, psf_mm=psf_mm,

@@ -97,6 +97,81 @@ def write_sample_data(folder, *, overwrite: bool = False) -> dict[str, Path]:
 
 # -- the knee flexion sample study (Figure 3) ---------------------------------------------------------
 
+def bones_in_scanner(phantom) -> dict[str, np.ndarray]:
+    """``T_mrglobal_true`` of the thigh and shank bone frames (`skel.synth.markers`) in a knee
+    phantom's scanner: both bones turn about the femoral condyles' centre, knee extended."""
+    from .markers import THIGH_LENGTH_MM
+
+    a = phantom.params["anatomy"]
+    T_mrglobal_knee = np.asarray(phantom.params["T_world_knee"], dtype=float)
+    # The condyles' centre in the knee frame: the thigh's knee point and the shank origin.
+    cz = a["thickness"][0] + 0.3 + a["condyle_semi"][2]
+    centre = np.array([0.0, a["condyle_y"], cz])
+    T_knee_shank = make_transform(_R_KNEE_ISB, centre)
+    T_knee_thigh = make_transform(_R_KNEE_ISB, centre - _R_KNEE_ISB @ [0.0, -THIGH_LENGTH_MM,
+                                                                         0.0])
+    return {"thigh": T_mrglobal_knee @ T_knee_thigh, "shank": T_mrglobal_knee @ T_knee_shank}
+
+
+# What `write_knee_sample` writes, relative to its folder.
+KNEE_SAMPLE = {"subject": "subject.nii.gz", "template": "template.nii.gz",
+               "template_labels": "template_labels.nii.gz", "trial": "trial.c3d",
+               "truth": "truth.npz"}
+# The segments of the knee sample's trial, as `skel chain --segment` takes them.
+KNEE_SAMPLE_SEGMENTS = {"thigh": [f"RTHI{i}" for i in range(1, 9)],
+                        "shank": [f"RTIB{i}" for i in range(1, 9)]}
+
+
+def write_knee_sample(folder, *, seed: int = 0, scale: float = 0.5, rate_hz: float = 30.0,
+                      duration_s: float = 4.0, max_flexion_deg: float = 60.0,
+                      artefact_mm: float = 15.0, noise_mm: float = 0.3,
+                      overwrite: bool = False) -> dict[str, Path]:
+    """A subject's own files, as `skel mri` and `skel chain` take them (`KNEE_SAMPLE`).
+
+    The subject's knee MRI (NIfTI) with 16 gadolinium markers placed as a lab's clusters (8 on
+    the thigh, 8 on the shank, `knee_phantom(marker_layout="random")`), a template scan of
+    another knee with its labels, and a knee flexion trial (C3D) whose thigh and shank
+    markers are those same markers on the bones (the reference posture, frame 0, is the scan's
+    extended knee), named RTHI1-8 and RTIB1-8 and stored in a shuffled order. ``truth.npz``
+    (for tests and benches only) holds ``T_mocapglobal_mrglobal/<segment>`` (N, 4, 4).
+    """
+    from ..io import write_markers, write_volume
+    from ..io.npz import write_arrays
+    from ..types import Markers
+    from .markers import knee_flexion
+    from .mri import knee_phantom
+
+    folder = Path(folder)
+    paths = {role: folder / name for role, name in KNEE_SAMPLE.items()}
+    if not overwrite and all(p.is_file() for p in paths.values()):
+        return paths
+    folder.mkdir(parents=True, exist_ok=True)
+    subject = knee_phantom(seed=seed, variant="subject", scale=scale, markers=16,
+                           marker_layout="random")
+    template = knee_phantom(seed=seed + 1, variant="template", scale=scale)
+    T_mrglobal_true = bones_in_scanner(subject)
+    local = {seg: transform_points(invert_transform(T_mrglobal_true[seg]), part)
+             for seg, part in (("thigh", subject.markers_mm[:8]),
+                               ("shank", subject.markers_mm[8:]))}
+    trial = knee_flexion(seed=seed, duration_s=duration_s, rate_hz=rate_hz,
+                         max_flexion_deg=max_flexion_deg, artefact_mm=artefact_mm,
+                         noise_mm=noise_mm, local=local)
+    rename = {f"{seg}_{i + 1}": name for seg, names in KNEE_SAMPLE_SEGMENTS.items()
+              for i, name in enumerate(names)}
+    order = np.random.default_rng(seed + 100).permutation(len(trial.markers.names))
+    names = [rename[trial.markers.names[i]] for i in order]
+    markers = Markers(names, trial.markers.time, trial.markers.xyz[:, order])
+    write_volume(paths["subject"], subject.volume, overwrite=True)
+    write_volume(paths["template"], template.volume, overwrite=True)
+    write_volume(paths["template_labels"], template.labels, overwrite=True)
+    write_markers(paths["trial"], markers, overwrite=True)
+    truth = {f"T_mocapglobal_mrglobal/{seg}":
+             getattr(trial, f"T_world_{seg}").matrix @ invert_transform(T_mrglobal_true[seg])
+             for seg in ("thigh", "shank")}
+    write_arrays(paths["truth"], {"skel_truth": np.array(1), **truth}, overwrite=True)
+    return paths
+
+
 # The knee frame of skel.synth.mri (x right, y anterior, z proximal) -> ISB (x anterior,
 # y proximal, z right): R_knee_isb, columns are the ISB axes in knee coordinates.
 _R_KNEE_ISB = np.array([[0.0, 0.0, 1.0], [1.0, 0.0, 0.0], [0.0, 1.0, 0.0]])
@@ -145,16 +220,7 @@ def knee_flexion_steps(*, seed: int = 0, duration_s: float = 4.0, rate_hz: float
                          noise_mm=noise_mm)
     yield "knee MRI phantom", 1, total
     phantom = knee_phantom(seed=seed, scale=mri_scale, markers=0)
-    a = phantom.params["anatomy"]
-    T_mrglobal_knee = np.asarray(phantom.params["T_world_knee"], dtype=float)
-    # The condyles' centre in the knee frame: the thigh's knee point and the shank origin.
-    cz = a["thickness"][0] + 0.3 + a["condyle_semi"][2]
-    centre = np.array([0.0, a["condyle_y"], cz])
-    T_knee_shank = make_transform(_R_KNEE_ISB, centre)
-    T_knee_thigh = make_transform(_R_KNEE_ISB, centre - _R_KNEE_ISB @ [0.0, -THIGH_LENGTH_MM,
-                                                                         0.0])
-    T_mrglobal_true = {"thigh": T_mrglobal_knee @ T_knee_thigh,
-                       "shank": T_mrglobal_knee @ T_knee_shank}
+    T_mrglobal_true = bones_in_scanner(phantom)
 
     def in_mri(segment, points):
         return transform_points(T_mrglobal_true[segment], np.asarray(points, dtype=float))
@@ -206,5 +272,6 @@ def sample_reconstruction(name: str, *, frames: int = 120, seed: int = 0,
     return estimate, truth, float(shape_error(result.shapes.points, truth.points))
 
 
-__all__ = ["sample_files", "write_sample_data", "knee_flexion_steps", "knee_flexion_study",
+__all__ = ["sample_files", "write_sample_data", "write_knee_sample", "KNEE_SAMPLE",
+           "KNEE_SAMPLE_SEGMENTS", "bones_in_scanner", "knee_flexion_steps", "knee_flexion_study",
            "sample_reconstruction", "SAMPLE_DATA", "SAMPLE_NRSFM"]

@@ -1,0 +1,239 @@
+"""Which MRI marker is which skin marker: a segment's cluster matched to the MRI's markers.
+
+`skel mri` finds the gadolinium marker centres of a scan and numbers them (MRI1, MRI2, ...) in
+no particular order; the trial names its markers as the lab did. `match_cluster` finds the
+rigid motion that carries the cluster in the reference posture onto a subset of the MRI
+markers, and with it the assignment, by hypothesis and test:
+
+1. every triangle of three cluster markers against every ordered triple of MRI markers whose
+   side lengths agree within `GATE_MM` (distances are what a rigid motion keeps);
+2. the rigid fit of each such triangle; the cluster moved by it; each cluster marker paired with
+   an MRI marker within `GATE_MM` by an optimal assignment (scipy's ``linear_sum_assignment``);
+3. the fit refined on all pairs, twice; the assignments ranked by the number of pairs, then by
+   the RMS residual.
+
+Every permutation that a rigid fit could explain is reached from one of its triangles, so the
+search is exhaustive where it matters, at O(M_cluster^3 M_mri^3) distance tests.
+
+It refuses (`SkelError` naming the candidates and their residuals) when
+
+* the best RMS exceeds `MAX_RMS_MM`: skin markers on a segment move over the bone by a few mm
+  between a supine scan and a standing reference posture, and marker centres are located to
+  about 1 mm in each modality, so a best fit worse than 8 mm means the constellation is not the
+  same one (wrong segment, wrong trial, or markers moved between the sessions);
+* another assignment with as many pairs fits nearly as well: RMS below
+  ``AMBIGUITY_RATIO * best + AMBIGUITY_MM``. A wrong pairing moves at least one marker by its
+  distance to a neighbour (20 mm or more on a cluster), which raises the RMS of M markers by
+  about 20 / sqrt(M) mm; a runner-up this close means the constellation repeats under a rigid
+  motion (a symmetric layout) and no residual can tell the assignments apart.
+
+Cluster markers with no MRI marker within `GATE_MM` after the fit (outside the scan's field of
+view) are left out and listed; MRI markers no cluster claims (another segment's, or a false
+detection) are ignored. At least `MIN_PAIRS` pairs are needed.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from itertools import combinations
+
+import numpy as np
+
+from ..errors import SkelError
+from ..geometry import fit_rigid, transform_points
+
+#: Largest plausible RMS residual of the matched markers, mm (see the module notes).
+MAX_RMS_MM = 8.0
+#: A pair is accepted within this distance after the fit, mm: beyond the worst plausible single
+#: marker error, below the 20 mm or more between neighbouring markers of a cluster.
+GATE_MM = 12.0
+#: A runner-up with RMS below AMBIGUITY_RATIO * best + AMBIGUITY_MM makes the match ambiguous.
+AMBIGUITY_RATIO = 1.5
+AMBIGUITY_MM = 1.0
+#: Fewest pairs for a rigid fit.
+MIN_PAIRS = 3
+#: Triangles flatter than this (smallest angle, deg) are poor hypotheses and skipped.
+MIN_TRIANGLE_DEG = 10.0
+
+
+@dataclass(frozen=True)
+class Match:
+    """The assignment of one cluster to the MRI markers.
+
+    ``pairs`` cluster name -> MRI name; ``T_mri_cluster`` (4, 4) the rigid fit (cluster
+    reference posture -> scanner, mm); ``rms_mm`` its residual; ``unmatched`` cluster markers
+    without an MRI marker; ``runner_up`` the next-best distinct assignment ``(pairs, rms_mm)``
+    or None.
+    """
+
+    pairs: dict
+    T_mri_cluster: np.ndarray
+    rms_mm: float
+    unmatched: tuple
+    runner_up: tuple | None = None
+
+
+def _points(named: dict, what: str) -> tuple[list, np.ndarray]:
+    names = [n for n, p in named.items() if np.all(np.isfinite(p))]
+    xyz = np.array([named[n] for n in names], dtype=float).reshape(-1, 3)
+    if len(names) < MIN_PAIRS:
+        raise SkelError(f"expected at least {MIN_PAIRS} {what} with finite positions, got "
+                        f"{len(names)} ({names})", field="markers")
+    return names, xyz
+
+
+def _triangles(xyz: np.ndarray) -> np.ndarray:
+    """Index triples of well-shaped triangles (smallest angle above MIN_TRIANGLE_DEG)."""
+    keep = []
+    for tri in combinations(range(len(xyz)), 3):
+        a, b, c = xyz[list(tri)]
+        sides = np.array([np.linalg.norm(b - c), np.linalg.norm(a - c), np.linalg.norm(a - b)])
+        if sides.min() <= 0:
+            continue
+        # smallest angle faces the shortest side (law of cosines)
+        i = int(np.argmin(sides))
+        o = np.delete(sides, i)
+        cosine = (o[0] ** 2 + o[1] ** 2 - sides[i] ** 2) / (2 * o[0] * o[1])
+        if np.degrees(np.arccos(np.clip(cosine, -1, 1))) >= MIN_TRIANGLE_DEG:
+            keep.append(tri)
+    return np.array(keep, dtype=int).reshape(-1, 3)
+
+
+def _assign(P: np.ndarray, Q: np.ndarray, T: np.ndarray):
+    """Optimal pairing of the moved cluster P with Q within the gate, and the refined fit."""
+    from scipy.optimize import linear_sum_assignment
+
+    for _ in range(3):
+        moved = transform_points(T, P)
+        d = np.linalg.norm(moved[:, None] - Q[None], axis=-1)
+        rows, cols = linear_sum_assignment(np.where(d < GATE_MM, d, 1e6))
+        ok = d[rows, cols] < GATE_MM
+        rows, cols = rows[ok], cols[ok]
+        if len(rows) < MIN_PAIRS:
+            return None
+        T_new, rms = fit_rigid(P[rows], Q[cols])
+        if not np.all(np.isfinite(T_new)):
+            return None
+        T = T_new[0]
+    return tuple(zip(rows.tolist(), cols.tolist())), T, float(rms[0])
+
+
+def match_cluster(cluster: dict, mri: dict, *, segment: str = "cluster") -> Match:
+    """Assign the markers of one cluster (reference posture, lab mm) to MRI markers (scanner mm).
+
+    Parameters
+    ----------
+    cluster : dict of str to (3,)
+        The segment's markers in the reference posture; NaN markers are left out.
+    mri : dict of str to (3,)
+        All marker centres of the scan (``markers.csv`` of `skel mri`).
+    segment : str
+        For the messages.
+
+    Returns
+    -------
+    Match
+
+    Raises
+    ------
+    SkelError
+        With the candidates and their residuals, when no assignment is plausible or two fit
+        about equally well (module notes).
+    """
+    names_c, P = _points(cluster, f"markers of segment {segment!r}")
+    names_m, Q = _points(mri, "MRI markers")
+    DP = np.linalg.norm(P[:, None] - P[None], axis=-1)
+    DQ = np.linalg.norm(Q[:, None] - Q[None], axis=-1)
+    m = len(Q)
+    i, j, k = np.meshgrid(np.arange(m), np.arange(m), np.arange(m), indexing="ij")
+    distinct = (i != j) & (j != k) & (i != k)
+    i, j, k = i[distinct], j[distinct], k[distinct]
+    hypotheses = []
+    for a, b, c in _triangles(P):
+        ok = (np.abs(DQ[i, j] - DP[a, b]) < GATE_MM) & (np.abs(DQ[i, k] - DP[a, c]) < GATE_MM) \
+            & (np.abs(DQ[j, k] - DP[b, c]) < GATE_MM)
+        if ok.any():
+            triples = np.stack([i[ok], j[ok], k[ok]], axis=1)
+            T, _ = fit_rigid(np.broadcast_to(P[[a, b, c]], (len(triples), 3, 3)), Q[triples])
+            hypotheses.append(T[np.isfinite(T).all(axis=(1, 2))])
+    found: dict[tuple, tuple] = {}
+    if hypotheses:
+        T = np.concatenate(hypotheses)
+        # the nearest MRI marker of each moved cluster marker, -1 beyond the gate: hypotheses
+        # with the same pairing refine to the same fit, so each pairing is refined once
+        d = np.linalg.norm(transform_points(T, P)[:, :, None] - Q[None, None], axis=-1)
+        near = np.where(d.min(axis=2) < GATE_MM, d.argmin(axis=2), -1)
+        keys, first = np.unique(near, axis=0, return_index=True)
+        count = (keys >= 0).sum(axis=1)
+        for index in first[count >= max(MIN_PAIRS, count.max() - 1)]:
+            result = _assign(P, Q, T[index])
+            if result is not None and result[0] not in found:
+                found[result[0]] = result
+    if not found:
+        raise SkelError(f"segment {segment!r}: no {MIN_PAIRS} of its markers {names_c} match "
+                        f"the distances between the MRI markers {names_m} within {GATE_MM} mm",
+                        field="markers")
+    ranked = sorted(found.values(), key=lambda r: (-len(r[0]), r[2]))
+    best = ranked[0]
+
+    def named(result):
+        return {names_c[p]: names_m[q] for p, q in result[0]}
+
+    def describe(result):
+        pairs = ", ".join(f"{names_m[q]}={names_c[p]}" for p, q in result[0])
+        return f"{pairs} (RMS {result[2]:.2f} mm)"
+
+    best_pairs = set(best[0])
+    rivals = [r for r in ranked[1:] if len(r[0]) == len(best[0])
+              and not set(r[0]) <= best_pairs]
+    runner = rivals[0] if rivals else None
+    if best[2] > MAX_RMS_MM:
+        raise SkelError(f"segment {segment!r}: the best assignment {describe(best)} leaves an "
+                        f"RMS above {MAX_RMS_MM} mm, implausible for the same skin markers"
+                        + (f"; next {describe(runner)}" if runner else ""), field="markers")
+    if runner is not None and runner[2] < AMBIGUITY_RATIO * best[2] + AMBIGUITY_MM:
+        raise SkelError(f"segment {segment!r}: two assignments fit about equally well: "
+                        f"{describe(best)} and {describe(runner)}; the constellation is too "
+                        "symmetric to tell; give --marker-map", field="markers")
+    pairs = named(best)
+    unmatched = tuple(n for n in names_c if n not in pairs)
+    return Match(pairs, best[1], best[2], unmatched,
+                 (named(runner), runner[2]) if runner is not None else None)
+
+
+def match_segments(clusters: dict, mri: dict) -> dict:
+    """`match_cluster` for each segment (name -> {marker: (3,)}); refuses when two segments
+    claim the same MRI marker."""
+    matches = {seg: match_cluster(points, mri, segment=seg) for seg, points in clusters.items()}
+    owner: dict[str, str] = {}
+    for seg, match in matches.items():
+        for mocap, mri_name in match.pairs.items():
+            if mri_name in owner:
+                raise SkelError(f"MRI marker {mri_name} matches a marker of segment "
+                                f"{owner[mri_name]!r} and {mocap} of segment {seg!r}; give "
+                                "--marker-map", field="markers")
+            owner[mri_name] = seg
+    return matches
+
+
+def parse_marker_map(specs) -> dict[str, str]:
+    """``["MRI1=THIGH_1,MRI2=THIGH_2", ...]`` -> {mocap name: MRI name}."""
+    out: dict[str, str] = {}
+    for spec in specs or ():
+        for item in str(spec).split(","):
+            item = item.strip()
+            if not item:
+                continue
+            mri_name, sep, mocap = item.partition("=")
+            if not sep or not mri_name.strip() or not mocap.strip():
+                raise SkelError(f"expected MRI_NAME=MOCAP_NAME, got {item!r}",
+                                field="--marker-map")
+            mri_name, mocap = mri_name.strip(), mocap.strip()
+            if mocap in out or mri_name in out.values():
+                raise SkelError(f"{item!r} repeats a marker", field="--marker-map")
+            out[mocap] = mri_name
+    return out
+
+
+__all__ = ["Match", "match_cluster", "match_segments", "parse_marker_map", "MAX_RMS_MM",
+           "GATE_MM", "AMBIGUITY_RATIO", "AMBIGUITY_MM", "MIN_PAIRS"]
