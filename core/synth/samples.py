@@ -125,7 +125,7 @@ KNEE_SAMPLE_SEGMENTS = {"thigh": [f"RTHI{i}" for i in range(1, 9)],
 def write_knee_sample(folder, *, seed: int = 0, scale: float = 0.5, rate_hz: float = 30.0,
                       duration_s: float = 4.0, max_flexion_deg: float = 60.0,
                       artefact_mm: float = 15.0, noise_mm: float = 0.3,
-                      overwrite: bool = False) -> dict[str, Path]:
+                      mri_folder: bool = False, overwrite: bool = False) -> dict[str, Path]:
     """A subject's own files, as `skel mri` and `skel chain` take them (`KNEE_SAMPLE`).
 
     The subject's knee MRI (NIfTI) with 16 gadolinium markers placed as a lab's clusters (8 on
@@ -134,6 +134,10 @@ def write_knee_sample(folder, *, seed: int = 0, scale: float = 0.5, rate_hz: flo
     markers are those same markers on the bones (the reference posture, frame 0, is the scan's
     extended knee), named RTHI1-8 and RTIB1-8 and stored in a shuffled order. ``truth.npz``
     (for tests and benches only) holds ``T_mocapglobal_mrglobal/<segment>`` (N, 4, 4).
+
+    With ``mri_folder``, also ``mri/``: what `skel mri` would write if it segmented perfectly
+    (markers.csv of the true marker centres, PLY meshes of the true labels), for tests and
+    benches that need no segmentation.
     """
     from ..io import write_markers, write_volume
     from ..io.npz import write_arrays
@@ -143,7 +147,9 @@ def write_knee_sample(folder, *, seed: int = 0, scale: float = 0.5, rate_hz: flo
 
     folder = Path(folder)
     paths = {role: folder / name for role, name in KNEE_SAMPLE.items()}
-    if not overwrite and all(p.is_file() for p in paths.values()):
+    if mri_folder:
+        paths["mri"] = folder / "mri"
+    if not overwrite and all(p.exists() for p in paths.values()):
         return paths
     folder.mkdir(parents=True, exist_ok=True)
     subject = knee_phantom(seed=seed, variant="subject", scale=scale, markers=16,
@@ -169,7 +175,24 @@ def write_knee_sample(folder, *, seed: int = 0, scale: float = 0.5, rate_hz: flo
              getattr(trial, f"T_world_{seg}").matrix @ invert_transform(T_mrglobal_true[seg])
              for seg in ("thigh", "shank")}
     write_arrays(paths["truth"], {"skel_truth": np.array(1), **truth}, overwrite=True)
+    if mri_folder:
+        _write_true_mri_folder(paths["mri"], subject)
     return paths
+
+
+def _write_true_mri_folder(folder: Path, phantom) -> None:
+    from ..io import write_mesh, write_points_csv
+    from ..mri.surface import mesh_from_mask
+    from ..pipeline.mri import STRUCTURES
+
+    folder.mkdir(parents=True, exist_ok=True)
+    labels = phantom.labels
+    for code, name in STRUCTURES.items():
+        mesh = mesh_from_mask(np.asarray(labels.data) == code, labels.affine, name=name)
+        write_mesh(folder / f"{name}.ply", mesh, overwrite=True)
+    write_points_csv(folder / "markers.csv",
+                     {f"MRI{i + 1}": xyz for i, xyz in enumerate(phantom.markers_mm)},
+                     overwrite=True)
 
 
 # The knee frame of skel.synth.mri (x right, y anterior, z proximal) -> ISB (x anterior,
