@@ -178,6 +178,8 @@ class SKEL_OT_import_markers(_Operator, bpy.types.Operator, ImportHelper):
             self.report({'ERROR'}, " ".join(str(exc).split()))  # one line, always
             return {'CANCELLED'}
         settings.marker_path = path
+        if not settings.chain_trial.strip():
+            settings.chain_trial = path          # the trial Build Chains will most likely use
         gaps = f", {summary.n_missing} missing samples" if summary.n_missing else ""
         never = f", {summary.n_never_seen} markers never seen" if summary.n_never_seen else ""
         self.report({'INFO'},
@@ -276,7 +278,8 @@ class SKEL_OT_import_chains(_Operator, bpy.types.Operator, ImportHelper):
         return _build_study(self, context, study)
 
 
-def _build_study(op, context, study):
+def _build_study(op, context, study, *, found: str = ""):
+    """Key ``study`` into the scene (Import Chains); ``found`` leads the status line."""
     from .chains import build_chain_study
 
     settings = context.scene.skel
@@ -289,8 +292,8 @@ def _build_study(op, context, study):
         return {'CANCELLED'}
     if settings.method != method:
         settings.method = method
-    settings.status = (f"{summary.collection_name}: {len(summary.segments)} segments, methods "
-                       f"{', '.join(summary.methods)}; showing {method}")
+    settings.status = (f"{found}{summary.collection_name}: {len(summary.segments)} segments, "
+                       f"methods {', '.join(summary.methods)}; showing {method}")
     op.report({'INFO'}, f"Built the chains of {', '.join(summary.segments)} in "
                         f"'{summary.collection_name}' ({summary.n_frames} frames, methods "
                         f"{', '.join(summary.methods)}; showing {method})")
@@ -469,7 +472,10 @@ class SKEL_OT_run_mri(_Operator, bpy.types.Operator):
         text = (f"Segmented {paths['mri_subject'].name}: {len(result.meshes)} meshes in "
                 f"'{collection.name}', outputs in {paths['mri_out']}; mean cartilage "
                 f"thickness {thickness}")
-        context.scene.skel.status = text
+        settings = context.scene.skel
+        if not settings.chain_mri.strip():
+            settings.chain_mri = str(paths["mri_out"])     # what Build Chains reads next
+        settings.status = text
         self.report({'INFO'}, text)
         return {'FINISHED'}
 
@@ -534,6 +540,217 @@ class SKEL_OT_run_mri(_Operator, bpy.types.Operator):
         self._stop(context)
         self._before = _datablocks()
         return self._ended(context, self._paths, state)
+
+
+# The names `skel chain`'s errors give the fields (its options), in the panel's words.
+_CHAIN_FIELDS = {"--segment": "Thigh / Shank Markers", "--methods": "Methods",
+                 "--reference": "Reference Frame", "--marker-map": "Marker Map",
+                 "--landmarks": "Landmarks"}
+# The correction options of `skel chain`'s defaults (--form, --order, --basis).
+_CHAIN_OPTIONS = {"form": "harmonic", "order": 2, "basis": 2}
+
+
+def _in_panel_words(exc):
+    """A SkelError of `skel.pipeline.chains` with its field named as the panel names it."""
+    from ..core.errors import SkelError
+
+    if exc.field not in _CHAIN_FIELDS:
+        return exc
+    return SkelError(exc.reason, source=exc.source, field=_CHAIN_FIELDS[exc.field])
+
+
+class SKEL_OT_build_chains(_Operator, bpy.types.Operator):
+    """Build the Table 1 chains of a trial and a Segment Knee MRI folder, as skel chain does:
+    match the MRI markers to the skin markers, build the bone frames from the meshes, write
+    CHAINS.npz and import its chains; with the UI it runs in the background with progress and
+    stops on Esc"""
+
+    bl_idname = "skel.build_chains"
+    bl_label = "Build Chains"
+    bl_options = {'REGISTER', 'UNDO'}
+
+    _timer = None
+    _thread = None
+    _state = None
+    _given = None
+
+    _expects = "a C3D or TRC trial and the output folder of Segment Knee MRI (skel mri)"
+
+    def _source(self, context):
+        return bpy.path.abspath(context.scene.skel.chain_trial)
+
+    @staticmethod
+    def _inputs(context):
+        """What the Chains section says, checked and parsed: ``(inputs, None)``, or ``(None,
+        what to choose)``; a value that cannot be right raises a SkelError naming its field."""
+        from ..core.errors import SkelError
+        from ..core.mocap.correspond import parse_marker_map
+        from ..core.pipeline.chains import parse_methods
+        from ..core.pipeline.correct import parse_segments
+
+        settings = context.scene.skel
+        names = (("chain_trial", "a trial"), ("chain_mri", "an MRI folder"),
+                 ("chain_thigh", "the thigh markers"), ("chain_shank", "the shank markers"))
+        missing = [what for prop, what in names if not getattr(settings, prop).strip()]
+        if missing:
+            return None, f"Choose {', '.join(missing)} in the Chains section"
+        try:
+            segments = parse_segments([f"thigh={settings.chain_thigh}",
+                                       f"shank={settings.chain_shank}"])
+            methods = parse_methods(settings.chain_methods)
+            marker_map = parse_marker_map(settings.chain_marker_map.split(";"))
+        except SkelError as exc:
+            raise _in_panel_words(exc) from None
+        trial = Path(bpy.path.abspath(settings.chain_trial.strip()))
+        landmarks = settings.chain_landmarks.strip()
+        overwrite = settings.chain_overwrite
+        raw = settings.chain_out.strip()
+        if raw:
+            out = Path(bpy.path.abspath(raw))
+        else:
+            # As Segment Knee MRI: a new file named after the trial in the output folder.
+            stem = trial.stem or "trial"
+            folder = output_folder(context)
+            out = next(folder / f"{name}_CHAINS.npz" for name in
+                       (stem, *(f"{stem}_{i}" for i in range(2, 10000)))
+                       if not (folder / f"{name}_CHAINS.npz").exists())
+        if out.suffix.lower() != ".npz":
+            raise SkelError(f"expected a .npz file, got {out.suffix or 'no suffix'!r}",
+                            source=out, field="Chains Output")
+        if out.exists() and not overwrite:      # before the work, not after it
+            raise SkelError("exists already: choose another file, or tick Overwrite",
+                            source=out)
+        return {"trial": trial, "mri": Path(bpy.path.abspath(settings.chain_mri.strip())),
+                "segments": segments, "methods": methods, "marker_map": marker_map,
+                "reference": settings.chain_reference, "side": settings.chain_side,
+                "landmarks": Path(bpy.path.abspath(landmarks)) if landmarks else None,
+                "out": out, "overwrite": overwrite}, None
+
+    @staticmethod
+    def _work(inputs, state):
+        """Build and write the study (core only, no bpy): in a thread from the UI, inline
+        headless."""
+        def progress(step, done, total):
+            state["step"], state["done"], state["total"] = step, done, total
+            if state.get("cancel"):
+                raise _Cancelled()
+
+        try:
+            # Inside the try: in a thread, a missing wheel would reach no one.
+            from ..core.errors import SkelError
+            from ..core.pipeline.chains import build_from_files, write_study
+
+            try:
+                study, report = build_from_files(
+                    inputs["trial"], inputs["mri"], inputs["segments"],
+                    reference=inputs["reference"], methods=inputs["methods"],
+                    landmarks=inputs["landmarks"], marker_map=inputs["marker_map"],
+                    side=inputs["side"], progress=progress, **_CHAIN_OPTIONS)
+            except SkelError as exc:
+                raise _in_panel_words(exc) from None
+            inputs["out"].parent.mkdir(parents=True, exist_ok=True)
+            write_study(inputs["out"], study, overwrite=inputs["overwrite"])
+            state["report"], state["knee"] = report, study.knee
+        except _Cancelled:
+            state["cancelled"] = True
+        except Exception as exc:          # a thread's exception would reach no one
+            state["error"] = explain(exc, str(inputs["trial"]), SKEL_OT_build_chains._expects)
+
+    def _import(self, context, inputs, state):
+        import numpy as np
+
+        from ..core.pipeline.chains import read_study
+
+        out = inputs["out"]
+        settings = context.scene.skel
+        settings.chains_path = str(out)
+        found = []
+        for seg, info in state["report"].items():
+            left = (f", not in the scan: {', '.join(info['unmatched'])}"
+                    if info["unmatched"] else "")
+            found.append(f"{seg} ({info['bone']}) {len(info['pairs'])} markers, registration "
+                         f"RMS {info['rms_mm']:.2f} mm{left}")
+        # Read back as Import Chains reads a user's file: what is keyed is what was written.
+        result = _build_study(self, context, read_study(out),
+                              found=f"Wrote {out.name}: {'; '.join(found)}. ")
+        if result != {'FINISHED'}:
+            return result
+        for seg, info in state["report"].items():
+            pairs = ", ".join(f"{mri}={mocap}" for mocap, mri in info["pairs"].items())
+            self.report({'INFO'}, f"{seg}: {pairs}; registration RMS {info['rms_mm']:.2f} mm; "
+                                  f"frame: {info['frame']}")
+        for method, knee in state["knee"].items():
+            flexion = np.asarray(knee["flexion_deg"], dtype=float)
+            seen = flexion[np.isfinite(flexion)]
+            span = (f"{seen.min():.1f} to {seen.max():.1f} deg" if seen.size else "no frame")
+            self.report({'INFO'}, f"{method}: knee flexion {span}")
+        self.report({'INFO'}, f"Wrote {out}")
+        return result
+
+    def _ended(self, context, inputs, state):
+        if state.get("error"):
+            context.scene.skel.status = state["error"]
+            self.report({'ERROR'}, state["error"])
+            return {'CANCELLED'}
+        if state.get("cancelled"):
+            context.scene.skel.status = "Build Chains cancelled; nothing was written"
+            self.report({'WARNING'}, "Build Chains cancelled; nothing was written")
+            return {'CANCELLED'}
+        return self._import(context, inputs, state)
+
+    def execute(self, context):
+        inputs, problem = self._inputs(context)
+        if problem:
+            self.report({'ERROR'}, problem)
+            return {'CANCELLED'}
+        state = {}
+        self._work(inputs, state)
+        return self._ended(context, inputs, state)
+
+    def invoke(self, context, event):
+        import threading
+
+        inputs, problem = self._inputs(context)
+        if problem:
+            self.report({'ERROR'}, problem)
+            return {'CANCELLED'}
+        self._given = inputs
+        self._state = {"step": "reading the trial", "done": 0,
+                       "total": 3 + len(inputs["methods"])}
+        self._thread = threading.Thread(target=self._work, daemon=True,
+                                        args=(inputs, self._state))
+        self._thread.start()
+        wm = context.window_manager
+        self._timer = wm.event_timer_add(0.2, window=context.window)
+        wm.progress_begin(0, 100)
+        wm.modal_handler_add(self)
+        self._before = None          # counted from the import step (modal), as above
+        return {'RUNNING_MODAL'}
+
+    def _stop(self, context):
+        if self._state is not None:
+            self._state["cancel"] = True
+        context.window_manager.event_timer_remove(self._timer)
+        context.window_manager.progress_end()
+        context.workspace.status_text_set(None)
+
+    def modal(self, context, event):
+        if event.type == 'ESC':
+            self._state["cancel"] = True      # the build stops at its next step
+        if event.type != 'TIMER':
+            return {'RUNNING_MODAL'} if event.type == 'ESC' else {'PASS_THROUGH'}
+        state = self._state
+        if self._thread.is_alive():
+            context.window_manager.progress_update(int(100 * state["done"] / state["total"]))
+            stopping = ", stopping" if state.get("cancel") else ", Esc to cancel"
+            text = f"Skel Build Chains: {state['step']} ({state['done']}/{state['total']})" \
+                   f"{stopping}"
+            context.workspace.status_text_set(text)
+            context.scene.skel.status = text
+            return {'RUNNING_MODAL'}
+        self._stop(context)
+        self._before = _datablocks()
+        return self._ended(context, self._given, state)
 
 
 class SKEL_OT_set_method(_Operator, bpy.types.Operator):
@@ -774,6 +991,7 @@ def menu_import(self, context):
     self.layout.operator(SKEL_OT_import_shapes.bl_idname, text="Skel Shapes (SHAPES.npz)")
 
 
-CLASSES = (SKEL_OT_import_markers, SKEL_OT_import_meshes, SKEL_OT_run_mri, SKEL_OT_import_chains,
-           SKEL_OT_knee_flexion_sample, SKEL_OT_set_method, SKEL_OT_import_shapes,
-           SKEL_OT_shapes_sample, SKEL_OT_write_sample_data, SKEL_OT_render_video)
+CLASSES = (SKEL_OT_import_markers, SKEL_OT_import_meshes, SKEL_OT_run_mri, SKEL_OT_build_chains,
+           SKEL_OT_import_chains, SKEL_OT_knee_flexion_sample, SKEL_OT_set_method,
+           SKEL_OT_import_shapes, SKEL_OT_shapes_sample, SKEL_OT_write_sample_data,
+           SKEL_OT_render_video)

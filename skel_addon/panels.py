@@ -4,9 +4,15 @@ from __future__ import annotations
 
 import bpy
 
-from .operators import (SKEL_OT_import_chains, SKEL_OT_import_markers, SKEL_OT_import_meshes,
-                        SKEL_OT_import_shapes, SKEL_OT_knee_flexion_sample, SKEL_OT_render_video,
-                        SKEL_OT_run_mri, SKEL_OT_shapes_sample, SKEL_OT_write_sample_data)
+from .operators import (SKEL_OT_build_chains, SKEL_OT_import_chains, SKEL_OT_import_markers,
+                        SKEL_OT_import_meshes, SKEL_OT_import_shapes,
+                        SKEL_OT_knee_flexion_sample, SKEL_OT_render_video, SKEL_OT_run_mri,
+                        SKEL_OT_shapes_sample, SKEL_OT_write_sample_data)
+
+# The Chains section's fields, in the order a user fills them in (then Build Chains).
+CHAIN_FIELDS = ("chain_trial", "chain_mri", "chain_thigh", "chain_shank", "chain_reference",
+                "chain_side", "chain_methods", "chain_landmarks", "chain_marker_map",
+                "chain_out", "chain_overwrite")
 
 
 def _section(layout, idname: str, label: str, *, closed: bool = True):
@@ -48,8 +54,13 @@ class SKEL_PT_main(bpy.types.Panel):
                                   icon='FILE_REFRESH')
                 op.filepath = settings.marker_path
 
+        # After MRI and the trial: the chains of both (Build Chains), or of a CHAINS.npz.
+        if body := _section(layout, "skel_chains", "Chains", closed=False):
+            for prop in CHAIN_FIELDS:
+                body.prop(settings, prop)
+            body.operator(SKEL_OT_build_chains.bl_idname, icon='CON_CHILDOF')
             body.separator()
-            body.operator(SKEL_OT_import_chains.bl_idname, icon='CON_CHILDOF')
+            body.operator(SKEL_OT_import_chains.bl_idname, icon='IMPORT')
             body.operator(SKEL_OT_knee_flexion_sample.bl_idname, icon='EXPERIMENTAL')
             body.prop(settings, "method")
 

@@ -3,13 +3,14 @@
 from __future__ import annotations
 
 import bpy
-from bpy.props import BoolProperty, EnumProperty, FloatProperty, StringProperty
+from bpy.props import BoolProperty, EnumProperty, FloatProperty, IntProperty, StringProperty
 
 METHOD_ITEMS = (
     ('rigid', "Rigid", "Spoor & Veldpaus least squares rigid fit of the cluster"),
     ('pct', "PCT", "Point cluster technique (Andriacchi 1998)"),
     ('interval', "Interval", "Interval deformation (Alexander 2001, eq. 2-8)"),
     ('factor', "Factorisation", "Homogeneous factorisation with basis shapes (eq. 15-21)"),
+    ('global', "Global", "Thigh and shank fitted together with a knee model (Build Chains)"),
 )
 
 
@@ -125,6 +126,67 @@ class SkelSettings(bpy.types.PropertyGroup):
     mri_mirror: BoolProperty(
         name="Mirror Template",
         description="The template is the other knee (left for right): mirror it first",
+        default=False,
+    )
+    # Build Chains: what `skel chain` takes (skel.pipeline.chains.build_from_files).
+    chain_trial: StringProperty(
+        name="Trial",
+        description="The skin-marker trial (C3D or TRC) whose chains are built",
+        subtype='FILE_PATH',
+    )
+    chain_mri: StringProperty(
+        name="MRI Folder",
+        description="What Segment Knee MRI (or skel mri) wrote for the same subject: "
+                    "markers.csv, femur.ply, tibia.ply, ...",
+        subtype='DIR_PATH',
+    )
+    chain_thigh: StringProperty(
+        name="Thigh Markers",
+        description="The trial's thigh (femur) markers, comma separated, at least 3",
+    )
+    chain_shank: StringProperty(
+        name="Shank Markers",
+        description="The trial's shank (tibia) markers, comma separated, at least 3",
+    )
+    chain_reference: IntProperty(
+        name="Reference Frame",
+        description="Frame of the trial (0 = its first) in the scan's posture, the extended "
+                    "knee",
+        default=0,
+        min=0,
+    )
+    chain_methods: StringProperty(
+        name="Methods",
+        description="Correction methods to build, comma separated: rigid, pct, interval, "
+                    "factor, global",
+        default="rigid,pct,interval,factor,global",
+    )
+    chain_side: EnumProperty(
+        name="Side",
+        description="Which knee the trial and the scan are of",
+        items=(('right', "Right", "The right knee"), ('left', "Left", "The left knee")),
+        default='right',
+    )
+    chain_landmarks: StringProperty(
+        name="Landmarks",
+        description="Optional LANDMARKS.csv (name,x,y,z in the scanner frame, mm): anatomical "
+                    "frames from these points instead of the meshes",
+        subtype='FILE_PATH',
+    )
+    chain_marker_map: StringProperty(
+        name="Marker Map",
+        description="Optional: which MRI marker is which skin marker, e.g. "
+                    "MRI1=RTHI1,MRI2=RTHI2,... (empty: found by matching the clusters)",
+    )
+    chain_out: StringProperty(
+        name="Chains Output",
+        description="The CHAINS.npz Build Chains writes (empty: <trial>_CHAINS.npz in the "
+                    "output folder of the preferences)",
+        subtype='FILE_PATH',
+    )
+    chain_overwrite: BoolProperty(
+        name="Overwrite",
+        description="Build Chains may replace an existing file of that name",
         default=False,
     )
 
