@@ -9,23 +9,31 @@ markers, and with it the assignment, by hypothesis and test:
    side lengths agree within `GATE_MM` (distances are what a rigid motion keeps);
 2. the rigid fit of each such triangle; the cluster moved by it; each cluster marker paired with
    an MRI marker within `GATE_MM` by an optimal assignment (scipy's ``linear_sum_assignment``);
-3. the fit refined on all pairs, twice; the assignments ranked by the number of pairs, then by
-   the RMS residual.
+3. the fit refined on all pairs, twice; the assignments ranked by a truncated least-squares
+   score: the RMS over the cluster's markers with each marker left unpaired counted at
+   `GATE_MM`, unless the fit puts it outside the scan's field of view (``inside``), where it
+   cannot have been seen. A wrong constellation pairs a few markers well and leaves others
+   unpaired, which this score charges; ranked by the number of pairs instead, 25 of 100 random
+   other layouts of 8 markers were accepted with 5-6 pairs, none with the score.
 
 Every permutation that a rigid fit could explain is reached from one of its triangles, so the
 search is exhaustive where it matters, at O(M_cluster^3 M_mri^3) distance tests.
 
 It refuses (`SkelError` naming the candidates and their residuals) when
 
-* the best RMS exceeds `MAX_RMS_MM`: skin markers on a segment move over the bone by a few mm
-  between a supine scan and a standing reference posture, and marker centres are located to
-  about 1 mm in each modality, so a best fit worse than 8 mm means the constellation is not the
-  same one (wrong segment, wrong trial, or markers moved between the sessions);
-* another assignment with as many pairs fits nearly as well: RMS below
-  ``AMBIGUITY_RATIO * best + AMBIGUITY_MM``. A wrong pairing moves at least one marker by its
-  distance to a neighbour (20 mm or more on a cluster), which raises the RMS of M markers by
-  about 20 / sqrt(M) mm; a runner-up this close means the constellation repeats under a rigid
-  motion (a symmetric layout) and no residual can tell the assignments apart.
+* the best score exceeds `MAX_RMS_MM` (6 mm). Marker centres are located to about 1 mm per
+  axis in each modality, and skin markers move over the bone by a few mm between a supine scan
+  and a standing reference posture. On layouts of 8 markers 20 mm or more apart, the right
+  pairing scores under 4 mm with 2 mm of noise per coordinate (under 5.3 mm with one marker
+  undetected), while another subject's layout scored under 6 mm in 1 of 200 draws (under 8 mm
+  in 5): a worse best fit means another constellation (wrong segment, wrong trial, markers
+  moved between the sessions);
+* another assignment (not a subset of the best) costs less than one more unpaired marker
+  (``GATE_MM**2``) above the best, in the summed squares of the score. A wrong pairing moves
+  at least one marker by its distance to a neighbour (20 mm or more on a cluster), which costs
+  two such markers' squares (800 mm^2 or more); a runner-up this close means the
+  constellation nearly repeats under a rigid motion (a symmetric layout, or markers closer
+  than the noise can separate) and no residual can tell the assignments apart.
 
 Cluster markers with no MRI marker within `GATE_MM` after the fit (outside the scan's field of
 view) are left out and listed; MRI markers no cluster claims (another segment's, or a false
@@ -42,14 +50,11 @@ import numpy as np
 from ..errors import SkelError
 from ..geometry import fit_rigid, transform_points
 
-#: Largest plausible RMS residual of the matched markers, mm (see the module notes).
-MAX_RMS_MM = 8.0
+#: Largest plausible score (RMS residual, unpaired markers at the gate), mm (module notes).
+MAX_RMS_MM = 6.0
 #: A pair is accepted within this distance after the fit, mm: beyond the worst plausible single
 #: marker error, below the 20 mm or more between neighbouring markers of a cluster.
 GATE_MM = 12.0
-#: A runner-up with RMS below AMBIGUITY_RATIO * best + AMBIGUITY_MM makes the match ambiguous.
-AMBIGUITY_RATIO = 1.5
-AMBIGUITY_MM = 1.0
 #: Fewest pairs for a rigid fit.
 MIN_PAIRS = 3
 #: Triangles flatter than this (smallest angle, deg) are poor hypotheses and skipped.
@@ -99,8 +104,10 @@ def _triangles(xyz: np.ndarray) -> np.ndarray:
     return np.array(keep, dtype=int).reshape(-1, 3)
 
 
-def _assign(P: np.ndarray, Q: np.ndarray, T: np.ndarray):
-    """Optimal pairing of the moved cluster P with Q within the gate, and the refined fit."""
+def _assign(P: np.ndarray, Q: np.ndarray, T: np.ndarray, inside):
+    """Optimal pairing of the moved cluster P with Q within the gate, the refined fit, its
+    RMS over the pairs and its score: the RMS with each unpaired marker the fit puts inside
+    the scan counted at the gate (a truncated least-squares cost)."""
     from scipy.optimize import linear_sum_assignment
 
     for _ in range(3):
@@ -115,10 +122,16 @@ def _assign(P: np.ndarray, Q: np.ndarray, T: np.ndarray):
         if not np.all(np.isfinite(T_new)):
             return None
         T = T_new[0]
-    return tuple(zip(rows.tolist(), cols.tolist())), T, float(rms[0])
+    unpaired = np.setdiff1d(np.arange(len(P)), rows)
+    seen = inside(transform_points(T, P[unpaired])) if inside is not None and len(unpaired) \
+        else np.ones(len(unpaired), bool)
+    squares = len(rows) * float(rms[0]) ** 2 + int(np.sum(seen)) * GATE_MM ** 2
+    score = np.sqrt(squares / (len(rows) + int(np.sum(seen))))
+    return tuple(zip(rows.tolist(), cols.tolist())), T, float(rms[0]), float(score), squares
 
 
-def match_cluster(cluster: dict, mri: dict, *, segment: str = "cluster") -> Match:
+def match_cluster(cluster: dict, mri: dict, *, segment: str = "cluster",
+                  inside=None) -> Match:
     """Assign the markers of one cluster (reference posture, lab mm) to MRI markers (scanner mm).
 
     Parameters
@@ -129,6 +142,10 @@ def match_cluster(cluster: dict, mri: dict, *, segment: str = "cluster") -> Matc
         All marker centres of the scan (``markers.csv`` of `skel mri`).
     segment : str
         For the messages.
+    inside : callable, optional
+        ``inside(points (K, 3)) -> (K,) bool``: whether scanner points lie in the scan's field
+        of view. A cluster marker the fit puts outside it may lack an MRI marker at no cost;
+        without it, every unpaired marker costs the gate.
 
     Returns
     -------
@@ -166,14 +183,14 @@ def match_cluster(cluster: dict, mri: dict, *, segment: str = "cluster") -> Matc
         keys, first = np.unique(near, axis=0, return_index=True)
         count = (keys >= 0).sum(axis=1)
         for index in first[count >= max(MIN_PAIRS, count.max() - 1)]:
-            result = _assign(P, Q, T[index])
+            result = _assign(P, Q, T[index], inside)
             if result is not None and result[0] not in found:
                 found[result[0]] = result
     if not found:
         raise SkelError(f"segment {segment!r}: no {MIN_PAIRS} of its markers {names_c} match "
                         f"the distances between the MRI markers {names_m} within {GATE_MM} mm",
                         field="markers")
-    ranked = sorted(found.values(), key=lambda r: (-len(r[0]), r[2]))
+    ranked = sorted(found.values(), key=lambda r: r[3])
     best = ranked[0]
 
     def named(result):
@@ -181,30 +198,31 @@ def match_cluster(cluster: dict, mri: dict, *, segment: str = "cluster") -> Matc
 
     def describe(result):
         pairs = ", ".join(f"{names_m[q]}={names_c[p]}" for p, q in result[0])
-        return f"{pairs} (RMS {result[2]:.2f} mm)"
+        left = len(names_c) - len(result[0])
+        return f"{pairs} (RMS {result[3]:.2f} mm" + (f" with {left} unpaired)" if left else ")")
 
     best_pairs = set(best[0])
-    rivals = [r for r in ranked[1:] if len(r[0]) == len(best[0])
-              and not set(r[0]) <= best_pairs]
+    rivals = [r for r in ranked[1:] if not set(r[0]) <= best_pairs]
     runner = rivals[0] if rivals else None
-    if best[2] > MAX_RMS_MM:
+    if best[3] > MAX_RMS_MM:
         raise SkelError(f"segment {segment!r}: the best assignment {describe(best)} leaves an "
                         f"RMS above {MAX_RMS_MM} mm, implausible for the same skin markers"
                         + (f"; next {describe(runner)}" if runner else ""), field="markers")
-    if runner is not None and runner[2] < AMBIGUITY_RATIO * best[2] + AMBIGUITY_MM:
+    if runner is not None and runner[4] - best[4] < GATE_MM ** 2:
         raise SkelError(f"segment {segment!r}: two assignments fit about equally well: "
                         f"{describe(best)} and {describe(runner)}; the constellation is too "
                         "symmetric to tell; give --marker-map", field="markers")
     pairs = named(best)
     unmatched = tuple(n for n in names_c if n not in pairs)
     return Match(pairs, best[1], best[2], unmatched,
-                 (named(runner), runner[2]) if runner is not None else None)
+                 (named(runner), runner[3]) if runner is not None else None)
 
 
-def match_segments(clusters: dict, mri: dict) -> dict:
+def match_segments(clusters: dict, mri: dict, *, inside=None) -> dict:
     """`match_cluster` for each segment (name -> {marker: (3,)}); refuses when two segments
     claim the same MRI marker."""
-    matches = {seg: match_cluster(points, mri, segment=seg) for seg, points in clusters.items()}
+    matches = {seg: match_cluster(points, mri, segment=seg, inside=inside)
+               for seg, points in clusters.items()}
     owner: dict[str, str] = {}
     for seg, match in matches.items():
         for mocap, mri_name in match.pairs.items():
@@ -236,4 +254,4 @@ def parse_marker_map(specs) -> dict[str, str]:
 
 
 __all__ = ["Match", "match_cluster", "match_segments", "parse_marker_map", "MAX_RMS_MM",
-           "GATE_MM", "AMBIGUITY_RATIO", "AMBIGUITY_MM", "MIN_PAIRS"]
+           "GATE_MM", "MIN_PAIRS"]

@@ -120,6 +120,18 @@ class MriFolder:
     path: object
     markers: dict                   # MRI name -> (3,) mm, scanner frame
     meshes: dict                    # file stem -> Mesh
+    field_of_view: object = None    # (shape, affine) of labels.nii.gz, if there
+
+    def inside(self, points_mm) -> np.ndarray:
+        """Whether scanner points lie in the scan, a marker's radius (4 mm) from its edge;
+        all True without labels.nii.gz."""
+        points_mm = np.asarray(points_mm, dtype=float).reshape(-1, 3)
+        if self.field_of_view is None:
+            return np.ones(len(points_mm), bool)
+        shape, affine = self.field_of_view
+        ijk = (points_mm - affine[:3, 3]) @ np.linalg.inv(affine[:3, :3]).T
+        margin = 4.0 / np.linalg.norm(affine[:3, :3], axis=0)
+        return np.all((ijk >= margin - 0.5) & (ijk <= np.array(shape) - 0.5 - margin), axis=1)
 
 
 def read_mri_folder(folder) -> MriFolder:
@@ -137,12 +149,18 @@ def read_mri_folder(folder) -> MriFolder:
         raise SkelError("no markers.csv: expected the output folder of `skel mri`",
                         source=folder)
     markers = read_mri_markers_csv(folder / "markers.csv")
+    field_of_view = None
+    if (folder / "labels.nii.gz").is_file():
+        from ..io import read_volume
+
+        labels = read_volume(folder / "labels.nii.gz")
+        field_of_view = (labels.shape, np.asarray(labels.affine, dtype=float))
     meshes = {}
     for stems in BONE_MESHES.values():
         for stem in stems:
             if (folder / f"{stem}.ply").is_file():
                 meshes[stem] = read_mesh(folder / f"{stem}.ply")
-    return MriFolder(folder, markers, meshes)
+    return MriFolder(folder, markers, meshes, field_of_view)
 
 
 def _pairs_from_map(marker_map: dict, segment: str, labels, mri: dict) -> dict:
@@ -234,7 +252,7 @@ def build_from_files(trial, mri_folder, segments: dict, *, reference: int = 0,
         for seg, labels in segments.items():
             found[seg] = (_pairs_from_map(marker_map, seg, labels, mri.markers), None)
     else:
-        for seg, match in match_segments(posture, mri.markers).items():
+        for seg, match in match_segments(posture, mri.markers, inside=mri.inside).items():
             found[seg] = (match.pairs, match)
 
     step("anatomical frames", 2, total)
