@@ -28,12 +28,14 @@ It refuses (`SkelError` naming the candidates and their residuals) when
   undetected), while another subject's layout scored under 6 mm in 1 of 200 draws (under 8 mm
   in 5): a worse best fit means another constellation (wrong segment, wrong trial, markers
   moved between the sessions);
-* another assignment (not a subset of the best) costs less than one more unpaired marker
-  (``GATE_MM**2``) above the best, in the summed squares of the score. A wrong pairing moves
-  at least one marker by its distance to a neighbour (20 mm or more on a cluster), which costs
-  two such markers' squares (800 mm^2 or more); a runner-up this close means the
-  constellation nearly repeats under a rigid motion (a symmetric layout, or markers closer
-  than the noise can separate) and no residual can tell the assignments apart.
+* another assignment (not a subset of the best) is not clearly worse: its summed squares
+  exceed the best's by less than ``AMBIGUITY_LR * sigma^2``, with sigma^2 the noise variance
+  per coordinate that the best fit shows (its squares over 3 M - 6 degrees of freedom; at least
+  `SIGMA_FLOOR_MM` squared, the localisation error of a gadolinium marker's centre). For
+  Gaussian noise the excess is twice the log-likelihood ratio of the two pairings: 14 means
+  the best is about 1000 times likelier. A runner-up this close means the constellation
+  nearly repeats under a rigid motion (a symmetric layout, or markers closer than the noise
+  can separate) and no residual can tell the assignments apart.
 
 Cluster markers with no MRI marker within `GATE_MM` after the fit (outside the scan's field of
 view) are left out and listed; MRI markers no cluster claims (another segment's, or a false
@@ -55,6 +57,9 @@ MAX_RMS_MM = 6.0
 #: A pair is accepted within this distance after the fit, mm: beyond the worst plausible single
 #: marker error, below the 20 mm or more between neighbouring markers of a cluster.
 GATE_MM = 12.0
+#: A runner-up within AMBIGUITY_LR * sigma^2 (mm^2) of the best makes the match ambiguous.
+AMBIGUITY_LR = 14.0
+SIGMA_FLOOR_MM = 0.5
 #: Fewest pairs for a rigid fit.
 MIN_PAIRS = 3
 #: Triangles flatter than this (smallest angle, deg) are poor hypotheses and skipped.
@@ -208,7 +213,9 @@ def match_cluster(cluster: dict, mri: dict, *, segment: str = "cluster",
         raise SkelError(f"segment {segment!r}: the best assignment {describe(best)} leaves an "
                         f"RMS above {MAX_RMS_MM} mm, implausible for the same skin markers"
                         + (f"; next {describe(runner)}" if runner else ""), field="markers")
-    if runner is not None and runner[4] - best[4] < GATE_MM ** 2:
+    variance = max(len(best[0]) * best[2] ** 2 / max(3 * len(best[0]) - 6, 1),
+                   SIGMA_FLOOR_MM ** 2)
+    if runner is not None and runner[4] - best[4] < AMBIGUITY_LR * variance:
         raise SkelError(f"segment {segment!r}: two assignments fit about equally well: "
                         f"{describe(best)} and {describe(runner)}; the constellation is too "
                         "symmetric to tell; give --marker-map", field="markers")
@@ -254,4 +261,4 @@ def parse_marker_map(specs) -> dict[str, str]:
 
 
 __all__ = ["Match", "match_cluster", "match_segments", "parse_marker_map", "MAX_RMS_MM",
-           "GATE_MM", "MIN_PAIRS"]
+           "GATE_MM", "MIN_PAIRS", "AMBIGUITY_LR", "SIGMA_FLOOR_MM"]

@@ -206,7 +206,10 @@ def build_from_files(trial, mri_folder, segments: dict, *, reference: int = 0,
     Returns
     -------
     (ChainStudy, dict)
-        The study, and per segment its pairs, residual and frame definition.
+        The study, and per segment: "bone", "pairs" (mocap -> MRI name), "rms_mm" (the RMS
+        residual of link 2, the MRI markers fitted to the reference posture in the
+        anatomical frames), "unmatched" (markers without an MRI marker) and "frame" (how the
+        anatomical frame was defined).
     """
     from pathlib import Path
 

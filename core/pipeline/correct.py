@@ -20,8 +20,9 @@ def parse_segments(specs) -> dict[str, list[str]]:
     segments = {}
     for spec in specs:
         name, sep, labels = spec.partition("=")
+        name = name.strip()
         names = [s.strip() for s in labels.split(",") if s.strip()]
-        if not sep or not name.strip() or len(names) < 3:
+        if not sep or not name or len(names) < 3:
             raise SkelError(f"expected NAME=M1,M2,M3[,...] (at least 3 markers), got {spec!r}",
                             field="--segment")
         if name in segments:
@@ -30,7 +31,7 @@ def parse_segments(specs) -> dict[str, list[str]]:
         if repeated:
             raise SkelError(f"segment {name!r} names {', '.join(map(repr, repeated))} more than "
                             "once; expected each marker once", field="--segment")
-        segments[name.strip()] = names
+        segments[name] = names
     if not segments:
         raise SkelError("expected at least one --segment NAME=M1,M2,M3", field="--segment")
     return segments

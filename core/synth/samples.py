@@ -149,8 +149,13 @@ def write_knee_sample(folder, *, seed: int = 0, scale: float = 0.5, rate_hz: flo
     paths = {role: folder / name for role, name in KNEE_SAMPLE.items()}
     if mri_folder:
         paths["mri"] = folder / "mri"
-    if not overwrite and all(p.exists() for p in paths.values()):
-        return paths
+    if not overwrite:
+        there = [p for p in paths.values() if p.exists()]
+        if len(there) == len(paths):
+            return paths
+        if there:
+            raise SkelError(f"{', '.join(p.name for p in there)} exist already and the rest "
+                            "do not; pass overwrite=True to write them all", source=folder)
     folder.mkdir(parents=True, exist_ok=True)
     subject = knee_phantom(seed=seed, variant="subject", scale=scale, markers=16,
                            marker_layout="random")
