@@ -123,17 +123,18 @@ def test_panel_draws_every_section_with_its_operators(bpy, addon):
         log = []
         bpy.types.SKEL_PT_main.draw(SimpleNamespace(layout=_Layout(bpy, log)), bpy.context)
         assert [e[1] for e in log if e[0] == "section"] == [
-            "skel_mri", "skel_markers", "skel_markerless", "skel_render"]
+            "skel_mri", "skel_markers", "skel_chains", "skel_markerless", "skel_render"]
         operators = [e for e in log if e[0] == "operator"]
         assert {e[1] for e in operators} == {
             "skel.import_meshes", "skel.import_markers", "skel.import_chains",
             "skel.knee_flexion_sample", "skel.import_shapes", "skel.render_video",
-            "skel.run_mri", "skel.write_sample_data", "skel.shapes_sample"}
+            "skel.run_mri", "skel.write_sample_data", "skel.shapes_sample", "skel.build_chains"}
         markers = [e[2] for e in operators if e[1] == "skel.import_markers"]
         assert markers == ["INVOKE_DEFAULT"] + extra
         assert {"up_axis", "marker_size", "method", "engine", "views", "video_overwrite",
                 "mri_subject",
-                "mri_template_scan", "mri_template_labels", "mri_out", "mri_mirror"} <= {
+                "mri_template_scan", "mri_template_labels", "mri_out", "mri_mirror",
+                "chain_trial", "chain_mri", "chain_thigh", "chain_shank", "chain_out"} <= {
             e[1] for e in log if e[0] == "prop"}
 
 
