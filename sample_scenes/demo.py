@@ -10,7 +10,8 @@ Stages, in order, each with a progress line or bar:
 - Table 2 (the face, two uncalibrated cameras), error against K, Table 4 (the shoe, calibrated
   cameras), video -> tracks -> 3D shapes;
 - the marker scenes imported by the add-on and rendered; the figures' videos
-  out/videos/{knee_flexion,shoe,torso,face}.mp4, each with its .blend and one frame as PNG;
+  out/videos/{knee_flexion,shoe,torso,face}.mp4, each with its .blend and one frame as PNG; the
+  knee's from a subject's files (out/knee_flexion: MRI, C3D) through `skel mri` and `skel chain`;
 - out/report.md and out/report.html (self-contained) with every table and figure and the time of
   each stage.
 
@@ -237,8 +238,45 @@ def relative(out: Path, *paths: Path) -> list[str]:
     return [str(Path(p).relative_to(out)) for p in paths]
 
 
+def skel_command(say, log: Path, *args) -> None:
+    """Run ``skel ARGS`` as a user does (this Python's skel), its output into ``log``."""
+    say("skel " + " ".join(str(a) for a in args))
+    with open(log, "a", encoding="utf-8") as handle:
+        run = subprocess.run([sys.executable, "-c", "import sys; from skel.cli import main; "
+                              "sys.exit(main())", *map(str, args)], stdout=handle,
+                             stderr=subprocess.STDOUT)
+    if run.returncode != 0:
+        raise DemoError(f"skel {args[0]} failed (exit {run.returncode}); see {log}")
+
+
+def knee_files(say, out: Path) -> Path:
+    """The knee flexion video's input made the way a user makes it: the sample's own files
+    (a knee MRI with gadolinium markers and a C3D whose labels are in another order), then
+    `skel mri` and `skel chain` on them. Returns the CHAINS.npz."""
+    import shutil
+
+    from skel.synth.samples import KNEE_SAMPLE_SEGMENTS, write_knee_sample
+
+    folder = out / "knee_flexion"
+    if folder.exists():                    # the demo's own output of an earlier run
+        shutil.rmtree(folder)
+    say("write the subject's files: subject.nii.gz (16 gadolinium markers), template, "
+        "trial.c3d (skel.synth.samples.write_knee_sample)")
+    paths = write_knee_sample(folder)
+    log = folder / "commands.log"
+    skel_command(say, log, "mri", paths["subject"], "--template-scan", paths["template"],
+                 "--template-labels", paths["template_labels"], "--out", folder / "mri")
+    chains = folder / "CHAINS.npz"
+    segments = [a for seg, names in KNEE_SAMPLE_SEGMENTS.items()
+                for a in ("--segment", f"{seg}={','.join(names)}")]
+    skel_command(say, log, "chain", paths["trial"], "--mri", folder / "mri", *segments,
+                 "--out", chains)
+    return chains
+
+
 def make_figure_video(blender: Blender, say, name: str, out: Path) -> dict:
-    """One of the figures' videos through the installed add-on's batch renderer."""
+    """One of the figures' videos through the installed add-on's batch renderer (the code
+    `skel render` runs)."""
     from types import SimpleNamespace
 
     bpy, _ = blender.start()
@@ -247,12 +285,14 @@ def make_figure_video(blender: Blender, say, name: str, out: Path) -> dict:
     folder.mkdir(parents=True, exist_ok=True)
     video = folder / f"{name}.mp4"
     cache = out / "cache"
-    # The sample data come from the checkout's core (the same generators the extension ships).
-    from skel.synth.samples import sample_files
+    if name == "knee_flexion":
+        source, truth = knee_files(say, out), None
+    else:
+        # The sample data come from the checkout's core (the generators the extension ships).
+        from skel.synth.samples import sample_files
 
-    say("chains of every correction method (skel.pipeline.chains)" if name == "knee_flexion"
-        else "reconstruct from tracks (skel.pipeline.shapes)")
-    source, truth = sample_files(name, cache, overwrite=True)
+        say("reconstruct from tracks (skel.pipeline.shapes)")
+        source, truth = sample_files(name, cache, overwrite=True)
     args = SimpleNamespace(scene=str(source), out=video, engine="workbench",
                            views="anterior,lateral", frames=None, size="640x480", method=None,
                            truth=truth, cache=cache, no_blend=False, overwrite=True)
@@ -402,7 +442,10 @@ def videos_section(out: Path, stills: dict) -> dict:
 
     text = ("One frame (the middle one) of each video the demo rendered headless with the "
             "add-on's Workbench settings, 640x480: the knee flexing in the tibia's frame, from "
-            "an anterior and a lateral view side by side (the paper's Figure 3); the shoe, torso "
+            "an anterior and a lateral view side by side (the paper's Figure 3), made from a "
+            "subject's files on disk (a knee MRI with 16 gadolinium markers and a C3D trial "
+            "whose labels are in another order) by `skel mri` and `skel chain` (commands in "
+            "`knee_flexion/commands.log`); the shoe, torso "
             "and face reconstructions in blue over their ground truth in red (Figures 5-8); the "
             "two marker scenes. Each video has its .blend beside it.")
     figures = [{"path": path, "caption": f"{name}: a frame of `{Path(path).with_suffix('.mp4')}`"}
