@@ -175,3 +175,18 @@ def test_existing_output_is_kept_and_a_folder_without_markers_refused(sample, ca
     assert main(["chain", str(paths["trial"]), "--mri", str(tmp_path), *SEGMENTS,
                  "--out", str(tmp_path / "D.npz")]) == 2
     assert "no markers.csv" in capsys.readouterr().err
+
+
+def test_info_describes_the_chains_file(sample, capsys, tmp_path):
+    out = tmp_path / "C.npz"
+    assert run_chain(sample, out, "--methods", "rigid") == 0
+    capsys.readouterr()
+    assert main(["info", str(out), "--json"]) == 0
+    import json
+
+    info = json.loads(capsys.readouterr().out)
+    assert info["kind"] == "chains" and info["segments"] == ["thigh", "shank"]
+    assert info["methods"] == ["rigid"] and info["frames"] == 60
+    assert info["meshes"]["shank"][0] == "tibia"
+    low, high = info["knee_flexion_deg_rigid"]
+    assert low < 6.0 < 50.0 < high           # the sample flexes to 60 deg

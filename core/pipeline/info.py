@@ -55,6 +55,21 @@ def describe_mesh(mesh: Mesh) -> dict:
 
 def describe(path) -> dict:
     """Read any supported file and summarise it as a JSON-ready dict (``source`` = the path)."""
+    from ..io.chains import is_study, read_study
+
+    if str(path).lower().endswith(".npz") and is_study(path):
+        study = read_study(path)
+        info = {"kind": "chains", "frames": len(study.time),
+                "duration_s": float(study.time[-1] - study.time[0]) if len(study.time) else 0.0,
+                "segments": list(study.segments), "methods": list(study.methods),
+                "meshes": {s: [m.name for m in study.meshes.get(s, [])]
+                           for s in study.segments}}
+        for method, knee in study.knee.items():
+            flexion = knee.get("flexion_deg")
+            if flexion is not None and np.isfinite(flexion).any():
+                info[f"knee_flexion_deg_{method}"] = [float(np.nanmin(flexion)),
+                                                      float(np.nanmax(flexion))]
+        return {"source": str(Path(path)), **info}
     obj = read(path)
     if isinstance(obj, Markers):
         info = describe_markers(obj)
