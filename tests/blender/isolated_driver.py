@@ -405,6 +405,41 @@ def sample_folder_that_is_a_file():
     clean_error(ops.shapes_sample, "samples_file", sample="face")
 
 
+def set_chain(out, **changes):
+    knee = files["knee"]
+    s = settings()
+    s.chain_trial, s.chain_mri = knee["trial"], knee["mri"]
+    s.chain_thigh, s.chain_shank = knee["thigh"], knee["shank"]
+    s.chain_methods, s.chain_out = "rigid,pct", str(out)
+    for key, value in changes.items():
+        setattr(s, key, value)
+
+
+@case
+def build_chains_from_a_trial_and_an_mri_folder():
+    out = work / "knee_CHAINS.npz"
+    out.unlink(missing_ok=True)               # this case's own output of an earlier run
+    set_chain(out)
+    finished(ops.build_chains)
+    assert out.read_bytes()[:2] == b"PK", "no CHAINS.npz written"
+    root = check_chains(["rigid", "pct"])
+    meshes = [o for o in root.children_recursive if o.type == 'MESH']
+    names = " ".join(o.name for o in meshes)
+    assert "femur" in names and "tibia" in names, names
+    assert "registration RMS" in settings().status, settings().status
+
+
+@case
+def bad_build_chains_requests():
+    out = work / "bad_CHAINS.npz"
+    out.unlink(missing_ok=True)
+    set_chain(out, chain_thigh=files["knee"]["thigh"].replace("RTHI2", "RTHI99"))
+    clean_error(ops.build_chains, "RTHI99")
+    set_chain(out, chain_mri=str(work))
+    clean_error(ops.build_chains, "markers.csv")
+    assert not out.exists()
+
+
 # -- missing modules: every operator on good files, the bundled wheels hidden -----------------
 
 def needs_module(op, **props):
@@ -437,6 +472,8 @@ MISSING = {
     "missing_knee_flexion_sample": lambda: needs_module(ops.knee_flexion_sample),
     "missing_shapes_sample": lambda: needs_module(ops.shapes_sample, sample="face"),
     "missing_write_sample_data": lambda: needs_module(ops.write_sample_data),
+    "missing_build_chains": lambda: (set_chain(work / "m_CHAINS.npz"),
+                                     needs_module(ops.build_chains)),
 }
 
 

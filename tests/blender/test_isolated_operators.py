@@ -29,11 +29,12 @@ USE_CASES = [
     "write_sample_data_then_segment_with_preferences", "knee_flexion_sample_then_render_mp4",
     "shapes_sample_then_render_mp4", "bad_marker_files", "bad_mesh_files", "bad_chains_files",
     "bad_shapes_files", "bad_mri_scans", "bad_render_targets", "set_method_without_chains",
-    "sample_folder_that_is_a_file"]
+    "sample_folder_that_is_a_file", "build_chains_from_a_trial_and_an_mri_folder",
+    "bad_build_chains_requests"]
 MISSING_CASES = [
     "isolation", "missing_import_markers_c3d", "missing_import_meshes", "missing_import_chains",
     "missing_segment_knee_mri", "missing_knee_flexion_sample", "missing_shapes_sample",
-    "missing_write_sample_data", "missing_others_run_without_the_wheels"]
+    "missing_write_sample_data", "missing_build_chains", "missing_others_run_without_the_wheels"]
 
 
 def _requirements(dist: str) -> list[str]:
@@ -101,6 +102,13 @@ def user_files(tmp_path_factory, data_dir) -> Path:
     folder = tmp_path_factory.mktemp("user_files")
     files = {"work": str(folder / "work")}
     files["c3d"] = str(data_dir / "c3d" / "pyomeca_markers_analogs.c3d")
+    from skel.synth.samples import KNEE_SAMPLE_SEGMENTS, write_knee_sample
+
+    knee = write_knee_sample(folder / "knee", duration_s=2.0, mri_folder=True)
+    files["knee"] = {"trial": str(knee["trial"]), "mri": str(knee["mri"]),
+                     "thigh": ",".join(KNEE_SAMPLE_SEGMENTS["thigh"]),
+                     "shank": ",".join(KNEE_SAMPLE_SEGMENTS["shank"]),
+                     "frames": len(read_markers(knee["trial"]).time)}
     trc = folder / "knee_flexion.trc"
     write_markers(trc, knee_flexion_trial(seed=3, duration_s=1.0, rate_hz=50.0))
     files["trc"] = str(trc)
