@@ -126,6 +126,27 @@ def test_too_few_markers_is_refused():
         match_cluster({"A": np.zeros(3), "B": np.ones(3)}, {"M1": np.zeros(3)})
 
 
+def test_a_twin_under_a_half_turn_is_resolved_by_the_other_segment():
+    rng = np.random.default_rng(4)
+    thigh = cluster(rng)
+    # the shank: four markers and their images under a half turn about the anterior (y) axis
+    # through its centre, so that alone it has two equally good pairings
+    half = cluster(rng, n=4, radius=45.0, heights=(-70.0, -40.0))
+    centre = np.array([0.0, 0.0, -55.0])
+    shank = np.vstack([half, (half - centre) * [-1.0, 1.0, -1.0] + centre])
+    mri, names = scan(np.vstack([thigh, shank]), seed=12, noise_mm=0.5)
+    shank_markers = {f"S{i}": p for i, p in enumerate(shank)}
+    with pytest.raises(SkelError, match="two assignments fit about equally well"):
+        match_cluster(shank_markers, mri, segment="shank")
+    matches = match_segments({"thigh": {f"T{i}": p for i, p in enumerate(thigh)},
+                              "shank": shank_markers}, mri)
+    assert {m: names[r] for m, r in matches["shank"].pairs.items()} == \
+        {f"S{i}": 8 + i for i in range(8)}
+    # with no other segment to lean on, it stays refused
+    with pytest.raises(SkelError, match="equally well"):
+        match_segments({"shank": shank_markers}, mri)
+
+
 def test_marker_map_parsing():
     assert parse_marker_map(["MRI1=A,MRI2=B", "MRI3=C"]) == {"A": "MRI1", "B": "MRI2",
                                                              "C": "MRI3"}

@@ -37,6 +37,9 @@ It refuses (`SkelError` naming the candidates and their residuals) when
   nearly repeats under a rigid motion (a symmetric layout, or markers closer than the noise
   can separate) and no residual can tell the assignments apart.
 
+A segment that is ambiguous alone is matched again among the fits that turn it as the other
+segment's turns (`match_segments`, `MAX_TURN_DEG`).
+
 Cluster markers with no MRI marker within `GATE_MM` after the fit (outside the scan's field of
 view) are left out and listed; MRI markers no cluster claims (another segment's, or a false
 detection) are ignored. At least `MIN_PAIRS` pairs are needed.
@@ -60,6 +63,10 @@ GATE_MM = 12.0
 #: A runner-up within AMBIGUITY_LR * sigma^2 (mm^2) of the best makes the match ambiguous.
 AMBIGUITY_LR = 14.0
 SIGMA_FLOOR_MM = 0.5
+#: Largest turn between the lab -> scanner fits of two segments of one leg (deg): far above
+#: the change of knee angles between an extended scan and an extended reference posture, far
+#: below the half turn of a cluster's near-twin.
+MAX_TURN_DEG = 45.0
 #: Fewest pairs for a rigid fit.
 MIN_PAIRS = 3
 #: Triangles flatter than this (smallest angle, deg) are poor hypotheses and skipped.
@@ -135,8 +142,17 @@ def _assign(P: np.ndarray, Q: np.ndarray, T: np.ndarray, inside):
     return tuple(zip(rows.tolist(), cols.tolist())), T, float(rms[0]), float(score), squares
 
 
+class _Ambiguous(SkelError):
+    """Two assignments fit about equally well (`match_segments` may resolve it)."""
+
+
+def _turn_deg(R_a, R_b) -> float:
+    cosine = (np.trace(R_a.T @ R_b) - 1.0) / 2.0
+    return float(np.degrees(np.arccos(np.clip(cosine, -1.0, 1.0))))
+
+
 def match_cluster(cluster: dict, mri: dict, *, segment: str = "cluster",
-                  inside=None) -> Match:
+                  inside=None, near_rotation=None) -> Match:
     """Assign the markers of one cluster (reference posture, lab mm) to MRI markers (scanner mm).
 
     Parameters
@@ -151,6 +167,9 @@ def match_cluster(cluster: dict, mri: dict, *, segment: str = "cluster",
         ``inside(points (K, 3)) -> (K,) bool``: whether scanner points lie in the scan's field
         of view. A cluster marker the fit puts outside it may lack an MRI marker at no cost;
         without it, every unpaired marker costs the gate.
+    near_rotation : (3, 3), optional
+        Keep only fits whose rotation (lab -> scanner) is within `MAX_TURN_DEG` of this one
+        (another segment's, see `match_segments`).
 
     Returns
     -------
@@ -196,6 +215,11 @@ def match_cluster(cluster: dict, mri: dict, *, segment: str = "cluster",
                         f"the distances between the MRI markers {names_m} within {GATE_MM} mm",
                         field="markers")
     ranked = sorted(found.values(), key=lambda r: r[3])
+    if near_rotation is not None:
+        ranked = [r for r in ranked if _turn_deg(r[1][:3, :3], near_rotation) <= MAX_TURN_DEG]
+        if not ranked:
+            raise SkelError(f"segment {segment!r}: no assignment turns the cluster within "
+                            f"{MAX_TURN_DEG} deg of the other segment's", field="markers")
     best = ranked[0]
 
     def named(result):
@@ -216,7 +240,7 @@ def match_cluster(cluster: dict, mri: dict, *, segment: str = "cluster",
     variance = max(len(best[0]) * best[2] ** 2 / max(3 * len(best[0]) - 6, 1),
                    SIGMA_FLOOR_MM ** 2)
     if runner is not None and runner[4] - best[4] < AMBIGUITY_LR * variance:
-        raise SkelError(f"segment {segment!r}: two assignments fit about equally well: "
+        raise _Ambiguous(f"segment {segment!r}: two assignments fit about equally well: "
                         f"{describe(best)} and {describe(runner)}; the constellation is too "
                         "symmetric to tell; give --marker-map", field="markers")
     pairs = named(best)
@@ -227,9 +251,31 @@ def match_cluster(cluster: dict, mri: dict, *, segment: str = "cluster",
 
 def match_segments(clusters: dict, mri: dict, *, inside=None) -> dict:
     """`match_cluster` for each segment (name -> {marker: (3,)}); refuses when two segments
-    claim the same MRI marker."""
-    matches = {seg: match_cluster(points, mri, segment=seg, inside=inside)
-               for seg, points in clusters.items()}
+    claim the same MRI marker.
+
+    The scan and the reference posture both have the knee extended, so the rigid motions that
+    carry the thigh's and the shank's clusters into the scanner differ by little (the change of
+    knee angles between the two, a few degrees). A segment whose constellation is ambiguous is
+    matched again among the fits within `MAX_TURN_DEG` of a segment that was not: a cluster's
+    near-twin is mostly the same band of markers turned half a turn about the limb's
+    anterior axis, which this rules out.
+    """
+    matches, ambiguous = {}, {}
+    for seg, points in clusters.items():
+        try:
+            matches[seg] = match_cluster(points, mri, segment=seg, inside=inside)
+        except _Ambiguous as exc:
+            ambiguous[seg] = exc
+    for seg, exc in ambiguous.items():
+        if not matches:
+            raise SkelError(exc.reason, field=exc.field) from None
+        anchor = next(iter(matches.values())).T_mri_cluster[:3, :3]
+        try:
+            matches[seg] = match_cluster(clusters[seg], mri, segment=seg, inside=inside,
+                                         near_rotation=anchor)
+        except SkelError as again:
+            raise SkelError(again.reason, field=again.field) from None
+    matches = {seg: matches[seg] for seg in clusters}
     owner: dict[str, str] = {}
     for seg, match in matches.items():
         for mocap, mri_name in match.pairs.items():
@@ -261,4 +307,4 @@ def parse_marker_map(specs) -> dict[str, str]:
 
 
 __all__ = ["Match", "match_cluster", "match_segments", "parse_marker_map", "MAX_RMS_MM",
-           "GATE_MM", "MIN_PAIRS", "AMBIGUITY_LR", "SIGMA_FLOOR_MM"]
+           "GATE_MM", "MIN_PAIRS", "AMBIGUITY_LR", "SIGMA_FLOOR_MM", "MAX_TURN_DEG"]
