@@ -127,3 +127,13 @@ def test_bad_arguments_are_named():
         find_markers(volume, n=0)
     with pytest.raises(SkelError, match="at least 3 voxels"):
         find_markers(Volume(np.zeros((2, 10, 10)), np.eye(4)))
+
+
+def test_markers_cut_by_coarse_slices_are_found():
+    # half the protocol's resolution: 2.6 mm slices across 8 mm markers; one of these sixteen
+    # covers only two slices above its half level (binary moments 0.37: it was lost)
+    phantom = knee_phantom(seed=0, scale=0.5, markers=16, marker_layout="random")
+    found = find_markers(phantom.volume)
+    assert len(found) == 16
+    error = np.linalg.norm(found[:, None] - phantom.markers_mm[None], axis=2).min(axis=1)
+    assert error.max() < 0.3

@@ -3,9 +3,10 @@
 The markers (small spheres of Gd-DTPA doped water, far brighter than any tissue in a T1-weighted
 scan) are found in three steps: candidates at the local maxima of one difference of Gaussians
 (sigmas in mm, per axis); each validated on a window of 1.5 diameters (its half-level region
-must not touch the window, be of a diameter in ``diameter_mm``, round by its principal second
-moments, `skimage.measure.regionprops` with the voxel spacing, and of a contrast above the
-noise); its centre the intensity-weighted centroid of the region grown by one voxel. Output
+must not touch the window, be of a diameter in ``diameter_mm`` (`skimage.measure.regionprops`
+with the voxel spacing) and of a contrast above the noise); over the region grown by one voxel,
+round by its intensity-weighted principal second moments in mm, and its centre their
+intensity-weighted centroid. Output
 order: superior first (world z descending), ties by x then y. The steps, and why one DoG rather
 than `skimage.feature.blob_dog`: docs/mri.md.
 """
@@ -101,15 +102,22 @@ def _validate(data, light, affine, spacing, peak_ijk, d_range, noise):
     diameter = (6.0 * props.num_pixels * voxel_mm3 / np.pi) ** (1.0 / 3.0)
     if not (d_range[0] <= diameter <= d_range[1]):
         return None
-    # principal second moments (mm^2) from those of inertia: m_i = trace(I) / 2 - I_i
-    inertia = np.asarray(props.inertia_tensor_eigvals)
-    moments = np.sort(0.5 * inertia.sum() - inertia) if props.num_pixels > 3 else [0, 1]
-    if moments[0] < MIN_ROUNDNESS * moments[-1]:
-        return None
     grown = ndi.binary_dilation(region)
     weight = np.clip(win - background, 0.0, contrast).astype(float) * grown
-    ijk = np.array(regionprops(grown.astype(np.uint8), intensity_image=weight)[0]
-                   .centroid_weighted) + lo
+    # roundness from the intensity-weighted second moments in world mm: with partial volume
+    # they see a sphere cut by two or three coarse slices as round (its half-level region alone
+    # is then as thin as the slices), and a sheet or a rod as flat or long
+    index = np.argwhere(grown)
+    w = weight[grown]
+    if w.sum() <= 0:
+        return None
+    xyz = index @ affine[:3, :3].T
+    mean = np.average(xyz, axis=0, weights=w)
+    cov = ((xyz - mean) * w[:, None]).T @ (xyz - mean) / w.sum()
+    moments = np.linalg.eigvalsh(cov)
+    if moments[0] < MIN_ROUNDNESS * moments[-1]:
+        return None
+    ijk = mean @ np.linalg.inv(affine[:3, :3]).T + lo
     centre = affine[:3, :3] @ ijk + affine[:3, 3]
     return centre, diameter / 2.0, contrast
 
