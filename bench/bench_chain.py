@@ -282,7 +282,34 @@ def correspondence():
                      "knee_med_mm": stat(point, 50), "knee_p95_mm": stat(point, 95),
                      "runner_up_med_mm": stat(runner, 50),
                      "match_med_s": float(np.median(seconds))})
-    return rows, notes, frame_check(data)
+    return rows, notes, frame_check(data), impostors(data)
+
+
+def impostors(data, noise_mm: float = 1.0) -> dict:
+    """Each subject's clusters against the next subject's scan (another person's markers of
+    the same kind): every acceptance is a wrong registration, the worst outcome."""
+    rng = np.random.default_rng(7)
+    accepted = {"both": 0, "one": 0}
+    for seed in range(SUBJECTS):
+        other = data[(seed + 1) % SUBJECTS]
+        mri, _, _ = scan_markers(other, noise_mm, False, rng)
+        clusters = reference_clusters(data[seed].trial)
+        one = 0
+        for seg in SEGMENTS:
+            try:
+                match_segments({seg: clusters[seg]}, mri)
+                one += 1
+            except SkelError:
+                pass
+        accepted["one"] += one
+        try:
+            match_segments(clusters, mri)
+            accepted["both"] += 1
+        except SkelError:
+            pass
+    return {"noise_mm": noise_mm, "subjects": SUBJECTS,
+            "segments_alone_accepted": accepted["one"], "segment_tries": 2 * SUBJECTS,
+            "both_segments_accepted": accepted["both"]}
 
 
 # -- speed of skel chain ---------------------------------------------------------------------------
@@ -350,7 +377,7 @@ def speed():
 
 def main() -> None:
     start = time.perf_counter()
-    rows, notes, check = correspondence()
+    rows, notes, check, wrong = correspondence()
     report("chain_correspondence",
            f"MRI marker <-> skin marker correspondence over {SUBJECTS} sample subjects (16 "
            "markers, random clusters), MRI centres with Gaussian noise per coordinate; dropped "
@@ -361,6 +388,9 @@ def main() -> None:
     report("chain_frame_check", "The composed chain does not depend on the MRI anatomical "
            "frame: identity against another frame (difference of compose() at frame 0)",
            [check])
+    report("chain_impostors", "Another subject's scan: each subject's clusters matched to the "
+           "next subject's MRI markers (1 mm noise); an acceptance is a wrong registration",
+           [wrong])
     for note in notes[:10]:
         print(f"- subject {note['subject']}, noise {note['noise_mm']} mm"
               f"{', dropped' if note['dropped'] else ''}"

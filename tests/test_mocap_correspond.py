@@ -147,6 +147,18 @@ def test_a_twin_under_a_half_turn_is_resolved_by_the_other_segment():
         match_segments({"shank": shank_markers}, mri)
 
 
+def test_segments_turned_apart_are_refused():
+    # the two clusters reach the scan by motions far apart: not one leg in one posture
+    rng = np.random.default_rng(21)
+    thigh, shank = cluster(rng), cluster(rng, radius=45.0, heights=(-70.0, -40.0))
+    mri_thigh, _ = scan(thigh, seed=1)
+    mri_shank, _ = scan(shank, seed=2)
+    mri = {**mri_thigh, **{f"MRI{k + 9}": p for k, p in enumerate(mri_shank.values())}}
+    with pytest.raises(SkelError, match="deg apart"):
+        match_segments({"thigh": {f"T{i}": p for i, p in enumerate(thigh)},
+                        "shank": {f"S{i}": p for i, p in enumerate(shank)}}, mri)
+
+
 def test_marker_map_parsing():
     assert parse_marker_map(["MRI1=A,MRI2=B", "MRI3=C"]) == {"A": "MRI1", "B": "MRI2",
                                                              "C": "MRI3"}

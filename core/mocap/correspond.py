@@ -276,6 +276,14 @@ def match_segments(clusters: dict, mri: dict, *, inside=None) -> dict:
         except SkelError as again:
             raise SkelError(again.reason, field=again.field) from None
     matches = {seg: matches[seg] for seg in clusters}
+    names = list(matches)
+    for a, b in zip(names, names[1:]):
+        turn = _turn_deg(matches[a].T_mri_cluster[:3, :3], matches[b].T_mri_cluster[:3, :3])
+        if turn > MAX_TURN_DEG:
+            raise SkelError(f"segments {a!r} and {b!r} match the scan with fits {turn:.0f} deg "
+                            f"apart (at most {MAX_TURN_DEG:g} for one leg in one posture): "
+                            "one of them is matched to the wrong markers; give --marker-map",
+                            field="markers")
     owner: dict[str, str] = {}
     for seg, match in matches.items():
         for mocap, mri_name in match.pairs.items():
