@@ -398,10 +398,24 @@ def setup_knee_video(scene: bpy.types.Scene, root: bpy.types.Object, filepath: s
 def setup_shapes_video(scene: bpy.types.Scene, objects, filepath: str, *,
                        resolution=(640, 480), engine: str = "workbench") -> bpy.types.Scene:
     """One camera on reconstructed shapes (and their truth), looking along their thinnest
-    axis (a face or a torso from the front, a shoe from the side)."""
+    axis (a face or a torso from the front, a shoe from the side).
+
+    ``objects`` are the point objects of `skel_addon.shapes.build_shapes`; their surfaces
+    (if they have any) are lit by Workbench's studio light, which shades them (points alone
+    are lit flat: flat discs read better than shaded ones), without specular highlights, and
+    Workbench's picture is shown in the Standard view transform (AgX, the default, greys its
+    blue and red; EEVEE and Cycles keep AgX, which their sun needs)."""
     setup_workbench_video(scene, filepath, resolution=resolution)
     set_engine(scene, engine)
-    scene.display.shading.light = 'FLAT'   # points: flat discs read better than shaded ones
+    surfaces = [bpy.data.objects[o["skel_surface"]] for o in objects
+                if o.get("skel_surface") in bpy.data.objects]
+    if surfaces:
+        scene.display.shading.light = 'STUDIO'
+        scene.display.shading.show_specular_highlight = False
+        if engine == "workbench":
+            scene.view_settings.view_transform = 'Standard'
+    else:
+        scene.display.shading.light = 'FLAT'
     frames = list(range(scene.frame_start, scene.frame_end + 1,
                         max(1, (scene.frame_end - scene.frame_start) // 12)))
     points = []
