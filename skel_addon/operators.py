@@ -972,6 +972,12 @@ class SKEL_OT_write_sample_data(_Operator, bpy.types.Operator):
                 setattr(settings, prop, str(paths[prop]))
         if not settings.marker_path.strip():
             settings.marker_path = str(paths["markers"])
+        if not settings.chain_trial.strip():             # Build Chains after Segment Knee MRI
+            from ..core.synth.samples import KNEE_SAMPLE_SEGMENTS
+
+            settings.chain_trial = str(paths["markers"])
+            settings.chain_thigh = settings.chain_thigh or ",".join(KNEE_SAMPLE_SEGMENTS["thigh"])
+            settings.chain_shank = settings.chain_shank or ",".join(KNEE_SAMPLE_SEGMENTS["shank"])
         if not settings.chains_path.strip():
             settings.chains_path = str(paths["chains"])
         prefs = preferences(context)

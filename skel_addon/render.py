@@ -408,7 +408,8 @@ def setup_shapes_video(scene: bpy.types.Scene, objects, filepath: str, *,
     setup_workbench_video(scene, filepath, resolution=resolution)
     set_engine(scene, engine)
     surfaces = [bpy.data.objects[o["skel_surface"]] for o in objects
-                if o.get("skel_surface") in bpy.data.objects]
+                if isinstance(o.get("skel_surface"), str)
+                and o["skel_surface"] in bpy.data.objects]        # none without scipy
     if surfaces:
         scene.display.shading.light = 'STUDIO'
         scene.display.shading.show_specular_highlight = False

@@ -174,7 +174,10 @@ def build_shapes(scene: bpy.types.Scene, shapes, *, name: str, truth: bool = Fal
         if faces is None:
             faces = _faces_beside(collection, n_points)
         if faces is None:
-            faces = surface_faces(shapes.points)
+            try:
+                faces = surface_faces(shapes.points)
+            except ImportError:          # scipy, a bundled wheel, is missing: points alone
+                faces = np.zeros((0, 3), dtype=np.int64)
         faces = np.asarray(faces, dtype=np.int64).reshape(-1, 3)
         surface = None
         if len(faces):

@@ -21,10 +21,8 @@ gaps (an edge longer than `GAP_FACTOR` times the median edge length) or are sliv
 from __future__ import annotations
 
 import numpy as np
-from scipy.spatial import ConvexHull, Delaunay, QhullError
 
 from ..errors import SkelError
-from ..geometry import fit_rigid
 
 #: A triangle with an edge longer than this times the median edge spans a gap (see
 #: `surface_faces`).
@@ -140,6 +138,8 @@ def _reference(shapes: np.ndarray) -> np.ndarray:
     if len(shapes) == 1:
         return reference
     for _ in range(2):
+        from ..geometry import fit_rigid     # imports scipy, which the add-on may lack
+
         T, _ = fit_rigid(shapes, reference)
         placed = np.einsum("fij,fpj->fpi", T[:, :3, :3], shapes) + T[:, None, :3, 3]
         placed = placed[np.isfinite(T[:, 0, 0])]
@@ -172,6 +172,9 @@ def _planar(centred: np.ndarray, axes: np.ndarray) -> np.ndarray:
     uv = centred @ axes[:2].T
     # On a lattice of 1e-9 of the size: a moved copy gives exactly the same input.
     uv = np.round(uv / (1e-9 * float(np.abs(uv).max())))
+    # scipy here, not at the top: the add-on imports this module where scipy may be missing
+    from scipy.spatial import Delaunay, QhullError
+
     try:
         # QJ: joggled input (with Qhull's fixed seed), so that cocircular points (a grid) give
         # triangles and never a flat one; the slivers it may add on a straight outline go by
@@ -200,6 +203,8 @@ def _radial(centred: np.ndarray) -> np.ndarray | None:
     if len(usable) < 4:
         return None
     directions = centred[usable] / radius[usable, None]
+    from scipy.spatial import ConvexHull, QhullError
+
     try:
         hull = ConvexHull(directions)
     except QhullError:

@@ -66,31 +66,23 @@ SAMPLE_DATA = {
 
 def write_sample_data(folder, *, overwrite: bool = False) -> dict[str, Path]:
     """Write the bundled sample data into ``folder`` as a user's own files would be: a knee
-    MRI (subject, and a template of another shape with its labels; NIfTI at half the paper's
-    in-plane resolution), the knee flexion skin-marker trial (C3D) and its chains (CHAINS.npz).
+    MRI with 16 gadolinium markers (subject, and a template of another shape with its labels;
+    NIfTI at half the paper's in-plane resolution), the knee flexion skin-marker trial (C3D,
+    its markers RTHI1-8 and RTIB1-8 where the scan's are: `write_knee_sample`) and the knee
+    flexion sample's chains (CHAINS.npz).
 
     Files already there are kept unless ``overwrite``. Returns ``{role: path}`` (SAMPLE_DATA).
     """
-    from ..io import write_markers, write_volume
-    from .markers import knee_flexion_trial
-    from .mri import knee_phantom
-
     folder = Path(folder)
     paths = {role: folder / name for role, name in SAMPLE_DATA.items()}
-    for path in paths.values():
-        path.parent.mkdir(parents=True, exist_ok=True)
-    if overwrite or not paths["mri_subject"].is_file():
-        write_volume(paths["mri_subject"], knee_phantom(seed=0, variant="subject",
-                                                        scale=0.5).volume, overwrite=True)
-    if overwrite or not (paths["mri_template_scan"].is_file()
-                         and paths["mri_template_labels"].is_file()):
-        template = knee_phantom(seed=1, variant="template", scale=0.5)
-        write_volume(paths["mri_template_scan"], template.volume, overwrite=True)
-        write_volume(paths["mri_template_labels"], template.labels, overwrite=True)
-    if overwrite or not paths["markers"].is_file():
-        trial = knee_flexion_trial(seed=0, rate_hz=30.0, max_flexion_deg=60.0,
-                                   artefact_mm=15.0, noise_mm=0.3)
-        write_markers(paths["markers"], trial, overwrite=True)
+    knee = ("mri_subject", "mri_template_scan", "mri_template_labels", "markers")
+    if overwrite or not all(paths[role].is_file() for role in knee):
+        write_knee_sample(folder, names={"subject": SAMPLE_DATA["mri_subject"],
+                                         "template": SAMPLE_DATA["mri_template_scan"],
+                                         "template_labels": SAMPLE_DATA["mri_template_labels"],
+                                         "trial": SAMPLE_DATA["markers"],
+                                         "truth": None},
+                          overwrite=True)
     sample_files("knee_flexion", folder, overwrite=overwrite)
     return paths
 
@@ -125,7 +117,8 @@ KNEE_SAMPLE_SEGMENTS = {"thigh": [f"RTHI{i}" for i in range(1, 9)],
 def write_knee_sample(folder, *, seed: int = 0, scale: float = 0.5, rate_hz: float = 30.0,
                       duration_s: float = 4.0, max_flexion_deg: float = 60.0,
                       artefact_mm: float = 15.0, noise_mm: float = 0.3,
-                      mri_folder: bool = False, overwrite: bool = False) -> dict[str, Path]:
+                      mri_folder: bool = False, names: dict | None = None,
+                      overwrite: bool = False) -> dict[str, Path]:
     """A subject's own files, as `skel mri` and `skel chain` take them (`KNEE_SAMPLE`).
 
     The subject's knee MRI (NIfTI) with 16 gadolinium markers placed as a lab's clusters (8 on
@@ -137,7 +130,8 @@ def write_knee_sample(folder, *, seed: int = 0, scale: float = 0.5, rate_hz: flo
 
     With ``mri_folder``, also ``mri/``: what `skel mri` would write if it segmented perfectly
     (markers.csv of the true marker centres, PLY meshes of the true labels), for tests and
-    benches that need no segmentation.
+    benches that need no segmentation. ``names`` replaces `KNEE_SAMPLE`'s file names (roles to
+    paths relative to ``folder``; None: not written).
     """
     from ..io import write_markers, write_volume
     from ..io.npz import write_arrays
@@ -146,7 +140,8 @@ def write_knee_sample(folder, *, seed: int = 0, scale: float = 0.5, rate_hz: flo
     from .mri import knee_phantom
 
     folder = Path(folder)
-    paths = {role: folder / name for role, name in KNEE_SAMPLE.items()}
+    paths = {role: folder / name for role, name in {**KNEE_SAMPLE, **(names or {})}.items()
+             if name is not None}                      # a role named None is not written
     if mri_folder:
         paths["mri"] = folder / "mri"
     if not overwrite:
@@ -156,7 +151,8 @@ def write_knee_sample(folder, *, seed: int = 0, scale: float = 0.5, rate_hz: flo
         if there:
             raise SkelError(f"{', '.join(p.name for p in there)} exist already and the rest "
                             "do not; pass overwrite=True to write them all", source=folder)
-    folder.mkdir(parents=True, exist_ok=True)
+    for path in paths.values():
+        path.parent.mkdir(parents=True, exist_ok=True)
     subject = knee_phantom(seed=seed, variant="subject", scale=scale, markers=16,
                            marker_layout="random")
     template = knee_phantom(seed=seed + 1, variant="template", scale=scale)
@@ -179,7 +175,8 @@ def write_knee_sample(folder, *, seed: int = 0, scale: float = 0.5, rate_hz: flo
     truth = {f"T_mocapglobal_mrglobal/{seg}":
              getattr(trial, f"T_world_{seg}").matrix @ invert_transform(T_mrglobal_true[seg])
              for seg in ("thigh", "shank")}
-    write_arrays(paths["truth"], {"skel_truth": np.array(1), **truth}, overwrite=True)
+    if "truth" in paths:
+        write_arrays(paths["truth"], {"skel_truth": np.array(1), **truth}, overwrite=True)
     if mri_folder:
         _write_true_mri_folder(paths["mri"], subject)
     return paths

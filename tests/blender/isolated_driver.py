@@ -299,11 +299,23 @@ def write_sample_data_then_segment_with_preferences():
     assert subject.is_file() and subject.parent.parent == work / "samples", subject
     assert Path(prefs.template_scan).is_file() and Path(prefs.template_labels).is_file()
     assert Path(settings().chains_path).is_file() and Path(settings().marker_path).is_file()
+    trial = settings().chain_trial
+    thigh, shank = settings().chain_thigh, settings().chain_shank
+    assert trial == settings().marker_path and thigh and shank, (trial, thigh, shank)
     # A new scene names only the scan: the template and the output come from the preferences.
     bpy.ops.wm.read_homefile(app_template="")
     settings().mri_subject = str(subject)
     finished(ops.run_mri)
     check_mri(subject, work / "output" / "subject")
+    # then Build Chains on the sample's trial and what Segment Knee MRI just wrote
+    assert Path(settings().chain_mri) == work / "output" / "subject", settings().chain_mri
+    out = work / "output" / "sample_CHAINS.npz"
+    out.unlink(missing_ok=True)
+    s = settings()
+    s.chain_trial, s.chain_thigh, s.chain_shank = trial, thigh, shank
+    s.chain_methods, s.chain_out = "rigid", str(out)
+    finished(ops.build_chains)
+    check_chains(["rigid"])
     finished(ops.import_markers, filepath=str(subject.parent.parent / "knee_flexion" /
                                               "markers.c3d"))
 
