@@ -67,7 +67,7 @@ def test_build_chains_writes_the_study_and_keys_chains_that_match_the_truth(
             assert frames == list(range(scene.frame_start, scene.frame_start + n)), fcurve
 
     # At the reference frame (0), each bone sits where the phantom's truth puts it.
-    truth = np.load(sample["truth"])
+    truth = np.load(sample["truth"], allow_pickle=False)
     lab = np.array(root.matrix_world)        # the lab's up axis on Blender's Z
     for method in METHODS:
         assert bpy.ops.skel.set_method(method=method) == {'FINISHED'}
