@@ -385,7 +385,73 @@ class _Cancelled(Exception):
     """Raised inside the MRI pipeline's progress callback when the user pressed Esc."""
 
 
-class SKEL_OT_run_mri(_Operator, bpy.types.Operator):
+class _InBackground(_Operator):
+    """What Segment Knee MRI and Build Chains share: ``execute`` runs the work inline (headless,
+    scripts); ``invoke`` runs it in a thread with a progress bar and status text, and Esc
+    stops it at its next step. A subclass gives ``_title``, ``_first_step``,
+    ``_inputs(context) -> (inputs, problem)``, ``_step_count(inputs)``, the static
+    ``_work(inputs, state)`` (core only, no bpy) and ``_ended(context, inputs, state)``. A
+    subclass of `_Operator`, so that its methods are guarded too."""
+
+    _timer = None
+    _thread = None
+    _state = None
+    _given = None
+
+    def execute(self, context):
+        inputs, problem = self._inputs(context)
+        if problem:
+            self.report({'ERROR'}, problem)
+            return {'CANCELLED'}
+        state = {}
+        self._work(inputs, state)
+        return self._ended(context, inputs, state)
+
+    def invoke(self, context, event):
+        import threading
+
+        inputs, problem = self._inputs(context)
+        if problem:
+            self.report({'ERROR'}, problem)
+            return {'CANCELLED'}
+        self._given = inputs
+        self._state = {"step": self._first_step, "done": 0, "total": self._step_count(inputs)}
+        self._thread = threading.Thread(target=self._work, daemon=True,
+                                        args=(inputs, self._state))
+        self._thread.start()
+        wm = context.window_manager
+        self._timer = wm.event_timer_add(0.2, window=context.window)
+        wm.progress_begin(0, 100)
+        wm.modal_handler_add(self)
+        self._before = None          # counted from the import step (modal), as above
+        return {'RUNNING_MODAL'}
+
+    def _stop(self, context):
+        if self._state is not None:
+            self._state["cancel"] = True
+        context.window_manager.event_timer_remove(self._timer)
+        context.window_manager.progress_end()
+        context.workspace.status_text_set(None)
+
+    def modal(self, context, event):
+        if event.type == 'ESC':
+            self._state["cancel"] = True      # the work stops at its next step
+        if event.type != 'TIMER':
+            return {'RUNNING_MODAL'} if event.type == 'ESC' else {'PASS_THROUGH'}
+        state = self._state
+        if self._thread.is_alive():
+            context.window_manager.progress_update(int(100 * state["done"] / state["total"]))
+            stopping = ", stopping" if state.get("cancel") else ", Esc to cancel"
+            text = f"{self._title}: {state['step']} ({state['done']}/{state['total']}){stopping}"
+            context.workspace.status_text_set(text)
+            context.scene.skel.status = text
+            return {'RUNNING_MODAL'}
+        self._stop(context)
+        self._before = _datablocks()
+        return self._ended(context, self._given, state)
+
+
+class SKEL_OT_run_mri(_InBackground, bpy.types.Operator):
     """Segment the knee scan with the labelled template (core's MRI pipeline), write its
     outputs to the output folder and import the bone and cartilage meshes; with the UI it runs
     in the background with progress and stops on Esc"""
@@ -394,9 +460,7 @@ class SKEL_OT_run_mri(_Operator, bpy.types.Operator):
     bl_label = "Segment Knee MRI"
     bl_options = {'REGISTER', 'UNDO'}
 
-    _timer = None
-    _thread = None
-    _state = None
+    _title, _first_step = "Skel MRI", "reading the scans"
 
     _expects = "a knee MRI (DICOM folder, NIfTI or NPZ) and a labelled template"
 
@@ -429,10 +493,15 @@ class SKEL_OT_run_mri(_Operator, bpy.types.Operator):
             paths["mri_out"] = next(folder / name for name in
                                     (stem, *(f"{stem}_{i}" for i in range(2, 10000)))
                                     if not (folder / name).exists())
+        paths["mri_mirror"] = settings.mri_mirror
         return paths, None
 
     @staticmethod
-    def _work(paths, mirror, state):
+    def _step_count(paths):
+        return 6
+
+    @staticmethod
+    def _work(paths, state):
         """The whole pipeline (core only, no bpy): in a thread from the UI, inline headless."""
         def progress(step, done, total):
             state["step"], state["done"], state["total"] = step, done, total
@@ -450,7 +519,8 @@ class SKEL_OT_run_mri(_Operator, bpy.types.Operator):
                 raise SkelError("exists already; choose a new output folder", source=out)
             volumes = [read_volume(paths[p]) for p in
                        ("mri_subject", "mri_template_scan", "mri_template_labels")]
-            result = segment_knee(*volumes, mirror_template=mirror, progress=progress)
+            result = segment_knee(*volumes, mirror_template=paths["mri_mirror"],
+                                  progress=progress)
             write_outputs(out, result)
             state["result"] = result
         except _Cancelled:
@@ -490,57 +560,6 @@ class SKEL_OT_run_mri(_Operator, bpy.types.Operator):
             return {'CANCELLED'}
         return self._import(context, paths, state["result"])
 
-    def execute(self, context):
-        paths, problem = self._inputs(context)
-        if problem:
-            self.report({'ERROR'}, problem)
-            return {'CANCELLED'}
-        state = {}
-        self._work(paths, context.scene.skel.mri_mirror, state)
-        return self._ended(context, paths, state)
-
-    def invoke(self, context, event):
-        import threading
-
-        paths, problem = self._inputs(context)
-        if problem:
-            self.report({'ERROR'}, problem)
-            return {'CANCELLED'}
-        self._paths, self._state = paths, {"step": "reading the scans", "done": 0, "total": 6}
-        self._thread = threading.Thread(target=self._work, daemon=True,
-                                        args=(paths, context.scene.skel.mri_mirror, self._state))
-        self._thread.start()
-        wm = context.window_manager
-        self._timer = wm.event_timer_add(0.2, window=context.window)
-        wm.progress_begin(0, 100)
-        wm.modal_handler_add(self)
-        self._before = None          # counted from the import step (modal), as above
-        return {'RUNNING_MODAL'}
-
-    def _stop(self, context):
-        if self._state is not None:
-            self._state["cancel"] = True
-        context.window_manager.event_timer_remove(self._timer)
-        context.window_manager.progress_end()
-        context.workspace.status_text_set(None)
-
-    def modal(self, context, event):
-        if event.type == 'ESC':
-            self._state["cancel"] = True      # the pipeline stops at its next step
-        if event.type != 'TIMER':
-            return {'RUNNING_MODAL'} if event.type == 'ESC' else {'PASS_THROUGH'}
-        state = self._state
-        if self._thread.is_alive():
-            context.window_manager.progress_update(int(100 * state["done"] / state["total"]))
-            stopping = ", stopping" if state.get("cancel") else ", Esc to cancel"
-            text = f"Skel MRI: {state['step']} ({state['done']}/{state['total']}){stopping}"
-            context.workspace.status_text_set(text)
-            context.scene.skel.status = text
-            return {'RUNNING_MODAL'}
-        self._stop(context)
-        self._before = _datablocks()
-        return self._ended(context, self._paths, state)
-
 
 # The names `skel chain`'s errors give the fields (its options), in the panel's words.
 _CHAIN_FIELDS = {"--segment": "Thigh / Shank Markers", "--methods": "Methods",
@@ -559,7 +578,7 @@ def _in_panel_words(exc):
     return SkelError(exc.reason, source=exc.source, field=_CHAIN_FIELDS[exc.field])
 
 
-class SKEL_OT_build_chains(_Operator, bpy.types.Operator):
+class SKEL_OT_build_chains(_InBackground, bpy.types.Operator):
     """Build the Table 1 chains of a trial and a Segment Knee MRI folder, as skel chain does:
     match the MRI markers to the skin markers, build the bone frames from the meshes, write
     CHAINS.npz and import its chains; with the UI it runs in the background with progress and
@@ -569,10 +588,7 @@ class SKEL_OT_build_chains(_Operator, bpy.types.Operator):
     bl_label = "Build Chains"
     bl_options = {'REGISTER', 'UNDO'}
 
-    _timer = None
-    _thread = None
-    _state = None
-    _given = None
+    _title, _first_step = "Skel Build Chains", "reading the trial"
 
     _expects = "a C3D or TRC trial and the output folder of Segment Knee MRI (skel mri)"
 
@@ -625,6 +641,10 @@ class SKEL_OT_build_chains(_Operator, bpy.types.Operator):
                 "reference": settings.chain_reference, "side": settings.chain_side,
                 "landmarks": Path(bpy.path.abspath(landmarks)) if landmarks else None,
                 "out": out, "overwrite": overwrite}, None
+
+    @staticmethod
+    def _step_count(inputs):
+        return 3 + len(inputs["methods"])      # build_from_files' steps
 
     @staticmethod
     def _work(inputs, state):
@@ -697,60 +717,6 @@ class SKEL_OT_build_chains(_Operator, bpy.types.Operator):
             self.report({'WARNING'}, "Build Chains cancelled; nothing was written")
             return {'CANCELLED'}
         return self._import(context, inputs, state)
-
-    def execute(self, context):
-        inputs, problem = self._inputs(context)
-        if problem:
-            self.report({'ERROR'}, problem)
-            return {'CANCELLED'}
-        state = {}
-        self._work(inputs, state)
-        return self._ended(context, inputs, state)
-
-    def invoke(self, context, event):
-        import threading
-
-        inputs, problem = self._inputs(context)
-        if problem:
-            self.report({'ERROR'}, problem)
-            return {'CANCELLED'}
-        self._given = inputs
-        self._state = {"step": "reading the trial", "done": 0,
-                       "total": 3 + len(inputs["methods"])}
-        self._thread = threading.Thread(target=self._work, daemon=True,
-                                        args=(inputs, self._state))
-        self._thread.start()
-        wm = context.window_manager
-        self._timer = wm.event_timer_add(0.2, window=context.window)
-        wm.progress_begin(0, 100)
-        wm.modal_handler_add(self)
-        self._before = None          # counted from the import step (modal), as above
-        return {'RUNNING_MODAL'}
-
-    def _stop(self, context):
-        if self._state is not None:
-            self._state["cancel"] = True
-        context.window_manager.event_timer_remove(self._timer)
-        context.window_manager.progress_end()
-        context.workspace.status_text_set(None)
-
-    def modal(self, context, event):
-        if event.type == 'ESC':
-            self._state["cancel"] = True      # the build stops at its next step
-        if event.type != 'TIMER':
-            return {'RUNNING_MODAL'} if event.type == 'ESC' else {'PASS_THROUGH'}
-        state = self._state
-        if self._thread.is_alive():
-            context.window_manager.progress_update(int(100 * state["done"] / state["total"]))
-            stopping = ", stopping" if state.get("cancel") else ", Esc to cancel"
-            text = f"Skel Build Chains: {state['step']} ({state['done']}/{state['total']})" \
-                   f"{stopping}"
-            context.workspace.status_text_set(text)
-            context.scene.skel.status = text
-            return {'RUNNING_MODAL'}
-        self._stop(context)
-        self._before = _datablocks()
-        return self._ended(context, self._given, state)
 
 
 class SKEL_OT_set_method(_Operator, bpy.types.Operator):

@@ -73,8 +73,8 @@ def test_esc_stops_the_pipeline_at_its_next_step_and_writes_nothing(bpy, addon, 
     operators = importlib.import_module(f"{addon.__name__}.skel_addon.operators")
     out = tmp_path / "knee"
     paths = {"mri_subject": scans["subject"], "mri_template_scan": scans["template"],
-             "mri_template_labels": scans["labels"], "mri_out": out}
+             "mri_template_labels": scans["labels"], "mri_out": out, "mri_mirror": False}
     state = {"cancel": True}
-    operators.SKEL_OT_run_mri._work(paths, False, state)
+    operators.SKEL_OT_run_mri._work(paths, state)
     assert state.get("cancelled") and "result" not in state and "error" not in state
     assert state["done"] == 0 and not out.exists()
