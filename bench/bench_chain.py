@@ -16,7 +16,7 @@ outcome: correct (every pair right, the left-out markers unmatched), partial (ev
 some marker unmatched that the scan has), refused (SkelError), or wrong (any wrong pair: the
 worst outcome, since nothing warns the user). For the refusals, refused_best_right says how
 often the best assignment was right all the same (the module's ambiguity threshold switched
-off for one more call, `UNGUARDED`; "n/a" if it has none of those), and runner_up_med_mm is
+off for one more call, `unguarded`), and runner_up_med_mm is
 the median residual (Match.runner_up) of the next-best assignment.
 
 For the correct and partial ones, the rigid chain (`segment_chains`, reference 0) with the
@@ -157,28 +157,17 @@ def registrations_for(matches, mri, frame):
             for seg in SEGMENTS}
 
 
-# The ambiguity thresholds skel.mocap.correspond has had, and values that switch the test off
-# (for one diagnostic call: was a refusal needed?).
-UNGUARDED = {"AMBIGUITY_RATIO": 0.0, "AMBIGUITY_MM": -np.inf, "AMBIGUITY_LR": -np.inf}
-CAN_UNGUARD = any(hasattr(correspond, name) for name in UNGUARDED)
-
-
 def unguarded(clusters, mri, inside):
-    """What `match_segments` would pick without its ambiguity test (None if it still refuses,
-    or if the module has none of the thresholds of `UNGUARDED`)."""
-    names = [name for name in UNGUARDED if hasattr(correspond, name)]
-    if not names:
-        return None
-    saved = {name: getattr(correspond, name) for name in names}
-    for name in names:
-        setattr(correspond, name, UNGUARDED[name])
+    """What `match_segments` would pick without its ambiguity test (None if it still
+    refuses): for one diagnostic call, was a refusal needed?"""
+    saved = correspond.AMBIGUITY_LR
+    correspond.AMBIGUITY_LR = -np.inf
     try:
         return match(clusters, mri, inside)
     except SkelError:
         return None
     finally:
-        for name, value in saved.items():
-            setattr(correspond, name, value)
+        correspond.AMBIGUITY_LR = saved
 
 
 def one_case(seed: int, noise_mm: float, drop: bool, fov: bool, data) -> dict:
@@ -276,7 +265,7 @@ def correspondence():
                      "fov_given": ("yes" if fov else "no") if drop else "-",
                      "subjects": SUBJECTS, "correct": counts["correct"],
                      "partial": counts["partial"], "refused": counts["refused"],
-                     "refused_best_right": best_right if CAN_UNGUARD else "n/a",
+                     "refused_best_right": best_right,
                      "wrong": counts["wrong"],
                      "rot_med_deg": stat(rot, 50), "rot_p95_deg": stat(rot, 95),
                      "knee_med_mm": stat(point, 50), "knee_p95_mm": stat(point, 95),

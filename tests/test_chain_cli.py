@@ -66,16 +66,16 @@ def test_chain_from_files_equals_the_true_transform(sample, rigid_chain):
     paths, _ = sample
     truth = load_arrays(paths["truth"])
     markers = read_markers(paths["trial"])
-    knee_mri = invert_transform(truth["T_mocapglobal_mrglobal/shank"][0])[:3, 3] * 0  # origin
-    for seg, names in KNEE_SAMPLE_SEGMENTS.items():
+    # each cluster at the reference frame, carried into the scanner by the truth
+    clusters = {seg: transform_points(invert_transform(truth[f"T_mocapglobal_mrglobal/{seg}"][0]),
+                                      markers.select(names).xyz[0])
+                for seg, names in KNEE_SAMPLE_SEGMENTS.items()}
+    # the joint line lies between the two clusters (35-65 mm above and below it)
+    knee = 0.5 * (clusters["thigh"].mean(axis=0) + clusters["shank"].mean(axis=0))
+    for seg in KNEE_SAMPLE_SEGMENTS:
         T_true = truth[f"T_mocapglobal_mrglobal/{seg}"]
         T = rigid_chain.chains["rigid"][seg].compose().matrix
-        # the knee: the shank bone frame's origin, carried into the scanner by the truth
-        knee = transform_points(invert_transform(truth["T_mocapglobal_mrglobal/shank"][0]),
-                                markers.select(names).xyz[0].mean(axis=0)[None])[0] * 0 \
-            + knee_mri
-        cluster_mri = transform_points(invert_transform(T_true[0]), markers.select(names).xyz[0])
-        max_angle, max_mm = tolerance(cluster_mri, NOISE_MM, knee)
+        max_angle, max_mm = tolerance(clusters[seg], NOISE_MM, knee)
         error = invert_transform(T_true) @ T
         angle = Rotation.from_matrix(error[:, :3, :3]).magnitude()
         moved = transform_points(error, np.broadcast_to(knee, (len(T), 1, 3)))[:, 0] - knee

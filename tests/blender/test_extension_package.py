@@ -187,3 +187,39 @@ def test_every_module_in_the_zip_imports_only_what_blender_or_a_bundled_wheel_ha
                         if top not in allowed and top != "__future__"]
     assert {"scipy", "skimage", "trimesh", "nibabel", "pydicom", "ezc3d"} <= bundled, bundled
     assert not foreign, foreign
+
+
+def test_the_zip_imports_only_blender_its_wheels_and_the_standard_library(extension_zip):
+    """Every module in the zip (its own code; the wheels excluded) imports only what a Blender
+    ships (bpy and friends, numpy), what build.py bundles, the standard library, or itself:
+    no cv2 or tomli_w, whose stages stay out of the zip (blender_manifest.toml)."""
+    import ast
+    import importlib.util
+    import zipfile
+
+    spec = importlib.util.spec_from_file_location("build", ROOT / "build.py")
+    build = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(build)
+    # distribution names -> the names they import
+    bundled = {{"scikit-image": "skimage", "lazy-loader": "lazy_loader",
+                "typing-extensions": "typing_extensions"}.get(d, d) for d in build.ADDON_WHEELS}
+    blender = {"bpy", "bpy_extras", "mathutils", "bmesh", "gpu", "addon_utils", "bl_ui",
+               "numpy"}
+    allowed = bundled | blender | set(sys.stdlib_module_names)
+    found = {}
+    with zipfile.ZipFile(extension_zip) as z:
+        for name in z.namelist():
+            if not name.endswith(".py") or name.startswith("wheels/"):
+                continue
+            for node in ast.walk(ast.parse(z.read(name))):
+                if isinstance(node, ast.Import):
+                    mods = [a.name for a in node.names]
+                elif isinstance(node, ast.ImportFrom) and node.level == 0:
+                    mods = [node.module]
+                else:
+                    continue
+                for mod in mods:
+                    top = mod.split(".")[0]
+                    if top not in allowed:
+                        found.setdefault(top, []).append(name)
+    assert not found, found
