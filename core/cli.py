@@ -261,11 +261,19 @@ def _mri(args) -> int:
 
     with _Bar(lambda step: f"mri: {step:<22}") as progress:
         result = segment_knee(subject, template, labels, markers=args.markers,
-                              mirror_template=args.mirror_template, progress=progress)
+                              mirror_template=args.mirror_template,
+                              registration=args.registration, progress=progress)
     write_outputs(args.out, result, overwrite=args.overwrite)
     found = [name for name in STRUCTURES.values() if name in result.meshes]
     print(f"wrote {args.out}: labels.nii.gz, {len(found)} structures ({', '.join(found)}), "
           f"{len(result.markers_mm)} markers")
+    check = result.registration["check"]
+    print("registration check: template and grown bone overlap by Dice " + ", ".join(
+        f"{name} {value:.2f}" for name, value in check["dice"].items()))
+    if not check["passed"]:
+        print(f"skel: error: {args.out}/registration_check.png: {check['message']}",
+              file=sys.stderr)
+        return 3
     return 0
 
 
@@ -516,15 +524,22 @@ def build_parser() -> argparse.ArgumentParser:
                     " a PLY and an STL per structure, thickness.csv, thickness_maps.npz, "
                     "markers.csv (gadolinium skin markers) and registration.json.")
     mri.add_argument("subject", type=Path, metavar="SUBJECT",
-                     help="the subject's scan: DICOM folder, NIfTI or a Skel Volume NPZ")
+                     help="the subject's scan: DICOM folder, NIfTI, MetaImage (.mha/.mhd), "
+                          "NRRD or a Skel Volume NPZ")
     mri.add_argument("--template-scan", type=Path, required=True, metavar="T",
-                     help="the template's scan (DICOM folder, NIfTI or a Skel Volume NPZ)")
+                     help="the template's scan (DICOM folder, NIfTI, MetaImage, NRRD or a Skel "
+                          "Volume NPZ)")
     mri.add_argument("--template-labels", type=Path, required=True, metavar="TL",
                      help="the template's labels on its grid, OAI codes 1-6")
     mri.add_argument("--markers", type=int, default=None, metavar="N",
                      help="number of gadolinium markers to expect (default: find any)")
     mri.add_argument("--mirror-template", action="store_true",
                      help="the template is the other knee (left for right): mirror it first")
+    mri.add_argument("--registration", choices=("intensity", "library"), default="intensity",
+                     help="intensity: Skel's least squares and demons (template and subject of "
+                          "one contrast); library: SimpleITK's mutual information per bone and "
+                          "demons on the template re-rendered in the subject's contrast "
+                          "(docs/mri.md)")
     mri.add_argument("--out", type=Path, required=True, metavar="DIR", help="output folder")
     mri.add_argument("--overwrite", action="store_true", help="replace an existing folder")
     mri.set_defaults(func=_mri)

@@ -39,6 +39,7 @@ def data_dir() -> Path:
 # without a fast test, though `segment_knee` (pipeline/mri.py) and `calibrate_rig` (cameras/
 # calibrate.py) run only in the full suite.
 SLOW = {
+    "tests/test_mri_register.py::test_library_registration_segments_the_phantom": 46,
     # the study's sections and the demo chain: several fits per K and per scene
     "tests/test_study_video.py::test_k_curves_on_the_standard_sequences_sits_beside_dai": 173,
     "tests/test_study_video.py::test_k_curves_without_the_data_says_so_and_still_draws_the_scenes":

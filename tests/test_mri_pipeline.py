@@ -52,13 +52,15 @@ def test_outputs_are_complete_and_never_half_written(tmp_path, result):
     out = tmp_path / "knee"
     files = {p.name for p in write_outputs(out, result)}
     assert {"labels.nii.gz", "femur.ply", "femur.stl", "thickness.csv", "markers.csv",
-            "registration.json", "thickness_maps.npz"} <= files
+            "registration.json", "thickness_maps.npz", "registration_check.png"} <= files
     with np.load(out / "thickness_maps.npz", allow_pickle=False) as maps:
         for name, (points, mm) in result.thickness_maps.items():
             np.testing.assert_array_equal(maps[f"{name}_points"], points)
             np.testing.assert_array_equal(maps[f"{name}_mm"], mm)
     registration = json.loads((out / "registration.json").read_text())
     assert "rigid" in registration and registration["template_mirrored"] is False
+    assert registration["method"] == "intensity" and registration["check"]["passed"]
+    assert set(registration["check"]["dice"]) == {"femur", "tibia", "patella"}
     with pytest.raises(SkelError, match="exists already"):
         write_outputs(out, result)
     assert not [p for p in tmp_path.iterdir() if p.name.startswith(".")]

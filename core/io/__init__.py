@@ -25,7 +25,7 @@ from .shapes import read_shapes, write_shapes
 from .tracks import read_tracks, write_tracks
 
 MARKER_SUFFIXES = (".c3d", ".trc")
-VOLUME_SUFFIXES = (".nii", ".nii.gz", ".dcm")
+VOLUME_SUFFIXES = (".nii", ".nii.gz", ".dcm", ".mha", ".mhd", ".nrrd", ".nhdr")
 MESH_SUFFIXES = (".ply", ".stl", ".obj")
 NPZ_SUFFIXES = (".npz",)
 #: Every suffix :func:`read` understands (plus a folder of DICOM files).
@@ -97,8 +97,9 @@ def write_markers(path, markers: Markers, *, overwrite: bool = False) -> None:
 
 
 def read_volume(path, *, series_uid: str | None = None) -> Volume:
-    """Read a ``.nii`` / ``.nii.gz`` image, a DICOM series (a folder, or one ``.dcm`` in it), or
-    a Volume written by :func:`write_npz`.
+    """Read a ``.nii`` / ``.nii.gz`` image, a MetaImage (``.mha``, ``.mhd``) or NRRD (``.nrrd``,
+    ``.nhdr``) image, a DICOM series (a folder, or one ``.dcm`` in it), or a Volume written by
+    :func:`write_npz`.
 
     ``series_uid`` picks the DICOM series when the folder holds several. World coordinates are
     RAS mm; see :func:`skel.io.nifti.read_nifti` and :func:`skel.io.dicom.read_dicom`.
@@ -111,6 +112,9 @@ def read_volume(path, *, series_uid: str | None = None) -> Volume:
     if suffix in (".nii", ".nii.gz"):
         from .nifti import read_nifti
         return _sourced(path, read_nifti, _file(path, "a NIfTI image"))
+    if suffix in (".mha", ".mhd", ".nrrd", ".nhdr"):
+        from .itk import read_itk
+        return _sourced(path, read_itk, _file(path, "an ITK image"))
     if suffix == ".npz":
         volume = read_npz(path)
         if not isinstance(volume, Volume):
@@ -121,9 +125,13 @@ def read_volume(path, *, series_uid: str | None = None) -> Volume:
 
 
 def write_volume(path, volume: Volume, *, overwrite: bool = False) -> None:
-    """Write a volume as NIfTI-1 (``.nii``, or gzipped ``.nii.gz``), units mm."""
+    """Write a volume as NIfTI-1 (``.nii``, or gzipped ``.nii.gz``), MetaImage (``.mha``) or
+    NRRD (``.nrrd``), units mm."""
+    if suffix_of(path) in (".mha", ".nrrd"):
+        from .itk import write_itk
+        return _sourced(path, write_itk, Path(path), volume, overwrite=overwrite)
     if suffix_of(path) not in (".nii", ".nii.gz"):
-        raise _unsupported(path, (".nii", ".nii.gz"))
+        raise _unsupported(path, (".nii", ".nii.gz", ".mha", ".nrrd"))
     from .nifti import write_nifti
     return _sourced(path, write_nifti, Path(path), volume, overwrite=overwrite)
 

@@ -2,8 +2,9 @@
 
 The template is another knee: a scan with manual labels in the OAI codes (1 femur, 2 femoral
 cartilage, 3 tibia, 4 tibial cartilage, 5 patella, 6 patellar cartilage). The steps, each in
-`skel.mri`: markers (`markers`), affine pre-alignment (`affine`), elastic registration
-(`elastic`) that warps the template's labels, each bone by region growing (`segment`), its
+`skel.mri`: markers (`markers`), registration of the template to the subject (`affine` and
+`elastic`, or through SimpleITK `register`: whole knee, then each bone, affine and deformable)
+that warps the template's labels, each bone by region growing (`segment`), its
 surface (`surface`) and a rigid fit of the template's bone to it (`rigid`), and the cartilage
 carried from the template and fitted to the subject's edges (`cartilage`). What each step does
 and why: docs/mri.md.
@@ -48,6 +49,36 @@ RIGID_POINTS = 20000
 MATCH_MM = 3.0
 
 
+#: The registration check: each bone grown in the subject overlaps the template bone the
+#: registration put there by at least this Dice. Growth is confined to the warped bone grown
+#: by `MARGIN_MM` and seeded `SEED_DEPTH_MM` inside it, so where the registration holds the two
+#: differ by the bone's surface layer of those few mm (Dice about 0.9 for a femur, 0.85 for a
+#: patella); a bone placed on the wrong tissue grows little or into what is there instead.
+CHECK_MIN_DICE = 0.75
+
+
+def check_registration(warped: np.ndarray, bones: dict[int, np.ndarray]) -> dict:
+    """Per bone the Dice of the warped template bone and the bone grown in the subject, and
+    whether every bone reaches `CHECK_MIN_DICE` (``passed``) with a message naming those that
+    do not."""
+    from ..mri.register import BONE_NAMES
+
+    dice = {}
+    for code, grown in bones.items():
+        placed = warped == code
+        total = int(placed.sum()) + int(grown.sum())
+        dice[BONE_NAMES[code]] = 2.0 * int((placed & grown).sum()) / total if total else 0.0
+    failed = [f"{name} {value:.2f}" for name, value in dice.items() if value < CHECK_MIN_DICE]
+    message = ("" if not failed else
+               f"the registration failed: the template's bone and the bone grown in the "
+               f"subject overlap by Dice {', '.join(failed)} (expected >= {CHECK_MIN_DICE}); "
+               "look at registration_check.png (template labels over the subject at the "
+               "affine and the deformable step); a template of the other knee needs "
+               "--mirror-template")
+    return {"dice": dice, "min_dice": CHECK_MIN_DICE, "passed": not failed,
+            "message": message}
+
+
 @dataclass
 class MriResult:
     """What `segment_knee` found, all in the subject's world mm."""
@@ -58,6 +89,10 @@ class MriResult:
     thickness_maps: dict[str, tuple[np.ndarray, np.ndarray]]
     markers_mm: np.ndarray
     registration: dict = field(default_factory=dict)
+    #: The template's labels on the subject's grid after the whole-knee affine ("affine") and
+    #: after each bone's affine and deformable step ("deformable"), for registration_check.png.
+    stages: dict = field(default_factory=dict)
+    subject: Volume | None = None
 
 
 def _progress(progress, step: str, done: int, total: int) -> None:
@@ -139,8 +174,52 @@ def grow_bone(subject: Volume, warped: np.ndarray, others: np.ndarray) -> np.nda
     return region
 
 
+def _intensity_registration(template, template_labels, subject, progress, total):
+    """Skel's own: the intensity least-squares affine (`skel.mri.affine`) and demons of the
+    whole knee (`skel.mri.elastic`), for scans of one contrast. Per bone (T, deformation), the
+    label stages and the record."""
+    from ..mri.affine import register_affine
+    from ..mri.elastic import register_elastic, resample, warp_volume
+
+    T_subject_template, affine_cost = register_affine(template, subject, return_cost=True)
+    moving = resample(template, subject, T_fixed_moving=T_subject_template, order=1)
+    labels_moving = resample(template_labels, subject, T_fixed_moving=T_subject_template,
+                             order=0)
+    _progress(progress, "elastic registration", 2, total)
+    deformation = register_elastic(moving, subject)
+    warped = np.asarray(warp_volume(labels_moving, deformation, order=0).data).astype(np.uint8)
+    record = {"T_subject_template": T_subject_template.tolist(), "affine_cost": affine_cost,
+              "folded_fraction": float(deformation.folded_fraction),
+              "min_jacobian": float(deformation.min_jacobian)}
+    stages = {"affine": np.asarray(labels_moving.data).astype(np.uint8), "deformable": warped}
+    return {code: (T_subject_template, deformation) for code in CARTILAGE_OF}, stages, record
+
+
+def _library_registration(template, template_labels, subject, progress, total):
+    """SimpleITK's (`skel.mri.register`): mutual information for the whole knee and each bone,
+    then demons on the template re-rendered in the subject's contrast."""
+    from ..mri.register import register_knee
+
+    knee = register_knee(template, template_labels, subject,
+                         progress=lambda step: _progress(progress, f"registration: {step}", 1,
+                                                         total))
+    _progress(progress, "warping labels", 2, total)
+    stages = {"affine": knee.warp_labels(template_labels, subject, stage="affine"),
+              "deformable": knee.warp_labels(template_labels, subject)}
+    per_bone = {code: (bone.T_subject_template, bone.deformation)
+                for code, bone in knee.bones.items()}
+    return per_bone, stages, knee.record()
+
+
+#: How the template is registered to the subject: "intensity", Skel's own intensity least
+#: squares and demons (one contrast; the default while it is the better on the OAI knees), or
+#: "library", SimpleITK's mutual information and demons on a re-rendered template.
+REGISTRATIONS = ("intensity", "library")
+
+
 def segment_knee(subject: Volume, template: Volume, template_labels: Volume, *,
                  markers: int | None = None, mirror_template: bool = False,
+                 registration: str = "intensity",
                  progress: Callable[[str, int, int], None] | None = None) -> MriResult:
     """Bones, cartilage and markers of ``subject`` (docs/mri.md).
 
@@ -157,37 +236,38 @@ def segment_knee(subject: Volume, template: Volume, template_labels: Volume, *,
         The template is the other knee (left for right): reflect it left-right first. (The
         intensity cost of the pre-alignment cannot tell the sides apart: on two OAI knees it
         differed by 0.2% between a knee and its mirror image.)
+    registration : str
+        One of `REGISTRATIONS`.
     progress : callable, optional
         ``progress(step, done, total)``.
     """
     from ..mri.cartilage import (carry_interface, find_outer_surface, interface, onto_surface,
                                  shell_mask, thickness_summary)
-    from ..mri.affine import mirrored, register_affine
-    from ..mri.elastic import register_elastic, resample, warp_volume
+    from ..mri.affine import mirrored
     from ..mri.rigid import register_rigid, surface_points
     from ..mri.surface import mask_volume_mm3, mesh_from_mask
 
+    if registration not in REGISTRATIONS:
+        raise SkelError(f"expected one of {', '.join(REGISTRATIONS)}, got {registration!r}",
+                        field="--registration")
     check_inputs(subject, template, template_labels)
     template_labels = structure_codes(template_labels)
     total = 6
     # markers first: a scan without the expected markers fails before the long work
     _progress(progress, "markers", 0, total)
     markers_mm = _markers(subject, markers)
-    _progress(progress, "pre-alignment", 1, total)
+    _progress(progress, "registration", 1, total)
     if mirror_template:                    # the template is the other knee
         template, template_labels = mirrored(template), mirrored(template_labels)
-    T_subject_template, affine_cost = register_affine(template, subject, return_cost=True)
-    moving = resample(template, subject, T_fixed_moving=T_subject_template, order=1)
-    labels_moving = resample(template_labels, subject, T_fixed_moving=T_subject_template,
-                             order=0)
-    _progress(progress, "elastic registration", 2, total)
-    deformation = register_elastic(moving, subject)
-    warped = np.asarray(warp_volume(labels_moving, deformation, order=0).data).astype(np.uint8)
-    registration = {"T_subject_template": T_subject_template.tolist(),
-                    "template_mirrored": bool(mirror_template),
-                    "affine_cost": affine_cost,
-                    "folded_fraction": float(deformation.folded_fraction),
-                    "min_jacobian": float(deformation.min_jacobian)}
+    method = registration
+    if method == "library":
+        per_bone, stages, registration = _library_registration(template, template_labels,
+                                                               subject, progress, total)
+    else:
+        per_bone, stages, registration = _intensity_registration(template, template_labels,
+                                                                 subject, progress, total)
+    registration.update(method=method, template_mirrored=bool(mirror_template))
+    warped = stages["deformable"]
 
     _progress(progress, "bones", 3, total)
     labels = np.zeros(subject.shape, np.uint8)
@@ -196,6 +276,7 @@ def segment_knee(subject: Volume, template: Volume, template_labels: Volume, *,
         mask = grow_bone(subject, warped == code, labels > 0)      # earlier bones excluded
         labels[mask & (labels == 0)] = code
         bones[code] = labels == code
+    registration["check"] = check_registration(warped, bones)
 
     _progress(progress, "surfaces", 4, total)
     meshes, rigid = {}, {}
@@ -208,7 +289,7 @@ def segment_knee(subject: Volume, template: Volume, template_labels: Volume, *,
         source, target = template_meshes[code], meshes[STRUCTURES[code]]
         fit = register_rigid(*surface_points(source.vertices, source.faces, RIGID_POINTS),
                              *surface_points(target.vertices, target.faces, RIGID_POINTS),
-                             T_init=rigid_part(T_subject_template,
+                             T_init=rigid_part(per_bone[code][0],
                                                source.vertices.mean(axis=0)))
         rigid[STRUCTURES[code]] = {"rms_mm": float(fit.rms_mm),
                                    "inlier_fraction": float(fit.inlier_fraction),
@@ -225,14 +306,18 @@ def segment_knee(subject: Volume, template: Volume, template_labels: Volume, *,
         if len(points) == 0:
             raise SkelError(f"the template's {name} touches no {STRUCTURES[code]} surface",
                             field="--template-labels")
-        carried, carried_normals = carry_interface(points, normals, T_subject_template,
-                                                   deformation)
+        carried, carried_normals = carry_interface(points, normals, *per_bone[code])
         inner, inner_normals, prior = onto_surface(
             carried, carried_normals, meshes[STRUCTURES[code]], prior, match_mm=MATCH_MM,
             lateral_mm=float(template.spacing.max()))
-        if len(inner) == 0:
-            raise SkelError(f"no {name} interface point reached the subject's "
-                            f"{STRUCTURES[code]}", field="SUBJECT")
+        if len(inner) == 0:                 # the check below says so; the rest is kept
+            check = registration["check"]
+            check["passed"] = False
+            check["message"] = (check["message"] + "; " if check["message"] else
+                                "the registration failed: ") + (
+                f"no {name} interface point of the template reached the subject's "
+                f"{STRUCTURES[code]} within {MATCH_MM} mm")
+            continue
         outer = find_outer_surface(subject, inner, inner_normals, prior,
                                    max_mm=RAY_FACTOR * float(np.percentile(prior, 99)))
         shell = shell_mask(subject, inner, inner_normals, outer.thickness_mm,
@@ -248,7 +333,8 @@ def segment_knee(subject: Volume, template: Volume, template_labels: Volume, *,
 
     _progress(progress, "done", total, total)
     return MriResult(labels=Volume(labels, subject.affine), meshes=meshes, thickness=thickness,
-                     thickness_maps=maps, markers_mm=markers_mm, registration=registration)
+                     thickness_maps=maps, markers_mm=markers_mm, registration=registration,
+                     stages=stages, subject=subject)
 
 
 def _markers(subject: Volume, expected: int | None) -> np.ndarray:
@@ -263,10 +349,63 @@ def _markers(subject: Volume, expected: int | None) -> np.ndarray:
         return np.zeros((0, 3))
 
 
+def write_check_png(path, subject: Volume, stages: dict, *, every: int = 10) -> bool:
+    """registration_check.png: every ``every``-th sagittal slice of the subject that the
+    template's bones reach, with the template's labels over it at each registration stage (one
+    row per stage). Needs matplotlib (the `skel` command has it; Blender's Python may not):
+    False when it is missing."""
+    try:
+        import matplotlib
+        matplotlib.use("Agg")
+        import matplotlib.pyplot as plt
+    except ImportError:
+        return False
+    data = np.asarray(subject.data, float)
+    axis = int(np.argmax(np.abs(np.asarray(subject.affine)[0, :3])))   # left-right
+    reached = np.zeros(subject.shape[axis], bool)
+    for labels in stages.values():
+        reached |= np.moveaxis(labels > 0, axis, 0).any(axis=(1, 2))
+    hits = np.flatnonzero(reached)
+    picks = hits[::every] if hits.size else np.array([subject.shape[axis] // 2])
+    rest = [a for a in range(3) if a != axis]
+    world = np.asarray(subject.affine)[:3, :3]
+    up = max(rest, key=lambda a: abs(world[2, a]))
+    right = next(a for a in rest if a != up)
+
+    def oriented(plane):              # superior up, anterior to the right
+        plane = plane if rest.index(up) == 0 else plane.T
+        plane = plane[::-1] if world[2, up] < 0 else plane
+        return plane[:, ::-1] if world[1, right] < 0 else plane
+
+    colours = {1: "tab:red", 2: "gold", 3: "tab:blue", 4: "cyan", 5: "tab:green",
+               6: "magenta"}
+    fig, axes = plt.subplots(len(stages), len(picks), squeeze=False,
+                             figsize=(2.6 * len(picks), 2.8 * len(stages)))
+    vmax = float(np.percentile(data, 99.5))
+    for row, (stage, labels) in enumerate(stages.items()):
+        for col, index in enumerate(picks):
+            ax = axes[row, col]
+            ax.imshow(oriented(np.take(data, index, axis=axis)), cmap="gray", origin="lower",
+                      vmax=vmax)
+            plane = oriented(np.take(labels, index, axis=axis))
+            for code, colour in colours.items():
+                if (plane == code).any():
+                    ax.contour((plane == code).astype(float), levels=[0.5], colors=colour,
+                               linewidths=0.7)
+            ax.set_title(f"{stage}, slice {index}", fontsize=8)
+            ax.axis("off")
+    handles = [plt.Line2D([], [], color=c, label=STRUCTURES[k]) for k, c in colours.items()]
+    fig.legend(handles=handles, loc="lower center", ncol=6, fontsize=8)
+    fig.tight_layout(rect=(0, 0.05, 1, 1))
+    fig.savefig(path, dpi=80)
+    plt.close(fig)
+    return True
+
+
 def write_outputs(out_dir, result: MriResult, *, overwrite: bool = False) -> list[Path]:
     """DIR/labels.nii.gz, a PLY and an STL per structure, thickness.csv, thickness_maps.npz
     (per cartilage ``<name>_points`` (N, 3) mm on the bone and ``<name>_mm`` (N,) thickness
-    there), markers.csv and registration.json, written into a temporary folder beside DIR and
+    there), markers.csv, registration.json and registration_check.png, written into a temporary folder beside DIR and
     renamed, so DIR is never half-written."""
     from ..io import write_mesh, write_points_csv, write_volume
     from ..io.mri import write_registration, write_thickness_csv, write_thickness_maps
@@ -288,6 +427,8 @@ def write_outputs(out_dir, result: MriResult, *, overwrite: bool = False) -> lis
         write_points_csv(tmp / "markers.csv", {f"MRI{i + 1}": xyz
                                                for i, xyz in enumerate(result.markers_mm)})
         write_registration(tmp / "registration.json", result.registration)
+        if result.stages and result.subject is not None:
+            write_check_png(tmp / "registration_check.png", result.subject, result.stages)
         os.chmod(tmp, 0o755)
         if out_dir.exists():
             old = Path(tempfile.mkdtemp(prefix=f".{out_dir.name}.", suffix=".old", dir=parent))
@@ -307,5 +448,7 @@ def write_outputs(out_dir, result: MriResult, *, overwrite: bool = False) -> lis
     return sorted(out_dir.iterdir())
 
 
-__all__ = ["segment_knee", "write_outputs", "check_inputs", "structure_codes",
+__all__ = ["segment_knee", "write_outputs", "write_check_png", "check_registration",
+           "REGISTRATIONS",
+           "CHECK_MIN_DICE", "check_inputs", "structure_codes",
            "MriResult", "STRUCTURES", "CARTILAGE_OF"]
