@@ -29,8 +29,10 @@ from pathlib import Path
 # Of scikit-image's own dependencies only lazy-loader is reached (core uses its exposure,
 # filters, transform and measure); imageio, tifffile, pillow and networkx serve skimage.io and
 # skimage.graph, which no operator calls, and trimesh only tries them. What only the CLI runs
-# (OpenCV, matplotlib) stays out, with the modules that import it (blender_manifest.toml). packaging and typing-extensions are nibabel's.
-ADDON_WHEELS = ("ezc3d", "scipy", "scikit-image", "lazy-loader", "trimesh", "nibabel", "packaging", "typing-extensions", "pydicom")  # noqa: E501
+# (OpenCV, matplotlib) stays out, with the modules that import it (blender_manifest.toml).
+# packaging and typing-extensions are nibabel's. SimpleITK reads MetaImage and NRRD scans and
+# registers the MRI with `--registration library`.
+ADDON_WHEELS = ("ezc3d", "scipy", "scikit-image", "lazy-loader", "trimesh", "nibabel", "packaging", "typing-extensions", "pydicom", "simpleitk")  # noqa: E501
 
 # Blender's platform names -> the pip platform tags whose wheels run there, best first.
 # macOS arm64 takes the macOS 12 wheels (scipy 1.15 has none for 11); Intel Macs are supported

@@ -545,6 +545,12 @@ class SKEL_OT_run_mri(_InBackground, bpy.types.Operator):
         settings = context.scene.skel
         if not settings.chain_mri.strip():
             settings.chain_mri = str(paths["mri_out"])     # what Build Chains reads next
+        check = result.registration.get("check", {})
+        if check and not check["passed"]:                   # kept, but said at once
+            text = f"{text}. {paths['mri_out'] / 'registration_check.png'}: {check['message']}"
+            settings.status = text
+            self.report({'WARNING'}, text)
+            return {'FINISHED'}
         settings.status = text
         self.report({'INFO'}, text)
         return {'FINISHED'}

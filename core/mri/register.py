@@ -36,6 +36,10 @@ BONE_CONTEXT_MM = 6.0
 #: Per bone: translations searched around the whole-knee affine, mm and step (the patella
 #: moves 10-20 mm along the femur between a straight and a flexed knee).
 SEARCH_MM, SEARCH_STEP_MM = 20.0, 5.0
+#: ... but across the knee (left-right) only this far, mm: the patella rides in the femur's
+#: trochlear groove, which holds it within a few mm medio-laterally (its shift and tilt), while
+#: its height on the femur varies by centimetres (patella alta and baja, flexion).
+SEARCH_ACROSS_MM = 5.0
 #: The search's metric: the bone grown by this (the patella's tendons, fat pad and the skin
 #: in front tell its place better than its own few thousand voxels), mm, and fewer bins (a
 #: steadier estimate from fewer samples).
@@ -72,6 +76,7 @@ class BoneRegistration:
     deformation: Deformation
     transform: object = None            # SimpleITK: subject (LPS) -> template (LPS), for warping
     metric: dict = field(default_factory=dict)
+    transform_affine: object = None     # SimpleITK: the bone's affine alone
 
 
 @dataclass
@@ -262,6 +267,9 @@ def _bone_affine(fixed, moving, labels, whole, code):
         # exhaustive translations, coarse then fine about the best: fixed x -> whole(x + t)
         for radius, step in ((SEARCH_MM, SEARCH_STEP_MM), (SEARCH_STEP_MM, SEARCH_STEP_MM / 2)):
             shift = s.TranslationTransform(3, t.tolist())
+            # across the knee (x, left-right in LPS as in RAS) only within one coarse step
+            steps = [max(1, int(round(min(radius, SEARCH_ACROSS_MM) / step))),
+                     *[int(round(radius / step))] * 2]
             R = s.ImageRegistrationMethod()
             R.SetMetricAsMattesMutualInformation(SEARCH_BINS)
             # the moving mask alone: every position is scored on the fixed voxels that land in
@@ -269,8 +277,7 @@ def _bone_affine(fixed, moving, labels, whole, code):
             # it, and on the OAI knees the search then went astray)
             R.SetMetricMovingMask(near)
             R.SetInterpolator(s.sitkLinear)
-            n = int(round(radius / step))
-            R.SetOptimizerAsExhaustive([n, n, n], stepLength=step)
+            R.SetOptimizerAsExhaustive(steps, stepLength=step)
             R.SetOptimizerScales([1.0, 1.0, 1.0])
             # on the working grid itself: smoothed further, the patella blurs into the femur's
             # trochlea and the far positions score better
@@ -570,12 +577,14 @@ def register_knee(template: Volume, template_labels: Volume, subject: Volume, *,
     subject_image = to_image(subject, np.float32)
     bones = {}
     for code in BONES:
-        affine, bone_metric = _bone_affine(fixed, moving, labels, whole, code)
+        # the patella starts from the femur's affine: it rides on the femur's groove
+        start = bones[1].transform_affine if code == 5 and 1 in bones else whole
+        affine, bone_metric = _bone_affine(fixed, moving, labels, start, code)
         T_bone = np.linalg.inv(_ras(affine))
         tick(f"bone {code} affine")
         if not deformable:
             bones[code] = BoneRegistration(code, T_bone, _identity_field(subject), affine,
-                                           bone_metric)
+                                           bone_metric, affine)
             continue
         # the bone's box in the subject: its template bone and cartilage's box, grown, carried
         mine = np.argwhere(np.isin(np.asarray(template_labels.data), (code, BONES[code])))
@@ -602,7 +611,8 @@ def register_knee(template: Volume, template_labels: Volume, subject: Volume, *,
         bone_metric.update(residual_before=residual["before"], residual_after=residual["after"],
                            min_jacobian=deformation.min_jacobian,
                            folded_fraction=deformation.folded_fraction)
-        bones[code] = BoneRegistration(code, T_bone, deformation, transform, bone_metric)
+        bones[code] = BoneRegistration(code, T_bone, deformation, transform, bone_metric,
+                                       affine)
         tick(f"bone {code} deformable")
     return KneeRegistration(T_subject_template, bones, False, metric, seconds)
 

@@ -289,6 +289,11 @@ def segment_knee_mri_dicom():
 
 
 @case
+def segment_knee_mri_metaimage():
+    segment("subject_mha")
+
+
+@case
 def write_sample_data_then_segment_with_preferences():
     prefs = preferences()
     prefs.sample_folder = str(work / "samples")

@@ -26,6 +26,7 @@ USE_CASES = [
     "isolation", "panel_and_menus_draw_operators_that_run", "import_markers_c3d",
     "import_markers_trc", "import_meshes_ply_stl_obj", "import_chains_and_set_method",
     "import_shapes_with_truth", "segment_knee_mri_nifti", "segment_knee_mri_dicom",
+    "segment_knee_mri_metaimage",
     "write_sample_data_then_segment_with_preferences", "knee_flexion_sample_then_render_mp4",
     "shapes_sample_then_render_mp4", "bad_marker_files", "bad_mesh_files", "bad_chains_files",
     "bad_shapes_files", "bad_mri_scans", "bad_render_targets", "set_method_without_chains",
@@ -135,6 +136,8 @@ def user_files(tmp_path_factory, data_dir) -> Path:
     assert np.abs(back.data[:, :, ::-1] - subject.volume.data).max() \
         < subject.volume.data.max() / 2e4
     files["subject_dicom"] = str(dicom)
+    files["subject_mha"] = str(folder / "subject.mha")      # MetaImage, read by SimpleITK
+    write_volume(files["subject_mha"], subject.volume)
 
     meshes = folder / "meshes"
     meshes.mkdir()
