@@ -46,7 +46,8 @@ def _dice(a, b) -> float:
 def _run(case: dict) -> dict:
     """One pipeline run (in its own process): its result's figures."""
     from skel.io import read_volume
-    from skel.pipeline.mri import segment_knee, write_check_png
+    from skel.pipeline.mri import segment_knee
+    from skel.pipeline.mri_check import write_check_png
     from skel.synth.mri import dess_from_labels
     from skel_study.study.mri import oai_labels, score
 

@@ -349,59 +349,6 @@ def _markers(subject: Volume, expected: int | None) -> np.ndarray:
         return np.zeros((0, 3))
 
 
-def write_check_png(path, subject: Volume, stages: dict, *, every: int = 10) -> bool:
-    """registration_check.png: every ``every``-th sagittal slice of the subject that the
-    template's bones reach, with the template's labels over it at each registration stage (one
-    row per stage). Needs matplotlib (the `skel` command has it; Blender's Python may not):
-    False when it is missing."""
-    try:
-        import matplotlib
-        matplotlib.use("Agg")
-        import matplotlib.pyplot as plt
-    except ImportError:
-        return False
-    data = np.asarray(subject.data, float)
-    axis = int(np.argmax(np.abs(np.asarray(subject.affine)[0, :3])))   # left-right
-    reached = np.zeros(subject.shape[axis], bool)
-    for labels in stages.values():
-        reached |= np.moveaxis(labels > 0, axis, 0).any(axis=(1, 2))
-    hits = np.flatnonzero(reached)
-    picks = hits[::every] if hits.size else np.array([subject.shape[axis] // 2])
-    rest = [a for a in range(3) if a != axis]
-    world = np.asarray(subject.affine)[:3, :3]
-    up = max(rest, key=lambda a: abs(world[2, a]))
-    right = next(a for a in rest if a != up)
-
-    def oriented(plane):              # superior up, anterior to the right
-        plane = plane if rest.index(up) == 0 else plane.T
-        plane = plane[::-1] if world[2, up] < 0 else plane
-        return plane[:, ::-1] if world[1, right] < 0 else plane
-
-    colours = {1: "tab:red", 2: "gold", 3: "tab:blue", 4: "cyan", 5: "tab:green",
-               6: "magenta"}
-    fig, axes = plt.subplots(len(stages), len(picks), squeeze=False,
-                             figsize=(2.6 * len(picks), 2.8 * len(stages)))
-    vmax = float(np.percentile(data, 99.5))
-    for row, (stage, labels) in enumerate(stages.items()):
-        for col, index in enumerate(picks):
-            ax = axes[row, col]
-            ax.imshow(oriented(np.take(data, index, axis=axis)), cmap="gray", origin="lower",
-                      vmax=vmax)
-            plane = oriented(np.take(labels, index, axis=axis))
-            for code, colour in colours.items():
-                if (plane == code).any():
-                    ax.contour((plane == code).astype(float), levels=[0.5], colors=colour,
-                               linewidths=0.7)
-            ax.set_title(f"{stage}, slice {index}", fontsize=8)
-            ax.axis("off")
-    handles = [plt.Line2D([], [], color=c, label=STRUCTURES[k]) for k, c in colours.items()]
-    fig.legend(handles=handles, loc="lower center", ncol=6, fontsize=8)
-    fig.tight_layout(rect=(0, 0.05, 1, 1))
-    fig.savefig(path, dpi=80)
-    plt.close(fig)
-    return True
-
-
 def write_outputs(out_dir, result: MriResult, *, overwrite: bool = False) -> list[Path]:
     """DIR/labels.nii.gz, a PLY and an STL per structure, thickness.csv, thickness_maps.npz
     (per cartilage ``<name>_points`` (N, 3) mm on the bone and ``<name>_mm`` (N,) thickness
@@ -428,7 +375,12 @@ def write_outputs(out_dir, result: MriResult, *, overwrite: bool = False) -> lis
                                                for i, xyz in enumerate(result.markers_mm)})
         write_registration(tmp / "registration.json", result.registration)
         if result.stages and result.subject is not None:
-            write_check_png(tmp / "registration_check.png", result.subject, result.stages)
+            try:                         # matplotlib: the `skel` command has it, Blender not
+                from .mri_check import write_check_png
+            except ImportError:
+                pass
+            else:
+                write_check_png(tmp / "registration_check.png", result.subject, result.stages)
         os.chmod(tmp, 0o755)
         if out_dir.exists():
             old = Path(tempfile.mkdtemp(prefix=f".{out_dir.name}.", suffix=".old", dir=parent))
@@ -448,7 +400,7 @@ def write_outputs(out_dir, result: MriResult, *, overwrite: bool = False) -> lis
     return sorted(out_dir.iterdir())
 
 
-__all__ = ["segment_knee", "write_outputs", "write_check_png", "check_registration",
+__all__ = ["segment_knee", "write_outputs", "check_registration",
            "REGISTRATIONS",
            "CHECK_MIN_DICE", "check_inputs", "structure_codes",
            "MriResult", "STRUCTURES", "CARTILAGE_OF"]

@@ -202,7 +202,8 @@ def test_the_zip_imports_only_blender_its_wheels_and_the_standard_library(extens
     spec.loader.exec_module(build)
     # distribution names -> the names they import
     bundled = {{"scikit-image": "skimage", "lazy-loader": "lazy_loader",
-                "typing-extensions": "typing_extensions"}.get(d, d) for d in build.ADDON_WHEELS}
+                "typing-extensions": "typing_extensions", "simpleitk": "SimpleITK"}.get(d, d)
+               for d in build.ADDON_WHEELS}
     blender = {"bpy", "bpy_extras", "mathutils", "bmesh", "gpu", "addon_utils", "bl_ui",
                "numpy"}
     allowed = bundled | blender | set(sys.stdlib_module_names)
