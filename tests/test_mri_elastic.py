@@ -45,13 +45,19 @@ def _smooth_field(x, amplitude_mm=1.5, wavelength_mm=40.0):
                                     np.sin(s * x[..., 0] + 2.0) * np.cos(s * x[..., 1])], -1)
 
 
-@pytest.fixture(scope="module")
-def case():
+def known_field_case():
+    """World points x of the grid, the texture f, the true field d and the template f(x) and
+    subject f(x - d(x)) sampled exactly (shared with tests/test_mri_register.py)."""
     affine = _grid_affine()
     x = Volume(np.zeros(SHAPE), affine).world(np.moveaxis(np.indices(SHAPE), 0, -1))
     f = _texture()
     d_true = _smooth_field(x)
-    moving, fixed = Volume(f(x), affine), Volume(f(x - d_true), affine)
+    return x, f, d_true, Volume(f(x), affine), Volume(f(x - d_true), affine)
+
+
+@pytest.fixture(scope="module")
+def case():
+    x, f, d_true, moving, fixed = known_field_case()
     deformation = register_elastic(moving, fixed, levels=3, spacing_mm=0.8,
                                    iterations=(40, 40, 100))
     return {"x": x, "f": f, "d_true": d_true, "moving": moving, "fixed": fixed,

@@ -18,16 +18,12 @@ from skel.mri.register import register_deformable
 from skel.pipeline.mri import CHECK_MIN_DICE, check_registration, segment_knee, write_outputs
 from skel.synth.mri import knee_phantom
 from skel.types import Volume
-from test_mri_elastic import INTERIOR, SHAPE, _grid_affine, _smooth_field, _texture
+from test_mri_elastic import INTERIOR, _grid_affine, _texture, known_field_case
 
 
 
 def test_demons_recovers_a_known_smooth_field():
-    affine = _grid_affine()
-    x = Volume(np.zeros(SHAPE), affine).world(np.moveaxis(np.indices(SHAPE), 0, -1))
-    f = _texture()
-    d_true = _smooth_field(x)
-    moving, fixed = Volume(f(x), affine), Volume(f(x - d_true), affine)
+    _, _, d_true, moving, fixed = known_field_case()
     d = register_deformable(moving, fixed, levels_mm=(1.6, 0.8), iterations=(40, 100))
     err = np.linalg.norm(d.displacement_mm - d_true, axis=-1)[INTERIOR]
     grad = np.linalg.norm(np.stack(np.gradient(fixed.data)), axis=0)[INTERIOR]
@@ -36,7 +32,7 @@ def test_demons_recovers_a_known_smooth_field():
     assert np.sqrt(np.mean(err[grad > np.median(grad)] ** 2)) < 0.4
     assert d.folded_fraction == 0 and d.min_jacobian > 0
     assert d.residual_after < d.residual_before / 2
-    assert d.level_spacing_mm[-1] == pytest.approx(tuple(np.linalg.norm(affine[:3, :3], axis=0)))
+    assert d.level_spacing_mm[-1] == pytest.approx(tuple(fixed.spacing))
 
 
 def test_identical_images_give_the_identity():
@@ -140,4 +136,5 @@ def test_skel_info_reads_a_metaimage_and_an_nrrd(tmp_path, volume, capsys):
         write_volume(tmp_path / f"scan{suffix}", volume)
         assert main(["info", str(tmp_path / f"scan{suffix}")]) == 0
         out = capsys.readouterr().out
-        assert "12x10x8" in out.replace(" ", "") or "12, 10, 8" in out, out
+        assert "shape: [12, 10, 8]" in out and "dtype: uint8" in out, out
+        assert "spacing_mm: [0.7, 0.36, 0.36]" in out, out

@@ -19,8 +19,9 @@ from ..errors import SkelError
 from ..types import Volume
 from .atomic import atomic_path
 
-#: LPS <-> RAS.
+#: LPS <-> RAS, for points (F) and for 4 x 4 maps (F4 @ T @ F4).
 F = np.diag([-1.0, -1.0, 1.0])
+F4 = np.diag([-1.0, -1.0, 1.0, 1.0])
 #: What SimpleITK reads and writes here, by suffix.
 SUFFIXES = (".mha", ".mhd", ".nrrd", ".nhdr")
 #: numpy dtypes a scan or a label map is written with (others are refused, not cast silently).
@@ -85,8 +86,7 @@ def transform_to_ras(matrix, translation, center=(0.0, 0.0, 0.0)) -> np.ndarray:
     T = np.eye(4)
     T[:3, :3] = A
     T[:3, 3] = np.asarray(translation, float) + c - A @ c
-    return np.block([[F, np.zeros((3, 1))], [np.zeros((1, 3)), np.ones((1, 1))]]) @ T @ \
-        np.block([[F, np.zeros((3, 1))], [np.zeros((1, 3)), np.ones((1, 1))]])
+    return F4 @ T @ F4
 
 
 def read_itk(path) -> Volume:
@@ -131,4 +131,4 @@ def write_itk(path, volume: Volume, *, overwrite: bool = False) -> None:
 
 
 __all__ = ["read_itk", "write_itk", "to_image", "from_image", "image_affine",
-           "transform_to_ras", "SUFFIXES", "F"]
+           "transform_to_ras", "SUFFIXES", "F", "F4"]

@@ -16,7 +16,7 @@ import numpy as np
 from scipy import ndimage
 
 from ..errors import SkelError
-from ..io.itk import F, sitk, to_image, transform_to_ras
+from ..io.itk import F, F4, sitk, to_image, transform_to_ras
 from ..types import Volume
 from .elastic import Deformation
 
@@ -36,10 +36,6 @@ BONE_CONTEXT_MM = 6.0
 #: Per bone: translations searched around the whole-knee affine, mm and step (the patella
 #: moves 10-20 mm along the femur between a straight and a flexed knee).
 SEARCH_MM, SEARCH_STEP_MM = 20.0, 5.0
-#: ... but across the knee (left-right) only this far, mm: the patella rides in the femur's
-#: trochlear groove, which holds it within a few mm medio-laterally (its shift and tilt), while
-#: its height on the femur varies by centimetres (patella alta and baja, flexion).
-SEARCH_ACROSS_MM = 5.0
 #: The search's metric: the bone grown by this (the patella's tendons, fat pad and the skin
 #: in front tell its place better than its own few thousand voxels), mm, and fewer bins (a
 #: steadier estimate from fewer samples).
@@ -76,7 +72,6 @@ class BoneRegistration:
     deformation: Deformation
     transform: object = None            # SimpleITK: subject (LPS) -> template (LPS), for warping
     metric: dict = field(default_factory=dict)
-    transform_affine: object = None     # SimpleITK: the bone's affine alone
 
 
 @dataclass
@@ -85,7 +80,6 @@ class KneeRegistration:
 
     T_subject_template: np.ndarray      # the whole knee's affine
     bones: dict[int, BoneRegistration]
-    mirrored: bool
     metric: dict = field(default_factory=dict)
     seconds: dict = field(default_factory=dict)
 
@@ -131,9 +125,7 @@ def _array(image) -> np.ndarray:
 def _affine_itk(T_moving_fixed: np.ndarray):
     """An ITK AffineTransform of a RAS 4 x 4 map (fixed world -> moving world)."""
     s = sitk()
-    L = np.eye(4)
-    L[:3, :3] = F
-    T = L @ np.asarray(T_moving_fixed, float) @ L
+    T = F4 @ np.asarray(T_moving_fixed, float) @ F4
     tx = s.AffineTransform(3)
     tx.SetMatrix(T[:3, :3].ravel().tolist())
     tx.SetTranslation(T[:3, 3].tolist())
@@ -193,16 +185,12 @@ def _run(R, fixed, moving, initial):
     return kind(out), float(R.GetMetricValue())
 
 
-def _metric(fixed, moving, transform, fixed_mask=None, moving_mask=None, *,
-            correlation=False) -> float:
-    """Mattes MI (or minus the squared normalised correlation) of ``moving`` through
-    ``transform`` on ``fixed`` (all voxels, no optimisation): lower is better."""
+def _metric(fixed, moving, transform, fixed_mask=None, moving_mask=None) -> float:
+    """Mattes MI of ``moving`` through ``transform`` on ``fixed`` (all voxels, no
+    optimisation): lower is better, 0 is no information."""
     s = sitk()
     R = s.ImageRegistrationMethod()
-    if correlation:
-        R.SetMetricAsCorrelation()
-    else:
-        R.SetMetricAsMattesMutualInformation(BINS)
+    R.SetMetricAsMattesMutualInformation(BINS)
     R.SetInterpolator(s.sitkLinear)
     if fixed_mask is not None:
         R.SetMetricFixedMask(fixed_mask)
@@ -250,7 +238,8 @@ def _dilate(mask_image, mm: float):
 def _bone_affine(fixed, moving, labels, whole, code):
     """The bone's affine, from the whole knee's: for the patella a translation search first,
     then rigid, then affine, by mutual information on the bone and its surroundings (moving
-    mask) near where the whole knee put it (fixed mask)."""
+    mask alone; the fixed mask near where the whole knee put it only centres the rigid step and
+    scores the start)."""
     s = sitk()
     reach = SEARCH_MM if code in SEARCHED else 0.0
     near = _dilate(s.Resample((labels == code) | (labels == BONES[code]), moving,
@@ -267,9 +256,6 @@ def _bone_affine(fixed, moving, labels, whole, code):
         # exhaustive translations, coarse then fine about the best: fixed x -> whole(x + t)
         for radius, step in ((SEARCH_MM, SEARCH_STEP_MM), (SEARCH_STEP_MM, SEARCH_STEP_MM / 2)):
             shift = s.TranslationTransform(3, t.tolist())
-            # across the knee (x, left-right in LPS as in RAS) only within one coarse step
-            steps = [max(1, int(round(min(radius, SEARCH_ACROSS_MM) / step))),
-                     *[int(round(radius / step))] * 2]
             R = s.ImageRegistrationMethod()
             R.SetMetricAsMattesMutualInformation(SEARCH_BINS)
             # the moving mask alone: every position is scored on the fixed voxels that land in
@@ -277,7 +263,8 @@ def _bone_affine(fixed, moving, labels, whole, code):
             # it, and on the OAI knees the search then went astray)
             R.SetMetricMovingMask(near)
             R.SetInterpolator(s.sitkLinear)
-            R.SetOptimizerAsExhaustive(steps, stepLength=step)
+            n = int(round(radius / step))
+            R.SetOptimizerAsExhaustive([n, n, n], stepLength=step)
             R.SetOptimizerScales([1.0, 1.0, 1.0])
             # on the working grid itself: smoothed further, the patella blurs into the femur's
             # trochlea and the far positions score better
@@ -301,12 +288,6 @@ def _bone_affine(fixed, moving, labels, whole, code):
     affine, value = _run(R, fixed, moving, _compose(start, rigid))
     return affine, {"start": start_value, "search_mm": (F @ t).tolist(), "rigid": rigid_value,
                     "affine": value}
-
-
-def _masked(R, fixed_mask, moving_mask):
-    R.SetMetricFixedMask(fixed_mask)
-    R.SetMetricMovingMask(moving_mask)
-    return R
 
 
 def _centre(mask_image) -> list[float]:
@@ -376,7 +357,6 @@ def rerender(template: Volume, classes: np.ndarray, subject: np.ndarray,
     """
     S = np.asarray(subject, np.float32)
     T = np.asarray(template.data, np.float32)
-    out = np.empty_like(T)
     inside = S[carried >= 0]
     if inside.size == 0:
         raise SkelError("the template lands outside the subject's field of view",
@@ -385,15 +365,13 @@ def rerender(template: Volume, classes: np.ndarray, subject: np.ndarray,
     edges = np.linspace(lo, max(hi, lo + 1e-6), HISTOGRAM_BINS + 1)
     centres = 0.5 * (edges[1:] + edges[:-1])
     h_all = ndimage.gaussian_filter1d(np.histogram(inside, edges)[0].astype(float), 1.0)
-    for c in np.unique(classes):
-        if c == 0:
-            continue
+    signal = np.full(int(classes.max()) + 1, np.median(inside), np.float32)    # class -> value
+    for c in np.unique(classes[classes > 0]):
         under = S[carried == c]
         if under.size >= 20:
             h_c = ndimage.gaussian_filter1d(np.histogram(under, edges)[0].astype(float), 1.0)
-            out[classes == c] = centres[int(np.argmax(h_c ** 2 / (h_all + 1e-9)))]
-        else:
-            out[classes == c] = np.median(inside)
+            signal[c] = centres[int(np.argmax(h_c ** 2 / (h_all + 1e-9)))]
+    out = signal[classes]
     background = classes == 0
     under = S[carried == 0]
     if under.size >= 20 and background.any():
@@ -535,7 +513,6 @@ def _deformation(field_image) -> Deformation:
 # --- all of it -----------------------------------------------------------------------------------
 
 def register_knee(template: Volume, template_labels: Volume, subject: Volume, *,
-                  deformable: bool = True,
                   progress: Callable[[str], None] | None = None) -> KneeRegistration:
     """The template's bones carried into the subject (docs/mri.md, "Registration").
 
@@ -545,8 +522,6 @@ def register_knee(template: Volume, template_labels: Volume, subject: Volume, *,
         The template's scan and its labels (OAI codes, same grid); any contrast.
     subject : Volume
         The subject's scan.
-    deformable : bool
-        Run the demons step (else each bone's affine only).
     progress : callable, optional
         ``progress(step)`` at each step.
     """
@@ -577,15 +552,9 @@ def register_knee(template: Volume, template_labels: Volume, subject: Volume, *,
     subject_image = to_image(subject, np.float32)
     bones = {}
     for code in BONES:
-        # the patella starts from the femur's affine: it rides on the femur's groove
-        start = bones[1].transform_affine if code == 5 and 1 in bones else whole
-        affine, bone_metric = _bone_affine(fixed, moving, labels, start, code)
+        affine, bone_metric = _bone_affine(fixed, moving, labels, whole, code)
         T_bone = np.linalg.inv(_ras(affine))
         tick(f"bone {code} affine")
-        if not deformable:
-            bones[code] = BoneRegistration(code, T_bone, _identity_field(subject), affine,
-                                           bone_metric, affine)
-            continue
         # the bone's box in the subject: its template bone and cartilage's box, grown, carried
         mine = np.argwhere(np.isin(np.asarray(template_labels.data), (code, BONES[code])))
         lo, hi = template_labels.world(mine).min(0), template_labels.world(mine).max(0)
@@ -611,10 +580,9 @@ def register_knee(template: Volume, template_labels: Volume, subject: Volume, *,
         bone_metric.update(residual_before=residual["before"], residual_after=residual["after"],
                            min_jacobian=deformation.min_jacobian,
                            folded_fraction=deformation.folded_fraction)
-        bones[code] = BoneRegistration(code, T_bone, deformation, transform, bone_metric,
-                                       affine)
+        bones[code] = BoneRegistration(code, T_bone, deformation, transform, bone_metric)
         tick(f"bone {code} deformable")
-    return KneeRegistration(T_subject_template, bones, False, metric, seconds)
+    return KneeRegistration(T_subject_template, bones, metric, seconds)
 
 
 BONE_NAMES = _NAMES = {1: "femur", 3: "tibia", 5: "patella"}
@@ -631,10 +599,6 @@ def _plain(value):
         return int(value)
     return value
 
-
-
-def _identity_field(subject: Volume) -> Deformation:
-    return Deformation(np.zeros((2, 2, 2, 3), np.float32), subject.affine)
 
 
 def _cores() -> int:

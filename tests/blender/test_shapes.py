@@ -8,21 +8,13 @@ import pytest
 
 @pytest.fixture(scope="module")
 def shapes_files(tmp_path_factory):
-    from skel.pipeline.shapes import write_shapes_npz
+    from shapes_pair import write_estimate_and_truth
     from skel.synth.nrsfm import face
-    from skel.types import Shapes
 
-    truth = face(frames=12, seed=1).shapes
-    rng = np.random.default_rng(0)
-    # An "estimate": the truth turned, mirrored and scaled, with noisy coefficients.
-    Q = np.linalg.qr(rng.normal(size=(3, 3)))[0]
-    coeffs = truth.coeffs + rng.normal(scale=0.02, size=truth.coeffs.shape)
-    basis = truth.basis @ Q.T * 0.01
-    estimate = Shapes(np.einsum("fk,kpc->fpc", coeffs, basis), basis, coeffs)
-    folder = tmp_path_factory.mktemp("shapes")
-    write_shapes_npz(folder / "face_SHAPES.npz", estimate, method="test")
-    write_shapes_npz(folder / "face_TRUTH.npz", truth, method="truth")
-    return folder / "face_SHAPES.npz", folder / "face_TRUTH.npz", estimate, truth
+    # the truth turned, mirrored and scaled, with noisy coefficients
+    return write_estimate_and_truth(tmp_path_factory.mktemp("shapes"), "face",
+                                    face(frames=12, seed=1).shapes, noise=0.02, scale=0.01,
+                                    proper=False)
 
 
 def test_shape_key_values_equal_the_coefficients(bpy, addon, shapes_files):

@@ -12,22 +12,13 @@ import pytest
 
 @pytest.fixture(scope="module")
 def shoe_files(tmp_path_factory):
-    from skel.io.shapes import write_shapes
+    from shapes_pair import write_estimate_and_truth
     from skel.synth.nrsfm import scene
-    from skel.types import Shapes
 
-    truth = scene("shoe", frames=10).shapes
-    rng = np.random.default_rng(0)
-    # An "estimate": the truth turned and scaled, with noisy coefficients.
-    Q = np.linalg.qr(rng.normal(size=(3, 3)))[0]
-    Q *= np.sign(np.linalg.det(Q))
-    coeffs = truth.coeffs + rng.normal(scale=0.05, size=truth.coeffs.shape)
-    basis = truth.basis @ Q.T * 0.02
-    estimate = Shapes(np.einsum("fk,kpc->fpc", coeffs, basis), basis, coeffs)
-    folder = tmp_path_factory.mktemp("surface")
-    write_shapes(folder / "shoe_SHAPES.npz", estimate, method="test")
-    write_shapes(folder / "shoe_TRUTH.npz", truth, method="truth")
-    return folder / "shoe_SHAPES.npz", folder / "shoe_TRUTH.npz", estimate, truth
+    # the truth turned and scaled, with noisy coefficients
+    return write_estimate_and_truth(tmp_path_factory.mktemp("surface"), "shoe",
+                                    scene("shoe", frames=10).shapes, noise=0.05, scale=0.02,
+                                    proper=True)
 
 
 def _evaluated(bpy, obj) -> np.ndarray:
