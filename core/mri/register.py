@@ -30,16 +30,19 @@ AFFINE_MM = 2.0
 START_FLEXION_DEG = (-30.0, -15.0, 0.0, 15.0, 30.0)
 #: Histogram bins of Mattes mutual information (Mattes et al. 2003; ITK's examples use 32-50).
 BINS = 32
+#: The whole knee's metric on this share of the working grid's voxels (random, seeded). Every
+#: voxel gave a better whole-knee affine on the OAI knees (femur Dice 0.87 against 0.81) but
+#: on the real DESS knee an affine stretched 1.7x along the limb; the per-bone steps use every
+#: voxel of their masks (with a quarter, the patella's refinement wandered off by 5-20 mm).
+WHOLE_SAMPLING = 0.25
 #: Per bone: the template bone and its cartilage grown by this is where the metric is taken, mm
 #: (the surrounding fat, fluid and cortex carry the edges).
 BONE_CONTEXT_MM = 6.0
 #: Per bone: translations searched around the whole-knee affine, mm and step (the patella
 #: moves 10-20 mm along the femur between a straight and a flexed knee).
 SEARCH_MM, SEARCH_STEP_MM = 20.0, 5.0
-#: The search's metric: the bone grown by this (the patella's tendons, fat pad and the skin
-#: in front tell its place better than its own few thousand voxels), mm, and fewer bins (a
-#: steadier estimate from fewer samples).
-SEARCH_CONTEXT_MM, SEARCH_BINS = 15.0, 16
+#: The searched bone's metric: fewer bins (a steadier estimate from its few thousand voxels).
+SEARCH_BINS = 16
 #: The bones searched so: the patella, whose place on the femur changes most with flexion
 #: (femur and tibia carry most of the whole knee's metric, so its affine holds them).
 SEARCHED = (5,)
@@ -154,7 +157,7 @@ def _working(image, mm: float):
                       [mm] * 3, image.GetDirection(), 0.0, s.sitkFloat32)
 
 
-def _method(*, shrink=(2, 1), smooth_mm=(2.0, 1.0), iterations=100, sampling=0.25,
+def _method(*, shrink=(2, 1), smooth_mm=(2.0, 1.0), iterations=100, sampling=1.0,
             learning_rate=1.0, seed=7, bins=BINS):
     s = sitk()
     R = s.ImageRegistrationMethod()
@@ -185,12 +188,12 @@ def _run(R, fixed, moving, initial):
     return kind(out), float(R.GetMetricValue())
 
 
-def _metric(fixed, moving, transform, fixed_mask=None, moving_mask=None) -> float:
+def _metric(fixed, moving, transform, fixed_mask=None, moving_mask=None, bins=BINS) -> float:
     """Mattes MI of ``moving`` through ``transform`` on ``fixed`` (all voxels, no
     optimisation): lower is better, 0 is no information."""
     s = sitk()
     R = s.ImageRegistrationMethod()
-    R.SetMetricAsMattesMutualInformation(BINS)
+    R.SetMetricAsMattesMutualInformation(bins)
     R.SetInterpolator(s.sitkLinear)
     if fixed_mask is not None:
         R.SetMetricFixedMask(fixed_mask)
@@ -211,17 +214,19 @@ def _whole_knee(fixed, moving):
     for deg in START_FLEXION_DEG:
         start = s.Euler3DTransform(centred)
         start.SetRotation(np.radians(deg), 0.0, 0.0)       # about x: left-right in LPS and RAS
-        tx, value = _run(_method(shrink=(2,), smooth_mm=(2.0,), iterations=60), fixed, moving,
+        tx, value = _run(_method(shrink=(2,), smooth_mm=(2.0,), iterations=60,
+                                       sampling=WHOLE_SAMPLING), fixed, moving,
                          start)
         starts.append((value, deg, tx))
     value, deg, best = min(starts, key=lambda t: t[0])
-    rigid, rigid_value = _run(_method(shrink=(2, 1), smooth_mm=(2.0, 1.0)), fixed, moving, best)
+    rigid, rigid_value = _run(_method(shrink=(2, 1), smooth_mm=(2.0, 1.0),
+                                      sampling=WHOLE_SAMPLING), fixed, moving, best)
     affine = s.AffineTransform(3)
     affine.SetMatrix(rigid.GetMatrix())
     affine.SetTranslation(rigid.GetTranslation())
     affine.SetCenter(rigid.GetCenter())
-    affine, affine_value = _run(_method(shrink=(2, 1), smooth_mm=(1.0, 0.0)), fixed, moving,
-                                affine)
+    affine, affine_value = _run(_method(shrink=(2, 1), smooth_mm=(1.0, 0.0),
+                                        sampling=WHOLE_SAMPLING), fixed, moving, affine)
     return affine, {"start_flexion_deg": deg,
                     "starts": {f"{d:+.0f}": v for v, d, _ in starts},
                     "rigid": rigid_value, "affine": affine_value}
@@ -236,58 +241,71 @@ def _dilate(mask_image, mm: float):
 
 
 def _bone_affine(fixed, moving, labels, whole, code):
-    """The bone's affine, from the whole knee's: for the patella a translation search first,
-    then rigid, then affine, by mutual information on the bone and its surroundings (moving
-    mask alone; the fixed mask near where the whole knee put it only centres the rigid step and
-    scores the start)."""
+    """The bone's affine, from the whole knee's: for a searched bone (the patella) a
+    translation search first; then rigid about the bone's centre, then affine, by mutual
+    information with a moving mask alone (every position is scored on the fixed voxels that
+    land in it: with a fixed mask as well, Mattes' intensity range and samples change with the
+    position, and on the OAI knees the search then went astray)."""
     s = sitk()
-    reach = SEARCH_MM if code in SEARCHED else 0.0
-    near = _dilate(s.Resample((labels == code) | (labels == BONES[code]), moving,
-                              s.Transform(), s.sitkNearestNeighbor),
-                   SEARCH_CONTEXT_MM if reach else BONE_CONTEXT_MM)
-    around = s.Resample(_dilate(near, reach + 2 * AFFINE_MM), fixed, whole,
+    searched = code in SEARCHED
+    mine = s.Resample((labels == code) | (labels == BONES[code]), moving, s.Transform(),
+                      s.sitkNearestNeighbor)
+    # the patella's bone alone: with its cartilage or surroundings (tendons, fat pad) far
+    # positions of the search scored better on the OAI knees; its marrow and cortex peak at
+    # its place
+    mask = (s.Resample(labels == code, moving, s.Transform(), s.sitkNearestNeighbor)
+            if searched else _dilate(mine, BONE_CONTEXT_MM))
+    reach = SEARCH_MM if searched else 0.0
+    around = s.Resample(_dilate(mask, reach + 2 * AFFINE_MM), fixed, whole,
                         s.sitkNearestNeighbor)
     if not _array(around).any():
         raise SkelError(f"the whole-knee registration puts the template's {_NAMES[code]} "
                         "outside the subject's field of view", field="SUBJECT")
-    start_value = _metric(fixed, moving, whole, around, near)
     start, t = s.AffineTransform(whole), np.zeros(3)
-    if reach:
-        # exhaustive translations, coarse then fine about the best: fixed x -> whole(x + t)
+    bins = SEARCH_BINS if searched else BINS
+    if searched:
+        # exhaustive translations, coarse then fine about the best: fixed x -> whole(x + t),
+        # on the working grid itself (smoothed further, the patella blurs into the trochlea)
         for radius, step in ((SEARCH_MM, SEARCH_STEP_MM), (SEARCH_STEP_MM, SEARCH_STEP_MM / 2)):
             shift = s.TranslationTransform(3, t.tolist())
             R = s.ImageRegistrationMethod()
-            R.SetMetricAsMattesMutualInformation(SEARCH_BINS)
-            # the moving mask alone: every position is scored on the fixed voxels that land in
-            # it (with a fixed mask as well, Mattes' intensity range and samples change with
-            # it, and on the OAI knees the search then went astray)
-            R.SetMetricMovingMask(near)
+            R.SetMetricAsMattesMutualInformation(bins)
+            R.SetMetricMovingMask(mask)
             R.SetInterpolator(s.sitkLinear)
             n = int(round(radius / step))
             R.SetOptimizerAsExhaustive([n, n, n], stepLength=step)
             R.SetOptimizerScales([1.0, 1.0, 1.0])
-            # on the working grid itself: smoothed further, the patella blurs into the femur's
-            # trochlea and the far positions score better
             R.SetMovingInitialTransform(whole)
             R.SetInitialTransform(shift, inPlace=True)
             R.Execute(fixed, moving)
             t = np.asarray(shift.GetOffset())
         A = np.asarray(whole.GetMatrix()).reshape(3, 3)
         start.SetTranslation((np.asarray(whole.GetTranslation()) + A @ t).tolist())
-    # rigid about the bone's centre (fixed point x -> start(rigid(x))), then affine
+    start_value = _metric(fixed, moving, start, moving_mask=mask, bins=bins)
+    # rigid about the bone's centre where the start puts it (fixed x -> start(rigid(x))),
+    # then affine; a searched bone starts within the search's step: the working grid alone
+    centre_moving = _centre(mine)
+    centre = np.asarray(start.GetInverse().TransformPoint(centre_moving))
     rigid = s.Euler3DTransform()
-    rigid.SetCenter(_centre(around))
-    # a searched bone starts within the search's step: the working grid alone
-    bins, shrink, smooth = (SEARCH_BINS, (1,), (0.0,)) if reach else (BINS, (2, 1), (1.0, 0.0))
+    rigid.SetCenter(centre.tolist())
+    shrink, smooth = ((1,), (0.0,)) if searched else ((2, 1), (1.0, 0.0))
     R = _method(shrink=shrink, smooth_mm=smooth, learning_rate=0.5, bins=bins)
-    R.SetMetricMovingMask(near)
+    R.SetMetricMovingMask(mask)
     R.SetMovingInitialTransform(start)
     rigid, rigid_value = _run(R, fixed, moving, rigid)
     R = _method(shrink=shrink, smooth_mm=smooth, learning_rate=0.5, bins=bins)
-    R.SetMetricMovingMask(near)
+    R.SetMetricMovingMask(mask)
     affine, value = _run(R, fixed, moving, _compose(start, rigid))
-    return affine, {"start": start_value, "search_mm": (F @ t).tolist(), "rigid": rigid_value,
-                    "affine": value}
+    moved = float(np.linalg.norm(np.asarray(affine.GetInverse().TransformPoint(centre_moving))
+                                 - centre))
+    metric = {"start": start_value, "search_mm": (F @ t).tolist(), "rigid": rigid_value,
+              "affine": value, "refinement_moved_mm": moved}
+    # a searched bone's refinement may not leave the searched optimum: beyond the search's
+    # step it found another place, which the search had scored worse
+    if searched and moved > SEARCH_STEP_MM:
+        metric["refinement_kept"] = False
+        return start, metric
+    return affine, metric
 
 
 def _centre(mask_image) -> list[float]:
