@@ -44,6 +44,51 @@ def test_identical_images_give_the_identity():
     assert np.abs(d.displacement_mm).max() < 1e-6
 
 
+def test_the_mutual_information_steps_run_on_one_thread_and_repeat_exactly(monkeypatch):
+    # ITK sums a metric over threads in no fixed order; register_knee runs its metric steps
+    # under METRIC_THREADS (one) and gives SimpleITK its thread setting back afterwards
+    from skel.io.itk import to_image
+    from skel.mri import register
+
+    assert register.METRIC_THREADS == 1
+    # two blobs in noise, the moving one shifted by 4 mm: overlap survives the +-30 degree starts
+    shape, affine = (48, 48, 48), np.diag([2.0, 2.0, 2.0, 1.0])
+    x = Volume(np.zeros(shape), affine).world(np.moveaxis(np.indices(shape), 0, -1))
+    rng = np.random.default_rng(3)
+
+    def blobs(shift):
+        p = x - np.array([shift, 0.0, 0.0])
+        return (np.exp(-np.sum(((p - 48) / [14, 9, 20]) ** 2, -1))
+                + 0.6 * np.exp(-np.sum(((p - [60, 40, 40]) / 6) ** 2, -1))
+                + 0.02 * rng.standard_normal(shape))
+
+    fixed, moving = Volume(blobs(4.0), affine), Volume(blobs(0.0), affine)
+    f = register._working(to_image(fixed, np.float32), 2.0)
+    m = register._working(to_image(moving, np.float32), 2.0)
+    before = sitk.ProcessObject.GetGlobalDefaultNumberOfThreads()
+    runs = []
+    for _ in range(2):
+        with register._threads(register.METRIC_THREADS):
+            assert sitk.ProcessObject.GetGlobalDefaultNumberOfThreads() == 1
+            tx, metric = register._whole_knee(f, m)
+        runs.append((tx.GetParameters(), metric["affine"]))
+    assert runs[0] == runs[1]
+    assert sitk.ProcessObject.GetGlobalDefaultNumberOfThreads() == before
+
+    seen = []
+
+    def spy(*args):
+        seen.append(sitk.ProcessObject.GetGlobalDefaultNumberOfThreads())
+        raise RuntimeError("enough")
+
+    monkeypatch.setattr(register, "_whole_knee", spy)
+    labels = Volume((np.asarray(moving.data) > np.median(moving.data)).astype(np.uint8),
+                    moving.affine)
+    with pytest.raises(RuntimeError, match="enough"):
+        register.register_knee(moving, labels, fixed)
+    assert seen == [1]
+
+
 def test_the_deformable_step_refuses_what_it_cannot_use():
     a = Volume(np.zeros((10, 10, 10)), _grid_affine())
     with pytest.raises(SkelError, match="moving_on_fixed"):
@@ -87,6 +132,7 @@ def test_the_check_names_the_bone_that_failed():
     assert "patella 0.00" in check["message"] and "femur" not in check["message"]
     assert "tibia 0.00" in check["message"]
     assert f">= {CHECK_MIN_DICE}" in check["message"]
+    assert "--mirror-template" in check["message"] and "--registration library" in check["message"]
 
 
 # --- MetaImage and NRRD -------------------------------------------------------------------------

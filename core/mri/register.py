@@ -9,6 +9,7 @@ and a diffeomorphic demons field per bone. What each step does and why: docs/mri
 from __future__ import annotations
 
 import time
+from contextlib import contextmanager
 from dataclasses import dataclass, field
 from typing import Callable
 
@@ -35,6 +36,13 @@ BINS = 32
 #: on the real DESS knee an affine stretched 1.7x along the limb; the per-bone steps use every
 #: voxel of their masks (with a quarter, the patella's refinement wandered off by 5-20 mm).
 WHOLE_SAMPLING = 0.25
+#: Threads of the mutual-information steps: ITK sums a metric over threads in no fixed order,
+#: and the optimiser carries the rounding on (two runs of one case on 2 threads gave the real
+#: DESS knee 5,598 and 9,137 mm^3 of femoral cartilage); one thread repeats to the last digit,
+#: at 1.7x the time of those steps. (The registration method's own thread setting does not
+#: reach its metric, so the global default is set around them; demons, resampling and
+#: smoothing keep every core: each voxel is computed on its own.)
+METRIC_THREADS = 1
 #: Per bone: the template bone and its cartilage grown by this is where the metric is taken, mm
 #: (the surrounding fat, fluid and cortex carry the edges).
 BONE_CONTEXT_MM = 6.0
@@ -562,7 +570,8 @@ def register_knee(template: Volume, template_labels: Volume, subject: Volume, *,
     moving = _working(to_image(template, np.float32), AFFINE_MM)
     labels = to_image(template_labels, np.uint8)
     tick("working grids")
-    whole, metric = _whole_knee(fixed, moving)
+    with _threads(METRIC_THREADS):
+        whole, metric = _whole_knee(fixed, moving)
     T_subject_template = np.linalg.inv(_ras(whole))
     tick("whole knee")
     classes = tissue_classes(template_labels)
@@ -570,7 +579,8 @@ def register_knee(template: Volume, template_labels: Volume, subject: Volume, *,
     subject_image = to_image(subject, np.float32)
     bones = {}
     for code in BONES:
-        affine, bone_metric = _bone_affine(fixed, moving, labels, whole, code)
+        with _threads(METRIC_THREADS):
+            affine, bone_metric = _bone_affine(fixed, moving, labels, whole, code)
         T_bone = np.linalg.inv(_ras(affine))
         tick(f"bone {code} affine")
         # the bone's box in the subject: its template bone and cartilage's box, grown, carried
@@ -617,6 +627,18 @@ def _plain(value):
         return int(value)
     return value
 
+
+
+@contextmanager
+def _threads(n: int):
+    """SimpleITK's default thread count set to ``n`` within the block."""
+    s = sitk()
+    before = s.ProcessObject.GetGlobalDefaultNumberOfThreads()
+    s.ProcessObject.SetGlobalDefaultNumberOfThreads(n)
+    try:
+        yield
+    finally:
+        s.ProcessObject.SetGlobalDefaultNumberOfThreads(before)
 
 
 def _cores() -> int:

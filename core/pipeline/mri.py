@@ -74,7 +74,8 @@ def check_registration(warped: np.ndarray, bones: dict[int, np.ndarray]) -> dict
                f"subject overlap by Dice {', '.join(failed)} (expected >= {CHECK_MIN_DICE}); "
                "look at registration_check.png (template labels over the subject at the "
                "affine and the deformable step); a template of the other knee needs "
-               "--mirror-template")
+               "--mirror-template, and a scan of another contrast than the template "
+               "--registration library (mutual information)")
     return {"dice": dice, "min_dice": CHECK_MIN_DICE, "passed": not failed,
             "message": message}
 
