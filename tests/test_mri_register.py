@@ -118,6 +118,7 @@ def test_library_registration_segments_the_phantom(tmp_path):
     assert (tmp_path / "knee" / "registration_check.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
     record = json.loads((tmp_path / "knee" / "registration.json").read_text())
     assert set(record["bones"]) == {"femur", "tibia", "patella"}
+    assert all(isinstance(bone["refinement_kept"], bool) for bone in record["bones"].values())
 
 
 def test_the_check_names_the_bone_that_failed():

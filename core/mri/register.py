@@ -196,17 +196,14 @@ def _run(R, fixed, moving, initial):
     return kind(out), float(R.GetMetricValue())
 
 
-def _metric(fixed, moving, transform, fixed_mask=None, moving_mask=None, bins=BINS) -> float:
-    """Mattes MI of ``moving`` through ``transform`` on ``fixed`` (all voxels, no
-    optimisation): lower is better, 0 is no information."""
+def _metric(fixed, moving, transform, moving_mask, bins) -> float:
+    """Mattes MI of ``moving`` through ``transform`` on ``fixed`` over the fixed voxels that land
+    in ``moving_mask`` (all of them, no optimisation): lower is better, 0 is no information."""
     s = sitk()
     R = s.ImageRegistrationMethod()
     R.SetMetricAsMattesMutualInformation(bins)
     R.SetInterpolator(s.sitkLinear)
-    if fixed_mask is not None:
-        R.SetMetricFixedMask(fixed_mask)
-    if moving_mask is not None:
-        R.SetMetricMovingMask(moving_mask)
+    R.SetMetricMovingMask(moving_mask)
     R.SetInitialTransform(transform, inPlace=False)
     return float(R.MetricEvaluate(fixed, moving))
 
@@ -289,7 +286,7 @@ def _bone_affine(fixed, moving, labels, whole, code):
             t = np.asarray(shift.GetOffset())
         A = np.asarray(whole.GetMatrix()).reshape(3, 3)
         start.SetTranslation((np.asarray(whole.GetTranslation()) + A @ t).tolist())
-    start_value = _metric(fixed, moving, start, moving_mask=mask, bins=bins)
+    start_value = _metric(fixed, moving, start, mask, bins)
     # rigid about the bone's centre where the start puts it (fixed x -> start(rigid(x))),
     # then affine; a searched bone starts within the search's step: the working grid alone
     centre_moving = _centre(mine)
@@ -306,14 +303,12 @@ def _bone_affine(fixed, moving, labels, whole, code):
     affine, value = _run(R, fixed, moving, _compose(start, rigid))
     moved = float(np.linalg.norm(np.asarray(affine.GetInverse().TransformPoint(centre_moving))
                                  - centre))
-    metric = {"start": start_value, "search_mm": (F @ t).tolist(), "rigid": rigid_value,
-              "affine": value, "refinement_moved_mm": moved}
     # a searched bone's refinement may not leave the searched optimum: beyond the search's
     # step it found another place, which the search had scored worse
-    if searched and moved > SEARCH_STEP_MM:
-        metric["refinement_kept"] = False
-        return start, metric
-    return affine, metric
+    kept = not (searched and moved > SEARCH_STEP_MM)
+    metric = {"start": start_value, "search_mm": (F @ t).tolist(), "rigid": rigid_value,
+              "affine": value, "refinement_moved_mm": moved, "refinement_kept": kept}
+    return (affine if kept else start), metric
 
 
 def _centre(mask_image) -> list[float]:
@@ -621,6 +616,8 @@ def _plain(value):
         return {str(k): _plain(v) for k, v in value.items()}
     if isinstance(value, (list, tuple, np.ndarray)):
         return [_plain(v) for v in value]
+    if isinstance(value, (bool, np.bool_)):
+        return bool(value)
     if isinstance(value, (np.floating, float)):
         return float(value)
     if isinstance(value, (np.integer, int)):
