@@ -78,6 +78,8 @@ def _correct(args) -> int:
                "period_s": args.period}
     if args.method == "global":
         options.update(inner=args.inner, joint=args.joint)
+    if args.method == "model" or (args.method == "global" and args.inner == "model"):
+        options.update(artefact_model=args.artefact_model)
     result = correct(markers, segments, reference=args.reference, method=args.method,
                      side=args.side, lab_axes=args.lab_axes, **options)
     for out in args.out:
@@ -369,7 +371,10 @@ def build_parser() -> argparse.ArgumentParser:
                     "Veldpaus), the point cluster technique (with or without mass "
                     "redistribution), interval deformation or homogeneous factorisation; or "
                     "'global': a thigh and a shank together with a knee joint model "
-                    "(functional knee centre and flexion axis from the trial). The "
+                    "(functional knee centre and flexion axis from the trial); or 'model': "
+                    "a thigh and a shank corrected by an artefact model driven by knee "
+                    "flexion, learned from bone-pin trials (alone, or inside 'global' with "
+                    "--inner model). The "
                     "bone frame is the cluster frame in the reference posture. Writes NPZ "
                     "(time, T_world_<segment> (N, 4, 4) in mm) and/or CSV.")
     corr.add_argument("markers", metavar="MARKERS", help="C3D or TRC trial")
@@ -379,10 +384,15 @@ def build_parser() -> argparse.ArgumentParser:
                       help="reference posture: a frame index of the trial (default 0) or a "
                            "static trial file whose mean posture is used")
     corr.add_argument("--method", default="rigid",
-                      choices=["rigid", "pct", "pct-mass", "interval", "factor", "global"])
+                      choices=["rigid", "pct", "pct-mass", "interval", "factor", "global",
+                               "model"])
     corr.add_argument("--inner", default="rigid",
-                      choices=["rigid", "pct", "pct-mass", "interval", "factor"],
-                      help="with --method global: each segment's own fit inside the knee model")
+                      choices=["rigid", "pct", "pct-mass", "interval", "factor", "model"],
+                      help="with --method global: each segment's own fit inside the knee model "
+                           "(model: the artefact model, its learned scatter the prior's weight)")
+    corr.add_argument("--artefact-model", default=None, metavar="MODEL.json",
+                      help="with --method model or --inner model: an artefact model file "
+                           "(default: the packaged one, learned from the ISB bone-pin trials)")
     corr.add_argument("--joint", default="hinge", choices=["hinge", "spherical"],
                       help="with --method global: the knee model (centre with 5 mm laxity, "
                            "plus for hinge a flexion axis with 5 deg laxity)")

@@ -108,7 +108,15 @@ class _Problem:
             p = np.einsum("nij,mj->nmi", R, seg["L"]) + t[:, None]
             parts.append(((p - seg["G"]) * seg["w"][..., None]).reshape(self.n, -1))
         for k, seg in enumerate(self.segs):
-            parts.append(x[:, 6 * k:6 * k + 3] / seg["tau"])
+            if "prior_axes" in seg:
+                # The artefact model's prior: rotation and slide in the anatomical axes, each
+                # with the model's predictive standard deviation.
+                w, d = x[:, 6 * k:6 * k + 3], x[:, 6 * k + 3:6 * k + 6]
+                A = seg["prior_axes"]
+                parts.append(np.einsum("nji,nj->ni", A, w) / seg["prior_sd"][:, :3])
+                parts.append(np.einsum("nji,nj->ni", A, d) / seg["prior_sd"][:, 3:])
+            else:
+                parts.append(x[:, 6 * k:6 * k + 3] / seg["tau"])
         (Ra, ta), (Rb, tb) = poses
         gap = (Ra @ self.c[0] + ta) - (Rb @ self.c[1] + tb)
         parts.append(gap / self.sigma_knee)
@@ -118,24 +126,27 @@ class _Problem:
 
     def sparsity(self):
         return jacobian_sparsity(self.n, len(self.segs[0]["L"]), len(self.segs[1]["L"]),
-                                 self.joint)
+                                 self.joint, prior_rows=6 if "prior_axes" in self.segs[0] else 3)
 
 
-def jacobian_sparsity(n_frames: int, n_thigh: int, n_shank: int, joint: str = "hinge"):
+def jacobian_sparsity(n_frames: int, n_thigh: int, n_shank: int, joint: str = "hinge", *,
+                      prior_rows: int = 3):
     """The Jacobian's structure, sparse (rows, 12 n_frames): block diagonal over frames.
 
-    Frame n's residuals (3 per thigh marker, 3 per shank marker, 3 + 3 twist priors, 3 knee
-    centre, 3 more for the hinge) depend only on its 12 unknowns (thigh rotation, translation,
-    shank rotation, translation); markers and twist of one segment only on that segment's 6.
+    Frame n's residuals (3 per thigh marker, 3 per shank marker, 3 + 3 twist priors, or 6 + 6
+    rotation and slide priors of an artefact model, 3 knee centre, 3 more for the hinge) depend
+    only on its 12 unknowns (thigh rotation, translation, shank rotation, translation); markers and
+    priors of one segment only on that segment's 6.
     """
     rows_a, rows_b = 3 * n_thigh, 3 * n_shank
     m = rows_a + rows_b
-    block = np.zeros((m + 6 + (6 if joint == "hinge" else 3), 12), dtype=bool)
+    p = prior_rows
+    block = np.zeros((m + 2 * p + (6 if joint == "hinge" else 3), 12), dtype=bool)
     block[:rows_a, :6] = True
     block[rows_a:m, 6:] = True
-    block[m:m + 3, :3] = True          # twist priors
-    block[m + 3:m + 6, 6:9] = True
-    block[m + 6:] = True               # the knee couples the two segments
+    block[m:m + p, :p] = True          # priors (twist, or rotation and slide)
+    block[m + p:m + 2 * p, 6:6 + p] = True
+    block[m + 2 * p:] = True           # the knee couples the two segments
     return csr_matrix(block_diag([csr_matrix(block)] * n_frames, format="csr"))
 
 
@@ -200,9 +211,9 @@ def global_poses(xyz_thigh, xyz_shank, *, reference_thigh, reference_shank, inne
     from .correct import METHODS, bone_poses, reference_posture
     from .rigid import REFERENCE_EQUAL_TOL
 
-    if inner not in METHODS:
-        raise SkelError(f"unknown inner method {inner!r}, expected one of {', '.join(METHODS)}",
-                        field="inner")
+    if inner not in METHODS + ("model",):
+        raise SkelError(f"unknown inner method {inner!r}, expected one of "
+                        f"{', '.join(METHODS + ('model',))}", field="inner")
     if joint not in JOINTS:
         raise SkelError(f"unknown joint model {joint!r}, expected one of {', '.join(JOINTS)}",
                         field="joint")
@@ -224,9 +235,19 @@ def global_poses(xyz_thigh, xyz_shank, *, reference_thigh, reference_shank, inne
                         f"{len(xyz['xyz_thigh'])} thigh and {len(xyz['xyz_shank'])} shank",
                         field="xyz_shank")
     own, segs = {}, []
+    model_fit = None
+    if inner == "model":
+        # The artefact model's poses, with its predictive scatter as the prior about them.
+        from .artefact import model_poses
+
+        model_fit = model_poses(xyz["xyz_thigh"], xyz["xyz_shank"],
+                                reference_thigh=reference_thigh, reference_shank=reference_shank,
+                                **inner_options)
+        own = {"thigh": model_fit.T_world_thigh, "shank": model_fit.T_world_shank}
     for kind, X, ref in (("thigh", xyz["xyz_thigh"], reference_thigh),
                          ("shank", xyz["xyz_shank"], reference_shank)):
-        own[kind] = bone_poses(X, reference=ref, method=inner, time=time, **inner_options)
+        if model_fit is None:
+            own[kind] = bone_poses(X, reference=ref, method=inner, time=time, **inner_options)
         posture = reference_posture(X, ref)
         T_ref = principal_frame(posture, equal_tol=REFERENCE_EQUAL_TOL).T_world_cluster()[0]
         segs.append((X, posture, T_ref, sig[f"{kind}_mm"],
@@ -234,14 +255,25 @@ def global_poses(xyz_thigh, xyz_shank, *, reference_thigh, reference_shank, inne
     if calibration is None:
         calibration = calibrate_joint(own["thigh"], own["shank"])
     known = np.isfinite(own["thigh"]).all(axis=(1, 2)) & np.isfinite(own["shank"]).all((1, 2))
-    problem = _Problem([_segment(X[known], own[kind][known], posture, T_ref, sigma, tau,
-                                 virtual=inner != "rigid")
-                        for kind, (X, posture, T_ref, sigma, tau) in zip(own, segs)],
-                       calibration, joint, sig["knee_mm"], np.radians(sig["axis_deg"]))
+    parts = []
+    for kind, (X, posture, T_ref, sigma, tau) in zip(own, segs):
+        part = _segment(X[known], own[kind][known], posture, T_ref, sigma, tau,
+                        virtual=inner != "rigid")
+        if model_fit is not None:
+            # The model's pose already holds what the markers say (the rigid fit); its prior
+            # replaces the marker term and the stated twist prior.
+            part["w"] = np.zeros_like(part["w"])
+            sd = model_fit.predicted_sd[kind][known]
+            part["prior_sd"] = np.concatenate([np.radians(sd[:, :3]), sd[:, 3:]], axis=1)
+            part["prior_axes"] = model_fit.R_world_anat[kind][known]
+            part["tau"] = float(np.median(part["prior_sd"][:, :3]))
+            part["slide_scale"] = float(np.median(sd[:, 3:]))
+        parts.append(part)
+    problem = _Problem(parts, calibration, joint, sig["knee_mm"], np.radians(sig["axis_deg"]))
     # Scales of the unknowns: their prior sizes.
     scale = []
     for seg, sigma in zip(problem.segs, (sig["thigh_mm"], sig["shank_mm"])):
-        scale += [seg["tau"]] * 3 + [sigma] * 3
+        scale += [seg["tau"]] * 3 + [seg.get("slide_scale", sigma)] * 3
     x_scale = np.tile(scale, problem.n)
     result = least_squares(problem.residuals, np.zeros(12 * problem.n), method="trf",
                            jac_sparsity=problem.sparsity(), x_scale=x_scale, tr_solver="lsmr",

@@ -137,6 +137,9 @@ def correct(markers: Markers, segments: dict[str, list[str]], *, reference="0",
     if method == "global":
         return _correct_global(markers, segments, femur, tibia, reference, ref_frame,
                                side=side, lab_axes=lab_axes, **options)
+    if method == "model":
+        return _correct_model(markers, segments, femur, tibia, reference, ref_frame,
+                              side=side, lab_axes=lab_axes, **options)
     if method == "interval" and options.get("form") == "flexion" \
             and options.get("flexion_deg") is None:
         # The flexion form needs the knee angle before the correction: take it from rigid fits.
@@ -168,14 +171,67 @@ def correct(markers: Markers, segments: dict[str, list[str]], *, reference="0",
     return result
 
 
-def _correct_global(markers, segments, femur, tibia, reference, ref_frame, *, side, lab_axes,
-                    inner="rigid", joint="hinge", **options) -> Correction:
-    from ..mocap.global_fit import global_poses
+def _model_options(ref_frame, *, side, lab_axes, artefact_model=None) -> dict:
+    """What the artefact model needs: the model, the side, the reference frame and the
+    anatomical axes there (the lab's, for a subject standing in the reference posture)."""
+    from ..mocap.artefact import DEFAULT_MODEL, load_model
+    from ..mocap.kinematics import axes_matrix
 
+    if ref_frame is None:
+        raise SkelError("the artefact model counts knee flexion from the reference posture: "
+                        "give a frame of the trial as --reference", field="--reference")
+    R = axes_matrix(lab_axes)
+    return {"model": load_model(artefact_model or DEFAULT_MODEL), "side": side,
+            "ref": ref_frame, "R_world_anat_thigh": R, "R_world_anat_shank": R}
+
+
+def _pair_segments(method, segments, femur, tibia):
     if not (femur and tibia):
-        raise SkelError(f"method 'global' estimates a thigh and a shank together: name one "
+        raise SkelError(f"method {method!r} estimates a thigh and a shank together: name one "
                         f"segment {' or '.join(FEMUR_NAMES)} and one {' or '.join(TIBIA_NAMES)}"
                         f" (got {', '.join(segments)})", field="--segment")
+
+
+def _correct_model(markers, segments, femur, tibia, reference, ref_frame, *, side, lab_axes,
+                   artefact_model=None, **options) -> Correction:
+    """Thigh and shank by the knee-angle-driven artefact model (`skel.mocap.artefact`); other
+    segments by the rigid fit."""
+    from ..mocap.artefact import model_poses
+
+    _pair_segments("model", segments, femur, tibia)
+    model_options = _model_options(ref_frame, side=side, lab_axes=lab_axes,
+                                   artefact_model=artefact_model)
+    fit = model_poses(markers.select(segments[femur]).xyz, markers.select(segments[tibia]).xyz,
+                      reference_thigh=reference_markers(markers, reference, segments[femur]),
+                      reference_shank=reference_markers(markers, reference, segments[tibia]),
+                      **model_options)
+    others = {n: labels for n, labels in segments.items() if n not in (femur, tibia)}
+    result = correct(markers, others, reference=reference, method="rigid", side=side,
+                     lab_axes=lab_axes) if others else None
+    poses = {}
+    for name in segments:
+        T = {femur: fit.T_world_thigh, tibia: fit.T_world_shank}.get(name)
+        poses[name] = result.poses[name] if T is None else \
+            Poses(markers.time, T, parent="world", child=name)
+    out = Correction(markers.time, poses, "model")
+    for name, kind in ((femur, "thigh"), (tibia, "shank")):
+        predicted = fit.predicted[kind]
+        out.forced[f"{name}_deg"] = np.linalg.norm(predicted[:, :3], axis=1)
+        out.forced[f"{name}_mm"] = np.linalg.norm(predicted[:, 3:], axis=1)
+    out.knee = knee_from_reference(fit.T_world_thigh, fit.T_world_shank, ref_frame, side=side,
+                                   lab_axes=lab_axes)
+    return out
+
+
+def _correct_global(markers, segments, femur, tibia, reference, ref_frame, *, side, lab_axes,
+                    inner="rigid", joint="hinge", artefact_model=None, **options) -> Correction:
+    from ..mocap.global_fit import global_poses
+
+    _pair_segments("global", segments, femur, tibia)
+    if inner == "model":
+        # The artefact model inside: its poses and scatter are the prior of the knee fit.
+        options = _model_options(ref_frame, side=side, lab_axes=lab_axes,
+                                 artefact_model=artefact_model)
     if inner == "interval" and options.get("form") == "flexion":
         raise SkelError("the flexion form is not available inside the global fit; use "
                         "harmonic or poly", field="--form")
@@ -184,6 +240,8 @@ def _correct_global(markers, segments, femur, tibia, reference, ref_frame, *, si
                        reference_shank=reference_markers(markers, reference, segments[tibia]),
                        inner=inner, joint=joint, time=markers.time, **options)
     others = {n: labels for n, labels in segments.items() if n not in (femur, tibia)}
+    if inner == "model":
+        inner, options = "rigid", {}
     result = correct(markers, others, reference=reference, method=inner, side=side,
                      lab_axes=lab_axes, **options) if others else None
     poses = {}

@@ -1,0 +1,160 @@
+"""The knee-angle-driven artefact model on bone pins, leave one subject out, beside every method.
+
+For every trial of ../shared/data/sta_isb with a thigh and a shank: rigid, PCT, factor K=2, the
+global hinge fit (rigid inside), the artefact model alone (`skel.mocap.artefact.model_poses`) and
+the global hinge fit with the model as its prior (``inner="model"``). The model scored on a trial
+is learned from the pins of the other subjects only (trials of one lab's subject count as one
+subject); applying it uses the skin markers and the anatomical axes at the reference frame (the
+pins' there: the static calibration a lab makes with landmarks).
+
+Reported per trial: thigh and shank orientation error (deg) and origin error (mm) of the motion
+since the reference against the pins, their ratio to rigid; per method the median and worst ratio,
+and the knee (Grood & Suntay) RMS errors against the pins' angles; the time per 1000 frames of two
+segments on a synthetic gait trial. Errors are those of bench_mocap_sta (`motion_errors`).
+"""
+
+from __future__ import annotations
+
+import time
+
+import numpy as np
+import sta
+from bench_mocap_global import knee_errors, pairs
+from bench_mocap_sta import motion_errors
+from common import best_of, report
+
+from skel.errors import SkelError
+from skel.mocap.artefact import learn, model_poses, slopes_from_pins
+from skel.mocap.correct import bone_poses
+from skel.mocap.global_fit import global_poses
+
+METHODS = ("rigid", "pct", "factor K=2", "global hinge", "model", "global hinge +model")
+TARGET = {"thigh_median": 0.85, "thigh_worst": 1.05, "shank_median": 1.0, "shank_worst": 1.1}
+
+
+def subject(trial: str) -> str:
+    """'UNIBO_stepUp/subj01/trial01' -> 'UNIBO/subj01': one lab's subject across its tasks."""
+    lab_task, subj, _ = trial.split("/")
+    return f"{lab_task.split('_')[0]}/{subj}"
+
+
+def side(seg) -> str:
+    return "left" if seg.name.startswith("L") else "right"
+
+
+def run(trial, thigh, shank, model):
+    ref = max(thigh.reference_frame(), shank.reference_frame())
+    t = np.arange(len(thigh.xyz)) / thigh.rate_hz
+    model_options = {"model": model, "side": side(thigh), "ref": ref,
+                     "R_world_anat_thigh": thigh.T_world_anat[ref, :3, :3],
+                     "R_world_anat_shank": shank.T_world_anat[ref, :3, :3]}
+    runs = {
+        "rigid": lambda: [bone_poses(s.xyz, reference=ref) for s in (thigh, shank)],
+        "pct": lambda: [bone_poses(s.xyz, reference=ref, method="pct") for s in (thigh, shank)],
+        "factor K=2": lambda: [bone_poses(s.xyz, reference=ref, method="factor", basis=2)
+                               for s in (thigh, shank)],
+        "global hinge": lambda: _pair(global_poses(thigh.xyz, shank.xyz, reference_thigh=ref,
+                                                   reference_shank=ref, time=t)),
+        "model": lambda: _pair(model_poses(thigh.xyz, shank.xyz, reference_thigh=ref,
+                                           reference_shank=ref, **model_options)),
+        "global hinge +model": lambda: _pair(global_poses(
+            thigh.xyz, shank.xyz, reference_thigh=ref, reference_shank=ref, inner="model",
+            **model_options)),
+    }
+    out = {}
+    for name, fn in runs.items():
+        start = time.perf_counter()
+        try:
+            T = fn()
+        except SkelError as exc:
+            out[name] = (None, None, 0.0, exc.reason[:50])
+            continue
+        out[name] = (T[0], T[1], time.perf_counter() - start, "")
+    return ref, out
+
+
+def _pair(fit):
+    return [fit.T_world_thigh, fit.T_world_shank]
+
+
+def speed():
+    """Seconds of the model alone and inside the global fit, 1000-frame synthetic gait trial."""
+    from skel.mocap.artefact import load_model
+    from skel.synth.markers import gait
+
+    trial = gait(seed=0, cycles=10, cycle_s=1.0, rate_hz=100.0)
+    xyz = [trial.markers.select(list(trial.segments[k])).xyz for k in ("thigh", "shank")]
+    model = load_model()
+    alone = best_of(lambda: model_poses(xyz[0], xyz[1], reference_thigh=0, reference_shank=0,
+                                        ref=0, model=model))
+    inside = best_of(lambda: global_poses(xyz[0], xyz[1], reference_thigh=0, reference_shank=0,
+                                          inner="model", model=model, ref=0))
+    return alone, inside
+
+
+def main() -> None:
+    trials = pairs()
+    slopes = {}
+    for trial, thigh, shank in trials:
+        ref = max(thigh.reference_frame(), shank.reference_frame())
+        slopes[trial] = slopes_from_pins(thigh.xyz, shank.xyz, thigh.T_world_anat,
+                                         shank.T_world_anat, ref=ref, side=side(thigh),
+                                         trial=trial, subject=subject(trial))
+    rows, knee = [], []
+    for trial, thigh, shank in trials:
+        # Leave one subject out: none of this subject's trials teaches the model.
+        train = [s for t, s in slopes.items() if subject(t) != subject(trial)]
+        model = learn(train, {"left_out": subject(trial)})
+        ref, results = run(trial, thigh, shank, model)
+        for name, (T_thigh, T_shank, seconds, note) in results.items():
+            row = {"trial": trial, "method": name}
+            for kind, T, seg in (("thigh", T_thigh, thigh), ("shank", T_shank, shank)):
+                if T is None:
+                    row[f"{kind}_deg"] = row[f"{kind}_mm"] = float("nan")
+                    continue
+                angle, origin = motion_errors(T, seg.T_world_anat, ref)
+                ok = np.isfinite(angle)
+                row[f"{kind}_deg"] = float(angle[ok].mean())
+                row[f"{kind}_mm"] = float(origin[ok].mean())
+            row["s_per_1000"] = 1000 * seconds / len(thigh.xyz)
+            row["note"] = note
+            rows.append(row)
+            if T_thigh is not None:
+                knee.append({"trial": trial, "method": name,
+                             **knee_errors(T_thigh, T_shank, thigh, shank, ref)})
+    rigid = {r["trial"]: r for r in rows if r["method"] == "rigid"}
+    for r in rows:
+        for kind in ("thigh", "shank"):
+            r[f"{kind}_ratio"] = r[f"{kind}_deg"] / rigid[r["trial"]][f"{kind}_deg"]
+    report("mocap_model_trials", "Artefact model on STA bone pins, leave one subject out: per "
+           "trial (orientation deg, origin mm, ratio = orientation / rigid's)", rows)
+
+    table = []
+    for name in METHODS:
+        group = [r for r in rows if r["method"] == name]
+        entry = {"method": name, "trials": len(group)}
+        for kind in ("thigh", "shank"):
+            ratio = np.array([r[f"{kind}_ratio"] for r in group])
+            entry[f"{kind}_deg_median"] = float(np.nanmedian([r[f"{kind}_deg"] for r in group]))
+            entry[f"{kind}_ratio_median"] = float(np.nanmedian(ratio))
+            entry[f"{kind}_ratio_worst"] = float(np.nanmax(ratio))
+            entry[f"{kind}_mm_median"] = float(np.nanmedian([r[f"{kind}_mm"] for r in group]))
+        k = [r for r in knee if r["method"] == name]
+        for key in ("flexion_rms", "adduction_rms", "rotation_rms"):
+            entry[f"knee_{key}"] = float(np.mean([r[key] for r in k])) if k else float("nan")
+        entry["s_per_1000"] = float(np.mean([r["s_per_1000"] for r in group]))
+        table.append(entry)
+    report("mocap_model_summary", "Thigh and shank against the pins, leave one subject out: "
+           "median and worst per-trial ratio to rigid (target thigh median <= 0.85, worst <= "
+           "1.05; shank median <= 1, worst <= 1.1), knee RMS (deg) mean over trials", table,
+           target=TARGET)
+
+    alone, inside = speed()
+    report("mocap_model_speed", "Artefact model on a synthetic gait trial of 1000 frames, thigh "
+           "+ shank (best of 3; target <= 2 s)",
+           [{"what": "model alone", "seconds": float(alone)},
+            {"what": "global hinge +model", "seconds": float(inside)}])
+
+
+if __name__ == "__main__":
+    main()
