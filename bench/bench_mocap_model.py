@@ -11,6 +11,10 @@ Reported per trial: thigh and shank orientation error (deg) and origin error (mm
 since the reference against the pins, their ratio to rigid; per method the median and worst ratio,
 and the knee (Grood & Suntay) RMS errors against the pins' angles; the time per 1000 frames of two
 segments on a synthetic gait trial. Errors are those of bench_mocap_sta (`motion_errors`).
+
+Two rows are diagnostics, not results: the same subject's model learned on its other tasks (NTU
+and UNIBO have 2 and 3), and the ceiling of the model's form, fitted on the very trial it is
+scored on (what a perfectly known subject and task would give).
 """
 
 from __future__ import annotations
@@ -28,7 +32,8 @@ from skel.mocap.artefact import learn, model_poses, slopes_from_pins
 from skel.mocap.correct import bone_poses
 from skel.mocap.global_fit import global_poses
 
-METHODS = ("rigid", "pct", "factor K=2", "global hinge", "model", "global hinge +model")
+METHODS = ("rigid", "pct", "factor K=2", "global hinge", "model", "global hinge +model",
+           "model, same subject's other tasks", "ceiling: model fitted on the scored trial")
 TARGET = {"thigh_median": 0.85, "thigh_worst": 1.05, "shank_median": 1.0, "shank_worst": 1.1}
 
 
@@ -42,7 +47,7 @@ def side(seg) -> str:
     return "left" if seg.name.startswith("L") else "right"
 
 
-def run(trial, thigh, shank, model):
+def run(trial, thigh, shank, model, extra=()):
     ref = max(thigh.reference_frame(), shank.reference_frame())
     t = np.arange(len(thigh.xyz)) / thigh.rate_hz
     model_options = {"model": model, "side": side(thigh), "ref": ref,
@@ -61,6 +66,10 @@ def run(trial, thigh, shank, model):
             thigh.xyz, shank.xyz, reference_thigh=ref, reference_shank=ref, inner="model",
             **model_options)),
     }
+    for name, other in extra:
+        runs[name] = lambda other=other: _pair(model_poses(
+            thigh.xyz, shank.xyz, reference_thigh=ref, reference_shank=ref,
+            **{**model_options, "model": other}))
     out = {}
     for name, fn in runs.items():
         start = time.perf_counter()
@@ -105,7 +114,13 @@ def main() -> None:
         # Leave one subject out: none of this subject's trials teaches the model.
         train = [s for t, s in slopes.items() if subject(t) != subject(trial)]
         model = learn(train, {"left_out": subject(trial)})
-        ref, results = run(trial, thigh, shank, model)
+        # Two diagnostics, not results: a model of the same subject learned on its other tasks
+        # (where it has any), and the ceiling of this model form, fitted on the scored trial.
+        extra = [("ceiling: model fitted on the scored trial", learn([slopes[trial]]))]
+        same = [s for t, s in slopes.items() if subject(t) == subject(trial) and t != trial]
+        if same:
+            extra.append(("model, same subject's other tasks", learn(same)))
+        ref, results = run(trial, thigh, shank, model, extra)
         for name, (T_thigh, T_shank, seconds, note) in results.items():
             row = {"trial": trial, "method": name}
             for kind, T, seg in (("thigh", T_thigh, thigh), ("shank", T_shank, shank)):
@@ -132,6 +147,8 @@ def main() -> None:
     table = []
     for name in METHODS:
         group = [r for r in rows if r["method"] == name]
+        if not group:
+            continue
         entry = {"method": name, "trials": len(group)}
         for kind in ("thigh", "shank"):
             ratio = np.array([r[f"{kind}_ratio"] for r in group])

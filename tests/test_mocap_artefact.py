@@ -227,3 +227,29 @@ def test_cli_model_needs_a_shank_and_a_reference_frame(tmp_path, capsys):
                  "--segment", "shank=" + ",".join(names[8:]), "--method", "model",
                  "--reference", str(static), "--out", str(tmp_path / "p.npz")]) == 2
     assert "--reference" in capsys.readouterr().err
+
+
+@pytest.mark.data
+def test_the_packaged_model_is_what_the_pins_give(data_dir):
+    """core/mocap/artefact_model.json is reproduced from ../shared/data/sta_isb by the same steps
+    as bench/learn_artefact_model.py: its figures come from the pins and nothing else."""
+    from skel_study.study.sta_data import load
+
+    by_trial = {}
+    for seg in load(data_dir / "sta_isb"):
+        by_trial.setdefault(seg.trial, {})[seg.kind] = seg
+    trials = []
+    for trial, pair in by_trial.items():
+        thigh, shank = pair["thigh"], pair["shank"]
+        ref = max(thigh.reference_frame(), shank.reference_frame())
+        lab_task, subj, _ = trial.split("/")
+        trials.append(slopes_from_pins(
+            thigh.xyz, shank.xyz, thigh.T_world_anat, shank.T_world_anat, ref=ref,
+            side="left" if thigh.name.startswith("L") else "right", trial=trial,
+            subject=f"{lab_task.split('_')[0]}/{subj}"))
+    again, packaged = learn(trials), load_model()
+    assert again.provenance["trials"] == packaged.provenance["trials"]
+    for kind in ("thigh", "shank"):
+        np.testing.assert_allclose(again.slope[kind], packaged.slope[kind], rtol=1e-9,
+                                   atol=1e-15)
+        np.testing.assert_allclose(again.slope_sd[kind], packaged.slope_sd[kind], rtol=1e-9)
