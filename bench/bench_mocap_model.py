@@ -28,7 +28,7 @@ from bench_mocap_sta import motion_errors
 from common import best_of, report
 
 from skel.errors import SkelError
-from skel.mocap.artefact import learn, model_poses, slopes_from_pins
+from skel.mocap.artefact import learn, model_poses, trial_slopes
 from skel.mocap.correct import bone_poses
 from skel.mocap.global_fit import global_poses
 
@@ -37,20 +37,10 @@ METHODS = ("rigid", "pct", "factor K=2", "global hinge", "model", "global hinge 
 TARGET = {"thigh_median": 0.85, "thigh_worst": 1.05, "shank_median": 1.0, "shank_worst": 1.1}
 
 
-def subject(trial: str) -> str:
-    """'UNIBO_stepUp/subj01/trial01' -> 'UNIBO/subj01': one lab's subject across its tasks."""
-    lab_task, subj, _ = trial.split("/")
-    return f"{lab_task.split('_')[0]}/{subj}"
-
-
-def side(seg) -> str:
-    return "left" if seg.name.startswith("L") else "right"
-
-
 def run(trial, thigh, shank, model, extra=()):
     ref = max(thigh.reference_frame(), shank.reference_frame())
     t = np.arange(len(thigh.xyz)) / thigh.rate_hz
-    model_options = {"model": model, "side": side(thigh), "ref": ref,
+    model_options = {"model": model, "side": thigh.side, "ref": ref,
                      "R_world_anat_thigh": thigh.T_world_anat[ref, :3, :3],
                      "R_world_anat_shank": shank.T_world_anat[ref, :3, :3]}
     runs = {
@@ -103,21 +93,17 @@ def speed():
 
 def main() -> None:
     trials = pairs()
-    slopes = {}
-    for trial, thigh, shank in trials:
-        ref = max(thigh.reference_frame(), shank.reference_frame())
-        slopes[trial] = slopes_from_pins(thigh.xyz, shank.xyz, thigh.T_world_anat,
-                                         shank.T_world_anat, ref=ref, side=side(thigh),
-                                         trial=trial, subject=subject(trial))
+    slopes = {trial: trial_slopes(thigh, shank) for trial, thigh, shank in trials}
+    subject = {trial: thigh.subject for trial, thigh, _ in trials}
     rows, knee = [], []
     for trial, thigh, shank in trials:
         # Leave one subject out: none of this subject's trials teaches the model.
-        train = [s for t, s in slopes.items() if subject(t) != subject(trial)]
-        model = learn(train, {"left_out": subject(trial)})
+        train = [s for t, s in slopes.items() if subject[t] != subject[trial]]
+        model = learn(train, {"left_out": subject[trial]})
         # Two diagnostics, not results: a model of the same subject learned on its other tasks
         # (where it has any), and the ceiling of this model form, fitted on the scored trial.
         extra = [("ceiling: model fitted on the scored trial", learn([slopes[trial]]))]
-        same = [s for t, s in slopes.items() if subject(t) == subject(trial) and t != trial]
+        same = [s for t, s in slopes.items() if subject[t] == subject[trial] and t != trial]
         if same:
             extra.append(("model, same subject's other tasks", learn(same)))
         ref, results = run(trial, thigh, shank, model, extra)

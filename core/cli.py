@@ -89,6 +89,30 @@ def _correct(args) -> int:
     return 0
 
 
+def _learn_artefact(args) -> int:
+    from .io.sta import read_sta, read_sta_folder
+    from .mocap.artefact import DOFS, learn_from_pins
+
+    out = Path(args.out)
+    _refuse_existing(out, args.overwrite)
+    segments = []
+    for source in args.pins:
+        path = Path(source)
+        if not path.exists():
+            raise SkelError("not found", source=path)
+        segments += read_sta_folder(path) if path.is_dir() else read_sta(path)
+    model = learn_from_pins(segments, {"data": [str(Path(p).resolve()) for p in args.pins],
+                                       "learned_by": "skel learn-artefact"})
+    model.save(out, overwrite=args.overwrite)
+    print(f"wrote {out}: {len(model.provenance['trials'])} trials of "
+          f"{len(model.provenance['subjects'])} subjects")
+    for seg in model.slope:
+        slopes = ", ".join(f"{name} {100 * b:+.3g} +- {100 * sd:.2g}" for name, b, sd in
+                           zip(DOFS, model.slope[seg], model.slope_sd[seg]))
+        print(f"  {seg} per 100 deg of flexion: {slopes}")
+    return 0
+
+
 def _chain(args) -> int:
     from .mocap.correspond import parse_marker_map
     from .pipeline.chains import build_from_files, parse_methods, write_study
@@ -414,6 +438,20 @@ def build_parser() -> argparse.ArgumentParser:
                       help="output file (.npz or .csv); repeat for both")
     corr.add_argument("--overwrite", action="store_true", help="replace existing outputs")
     corr.set_defaults(func=_correct)
+
+    learn = commands.add_parser(
+        "learn-artefact", help="an artefact model for `skel correct --method model`, from "
+                               "bone-pin trials",
+        description="Learn the knee-flexion-driven artefact model of `skel correct --method "
+                    "model` from trials with a bone reference (pins or fluoroscopy) in the ISB "
+                    "soft-tissue-artefact format (Cereatti et al. 2017: MATLAB files with gRa, "
+                    "gta and mrk per segment). Trials of one lab's subject count as one "
+                    "subject. Writes MODEL.json (slopes, their scatter, the trials used).")
+    learn.add_argument("pins", nargs="+", metavar="FILE_OR_FOLDER",
+                       help="ISB STA .mat files, or folders of them")
+    learn.add_argument("--out", required=True, metavar="MODEL.json", help="the model file")
+    learn.add_argument("--overwrite", action="store_true", help="replace an existing file")
+    learn.set_defaults(func=_learn_artefact)
 
     chain = commands.add_parser(
         "chain", help="Table 1 chains of a trial and a knee MRI (CHAINS.npz for Blender)",

@@ -18,11 +18,13 @@ from skel.cli import main
 from skel.errors import SkelError
 from skel.geometry import invert_transform, rotation_angle_deg
 from skel.io import write_markers
+from skel.io.sta import read_sta_folder
 from skel.mocap.artefact import (
     FLEXION_TOL_DEG,
     ArtefactModel,
     TrialSlopes,
     learn,
+    learn_from_pins,
     load_model,
     model_poses,
     slopes_from_pins,
@@ -233,23 +235,77 @@ def test_cli_model_needs_a_shank_and_a_reference_frame(tmp_path, capsys):
 def test_the_packaged_model_is_what_the_pins_give(data_dir):
     """core/mocap/artefact_model.json is reproduced from ../shared/data/sta_isb by the same steps
     as bench/learn_artefact_model.py: its figures come from the pins and nothing else."""
-    from skel_study.study.sta_data import load
-
-    by_trial = {}
-    for seg in load(data_dir / "sta_isb"):
-        by_trial.setdefault(seg.trial, {})[seg.kind] = seg
-    trials = []
-    for trial, pair in by_trial.items():
-        thigh, shank = pair["thigh"], pair["shank"]
-        ref = max(thigh.reference_frame(), shank.reference_frame())
-        lab_task, subj, _ = trial.split("/")
-        trials.append(slopes_from_pins(
-            thigh.xyz, shank.xyz, thigh.T_world_anat, shank.T_world_anat, ref=ref,
-            side="left" if thigh.name.startswith("L") else "right", trial=trial,
-            subject=f"{lab_task.split('_')[0]}/{subj}"))
-    again, packaged = learn(trials), load_model()
+    again = learn_from_pins(read_sta_folder(data_dir / "sta_isb"))
+    packaged = load_model()
     assert again.provenance["trials"] == packaged.provenance["trials"]
     for kind in ("thigh", "shank"):
         np.testing.assert_allclose(again.slope[kind], packaged.slope[kind], rtol=1e-9,
                                    atol=1e-15)
         np.testing.assert_allclose(again.slope_sd[kind], packaged.slope_sd[kind], rtol=1e-9)
+
+
+def test_a_left_leg_is_learned_as_the_mirror_image_of_a_right_one():
+    xyz_t, xyz_s, T_thigh, T_shank, _ = artefact_trial()
+    # The trial's lateral (anatomical z, right) axis is the lab's -y: mirror the lab y -> -y.
+    M = np.diag([1.0, -1.0, 1.0])
+    S = np.diag([1.0, 1.0, -1.0])      # the left leg's ISB z points to the subject's right
+    def mirror(T):
+        out = T.copy()
+        out[:, :3, :3] = M @ T[:, :3, :3] @ S
+        out[:, :3, 3] = T[:, :3, 3] @ M
+        return out
+    right = slopes_from_pins(xyz_t, xyz_s, T_thigh, T_shank, ref=0, side="right")
+    left = slopes_from_pins(xyz_t @ M, xyz_s @ M, mirror(T_thigh), mirror(T_shank), ref=0,
+                            side="left")
+    for kind in ("thigh", "shank"):
+        np.testing.assert_allclose(left[kind].slope, right[kind].slope, atol=1e-9)
+    # ... and the model learned on the right leg corrects the left one.
+    model = learn([right])
+    R = {k: mirror(T)[0, :3, :3] for k, T in (("thigh", T_thigh), ("shank", T_shank))}
+    fit = model_poses(xyz_t @ M, xyz_s @ M, reference_thigh=0, reference_shank=0, ref=0,
+                      model=model, side="left", R_world_anat_thigh=R["thigh"],
+                      R_world_anat_shank=R["shank"])
+    angle, _ = motion_error(fit.T_world_thigh, mirror(T_thigh))
+    assert angle < 2 * FLEXION_TOL_DEG * np.linalg.norm(ROT_PER_DEG)
+
+
+def write_isb(path, trials):
+    """An ISB STA file (Cereatti et al. 2017) of ``{"subj01": {"trial01": (xyz_t, xyz_s, T_t,
+    T_s)}}``: each segment's pose row-major and its markers in its anatomical frame."""
+    from scipy.io import savemat
+
+    top = {"info": {"sampling_frequency": "100 Hz"}}
+    for subject, by_trial in trials.items():
+        top[subject] = {}
+        for trial, (xyz_t, xyz_s, T_t, T_s) in by_trial.items():
+            segs = {}
+            for name, xyz, T in (("R_thigh", xyz_t, T_t), ("R_shank", xyz_s, T_s)):
+                local = np.einsum("nji,nmj->nmi", T[:, :3, :3], xyz - T[:, None, :3, 3])
+                segs[name] = {"gRa": T[:, :3, :3].reshape(-1, 9), "gta": T[:, :3, 3],
+                              "mrk": {f"M{i + 1:02d}": local[:, i] for i in range(xyz.shape[1])}}
+            top[subject][trial] = segs
+    savemat(path, {f"dataSample_{path.stem}": top})
+
+
+def test_isb_files_read_back_and_skel_learn_artefact_learns_from_them(tmp_path, capsys):
+    xyz_t, xyz_s, T_thigh, T_shank, _ = artefact_trial(n=150)
+    write_isb(tmp_path / "LAB_task.mat", {"subj01": {"trial01": (xyz_t, xyz_s, T_thigh,
+                                                                  T_shank)}})
+    segments = read_sta_folder(tmp_path)
+    assert [s.name for s in segments] == ["R_thigh", "R_shank"]
+    thigh = segments[0]
+    assert thigh.trial == "LAB_task/subj01/trial01" and thigh.subject == "LAB/subj01"
+    assert thigh.rate_hz == 100.0 and thigh.side == "right"
+    np.testing.assert_allclose(thigh.xyz, xyz_t, atol=1e-9)
+    np.testing.assert_allclose(thigh.T_world_anat, T_thigh, atol=1e-12)
+    out = tmp_path / "model.json"
+    assert main(["learn-artefact", str(tmp_path), "--out", str(out)]) == 0
+    assert "1 trials of 1 subjects" in capsys.readouterr().out
+    model = load_model(out)
+    np.testing.assert_allclose(model.slope["thigh"][:3], ROT_PER_DEG, atol=1e-6)
+    assert main(["learn-artefact", str(tmp_path), "--out", str(out)]) == 2   # kept
+    assert "exists" in capsys.readouterr().err
+    (tmp_path / "broken.mat").write_bytes(b"MATLAB 5.0 MAT-file, truncated")
+    assert main(["learn-artefact", str(tmp_path / "broken.mat"), "--out",
+                 str(tmp_path / "m2.json")]) == 2
+    assert "broken.mat" in capsys.readouterr().err and not (tmp_path / "m2.json").exists()

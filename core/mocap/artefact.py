@@ -274,8 +274,9 @@ def learn(trials: list[dict[str, TrialSlopes]], provenance: dict | None = None) 
         residual[seg] = np.sqrt(np.mean([r.residual_sd ** 2 for r in rows], axis=0))
     info = {"subjects": sorted({r.subject for t in trials for r in t.values()}),
             "trials": sorted({r.trial for t in trials for r in t.values()}),
-            "method": "per-trial least squares slopes; DerSimonian-Laird random effects over "
-                      "subjects"}
+            "method": "per-trial least-squares slopes against the knee flexion change; "
+                      "DerSimonian-Laird random effects over subjects; mean shrunk by "
+                      "1 - se^2 / mean^2"}
     info.update(provenance or {})
     return ArtefactModel(slope, slope_sd, residual, info)
 
@@ -299,6 +300,26 @@ def slopes_from_pins(xyz_thigh, xyz_shank, T_world_thigh_anat, T_world_shank_ana
                                           side), change,
                              trial=trial, subject=subject, segment=kind, lever=lever[kind])
             for kind, T_anat in (("thigh", T_world_thigh_anat), ("shank", T_world_shank_anat))}
+
+
+def trial_slopes(thigh, shank) -> dict[str, TrialSlopes]:
+    """`slopes_from_pins` of one pin trial's thigh and shank (`skel.io.sta.StaSegment`), from the
+    later of their first complete frames."""
+    ref = max(thigh.reference_frame(), shank.reference_frame())
+    return slopes_from_pins(thigh.xyz, shank.xyz, thigh.T_world_anat, shank.T_world_anat,
+                            ref=ref, side=thigh.side, trial=thigh.trial, subject=thigh.subject)
+
+
+def learn_from_pins(segments, provenance: dict | None = None) -> ArtefactModel:
+    """The population model of every trial with a thigh and a shank among ``segments``
+    (`skel.io.sta.read_sta`)."""
+    from ..io.sta import trial_pairs
+
+    pairs = trial_pairs(segments)
+    if not pairs:
+        raise SkelError("expected pin trials with a thigh and a shank, found none",
+                        field="segments")
+    return learn([trial_slopes(thigh, shank) for _, thigh, shank in pairs], provenance)
 
 
 @dataclass(frozen=True)
@@ -415,5 +436,5 @@ def model_poses(xyz_thigh, xyz_shank, *, reference_thigh, reference_shank, ref: 
 
 
 __all__ = ["DEFAULT_MODEL", "DOFS", "SEGMENTS", "ArtefactModel", "ModelFit", "TrialSlopes",
-           "displacement", "fit_slopes", "learn", "lever_mm", "load_model", "model_poses",
-           "slopes_from_pins"]
+           "displacement", "fit_slopes", "learn", "learn_from_pins", "lever_mm", "load_model",
+           "model_poses", "slopes_from_pins", "trial_slopes"]
