@@ -121,7 +121,8 @@ def _chain(args) -> int:
     segments = parse_segments(args.segment)
     methods = parse_methods(args.methods)
     _refuse_existing(args.out, args.overwrite)       # before the work, not after it
-    options = {"form": args.form, "order": args.order, "basis": args.basis}
+    options = {"form": args.form, "order": args.order, "basis": args.basis,
+               "artefact_model": args.artefact_model}
     with _Bar(lambda what: f"chain: {what}") as progress:
         study, report = build_from_files(
             args.trial, args.mri, segments, reference=args.reference, methods=methods,
@@ -472,7 +473,12 @@ def build_parser() -> argparse.ArgumentParser:
                        help="frame of the trial in the scan's posture (default 0)")
     chain.add_argument("--methods", default="rigid,pct,interval,factor,global",
                        metavar="M1,M2,...",
-                       help="correction methods (default: rigid,pct,interval,factor,global)")
+                       help="correction methods (default: rigid,pct,interval,factor,global; "
+                            "'model' adds the artefact model driven by knee flexion, in the "
+                            "MRI's anatomical axes)")
+    chain.add_argument("--artefact-model", default=None, metavar="MODEL.json",
+                       help="with the model method: an artefact model file (default: the "
+                            "packaged one)")
     chain.add_argument("--landmarks", type=Path, default=None, metavar="LANDMARKS.csv",
                        help="named points name,x,y,z (scanner frame, mm): medial_epicondyle, "
                             "lateral_epicondyle, hip_centre, medial_condyle, lateral_condyle, "

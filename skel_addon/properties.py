@@ -11,6 +11,8 @@ METHOD_ITEMS = (
     ('interval', "Interval", "Interval deformation (Alexander 2001, eq. 2-8)"),
     ('factor', "Factorisation", "Homogeneous factorisation with basis shapes (eq. 15-21)"),
     ('global', "Global", "Thigh and shank fitted together with a knee model (Build Chains)"),
+    ('model', "Artefact Model", "Thigh and shank corrected by an artefact model driven by knee "
+                                "flexion, learned from bone pins (Build Chains)"),
 )
 
 
@@ -158,7 +160,7 @@ class SkelSettings(bpy.types.PropertyGroup):
     chain_methods: StringProperty(
         name="Methods",
         description="Correction methods to build, comma separated: rigid, pct, interval, "
-                    "factor, global",
+                    "factor, global, model",
         default="rigid,pct,interval,factor,global",
     )
     chain_side: EnumProperty(

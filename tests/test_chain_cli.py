@@ -190,3 +190,29 @@ def test_info_describes_the_chains_file(sample, capsys, tmp_path):
     assert info["meshes"]["shank"][0] == "tibia"
     low, high = info["knee_flexion_deg_rigid"]
     assert low < 6.0 < 50.0 < high           # the sample flexes to 60 deg
+
+
+def test_the_artefact_model_rides_the_chain_in_the_mri_axes(sample, rigid_chain, tmp_path):
+    """`--methods model` builds its chain; a model of no artefact gives the rigid chain, and the
+    packaged model moves the bones by no more than its slopes allow."""
+    from skel.mocap.artefact import ArtefactModel, load_model
+
+    zero = {s: np.zeros(6) for s in ("thigh", "shank")}
+    ArtefactModel(zero, zero, zero).save(tmp_path / "zero.json")
+    out = tmp_path / "M.npz"
+    assert run_chain(sample, out, "--methods", "rigid,model", "--artefact-model",
+                     str(tmp_path / "zero.json")) == 0
+    study = read_study(out)
+    for seg in KNEE_SAMPLE_SEGMENTS:
+        np.testing.assert_allclose(study.chains["model"][seg].compose().matrix,
+                                   rigid_chain.chains["rigid"][seg].compose().matrix, atol=1e-9)
+    assert run_chain(sample, tmp_path / "P.npz", "--methods", "model,global") == 0
+    packaged = read_study(tmp_path / "P.npz")
+    flexion = packaged.knee["model"]["flexion_deg"]
+    change = np.nanmax(np.abs(flexion - flexion[0]))
+    for seg in KNEE_SAMPLE_SEGMENTS:
+        slope = np.abs(load_model().slope[seg][:3]).sum()     # deg per deg, an upper bound
+        R_model = packaged.chains["model"][seg].compose().matrix[:, :3, :3]
+        R_rigid = rigid_chain.chains["rigid"][seg].compose().matrix[:, :3, :3]
+        moved = Rotation.from_matrix(np.swapaxes(R_rigid, 1, 2) @ R_model).magnitude()
+        assert np.degrees(moved).max() <= slope * change + 1e-6

@@ -23,8 +23,9 @@ from ..types import Markers
 
 # The correction methods the add-on offers (skel.mocap.correct.METHODS minus the variant).
 CHAIN_METHODS = ("rigid", "pct", "interval", "factor")
-# What `skel chain` accepts: those and the knee model of skel.mocap.global_fit.
-BUILD_METHODS = CHAIN_METHODS + ("global",)
+# What `skel chain` accepts: those, the knee model of skel.mocap.global_fit and the artefact
+# model of skel.mocap.artefact (with the MRI's anatomical axes at the reference).
+BUILD_METHODS = CHAIN_METHODS + ("global", "model")
 # The meshes of `skel mri` each bone carries (file stems), the bone first.
 BONE_MESHES = {"femur": ("femur", "femoral_cartilage", "patella", "patellar_cartilage"),
                "tibia": ("tibia", "tibial_cartilage")}
@@ -74,6 +75,14 @@ def segment_chains(markers: Markers, segments: dict, registrations: dict, *,
     missing = [s for s in segments if s not in registrations]
     if missing:
         raise SkelError(f"no MRI registration for segment(s) {missing}", field="registrations")
+    if method == "model" or (method == "global" and options.get("inner") == "model"):
+        # The artefact model works in the bones' anatomical axes at the reference: the MRI's,
+        # carried to the lab by the rigid chain (the model's own poses equal it there).
+        rigid = segment_chains(markers, segments, registrations, method="rigid",
+                               reference=reference)
+        options = {**options, "anatomical_axes": {
+            seg: (rigid[seg].compose().matrix[reference]
+                  @ registrations[seg].T_mrglobal_mranat)[:3, :3] for seg in segments}}
     result = correct(markers, segments, reference=str(int(reference)), method=method, **options)
     chains = {}
     for name, labels in segments.items():

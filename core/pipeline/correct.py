@@ -140,6 +140,8 @@ def correct(markers: Markers, segments: dict[str, list[str]], *, reference="0",
     if method == "model":
         return _correct_model(markers, segments, femur, tibia, reference, ref_frame,
                               side=side, lab_axes=lab_axes, **options)
+    # The artefact model's options mean nothing to the single-segment methods.
+    options = {k: v for k, v in options.items() if k not in ("artefact_model", "anatomical_axes")}
     if method == "interval" and options.get("form") == "flexion" \
             and options.get("flexion_deg") is None:
         # The flexion form needs the knee angle before the correction: take it from rigid fits.
@@ -171,9 +173,11 @@ def correct(markers: Markers, segments: dict[str, list[str]], *, reference="0",
     return result
 
 
-def _model_options(ref_frame, *, side, lab_axes, artefact_model=None) -> dict:
-    """What the artefact model needs: the model, the side, the reference frame and the
-    anatomical axes there (the lab's, for a subject standing in the reference posture)."""
+def _model_options(ref_frame, femur, tibia, *, side, lab_axes, artefact_model=None,
+                   anatomical_axes=None) -> dict:
+    """What the artefact model needs: the model, the side, the reference frame and the bones'
+    anatomical axes there (``anatomical_axes``, {segment: (3, 3)}, e.g. from the MRI; default
+    the lab's, for a subject standing in the reference posture)."""
     from ..mocap.artefact import DEFAULT_MODEL, load_model
     from ..mocap.kinematics import axes_matrix
 
@@ -181,8 +185,10 @@ def _model_options(ref_frame, *, side, lab_axes, artefact_model=None) -> dict:
         raise SkelError("the artefact model counts knee flexion from the reference posture: "
                         "give a frame of the trial as --reference", field="--reference")
     R = axes_matrix(lab_axes)
+    axes = anatomical_axes or {}
     return {"model": load_model(artefact_model or DEFAULT_MODEL), "side": side,
-            "ref": ref_frame, "R_world_anat_thigh": R, "R_world_anat_shank": R}
+            "ref": ref_frame, "R_world_anat_thigh": axes.get(femur, R),
+            "R_world_anat_shank": axes.get(tibia, R)}
 
 
 def _pair_segments(method, segments, femur, tibia):
@@ -193,14 +199,15 @@ def _pair_segments(method, segments, femur, tibia):
 
 
 def _correct_model(markers, segments, femur, tibia, reference, ref_frame, *, side, lab_axes,
-                   artefact_model=None, **options) -> Correction:
+                   artefact_model=None, anatomical_axes=None, **options) -> Correction:
     """Thigh and shank by the knee-angle-driven artefact model (`skel.mocap.artefact`); other
     segments by the rigid fit."""
     from ..mocap.artefact import model_poses
 
     _pair_segments("model", segments, femur, tibia)
-    model_options = _model_options(ref_frame, side=side, lab_axes=lab_axes,
-                                   artefact_model=artefact_model)
+    model_options = _model_options(ref_frame, femur, tibia, side=side, lab_axes=lab_axes,
+                                   artefact_model=artefact_model,
+                                   anatomical_axes=anatomical_axes)
     fit = model_poses(markers.select(segments[femur]).xyz, markers.select(segments[tibia]).xyz,
                       reference_thigh=reference_markers(markers, reference, segments[femur]),
                       reference_shank=reference_markers(markers, reference, segments[tibia]),
@@ -224,14 +231,16 @@ def _correct_model(markers, segments, femur, tibia, reference, ref_frame, *, sid
 
 
 def _correct_global(markers, segments, femur, tibia, reference, ref_frame, *, side, lab_axes,
-                    inner="rigid", joint="hinge", artefact_model=None, **options) -> Correction:
+                    inner="rigid", joint="hinge", artefact_model=None, anatomical_axes=None,
+                    **options) -> Correction:
     from ..mocap.global_fit import global_poses
 
     _pair_segments("global", segments, femur, tibia)
     if inner == "model":
         # The artefact model inside: its poses and scatter are the prior of the knee fit.
-        options = _model_options(ref_frame, side=side, lab_axes=lab_axes,
-                                 artefact_model=artefact_model)
+        options = _model_options(ref_frame, femur, tibia, side=side, lab_axes=lab_axes,
+                                 artefact_model=artefact_model,
+                                 anatomical_axes=anatomical_axes)
     if inner == "interval" and options.get("form") == "flexion":
         raise SkelError("the flexion form is not available inside the global fit; use "
                         "harmonic or poly", field="--form")
