@@ -11,6 +11,8 @@ Reported per trial: thigh and shank orientation error (deg) and origin error (mm
 since the reference against the pins, their ratio to rigid; per method the median and worst ratio,
 and the knee (Grood & Suntay) RMS errors against the pins' angles; the time per 1000 frames of two
 segments on a synthetic gait trial. Errors are those of bench_mocap_sta (`motion_errors`).
+bench/results/mocap_model_artefact.png plots the pins' cluster rotations against flexion per
+trial with the left-out model's slope.
 
 Two rows are diagnostics, not results: the same subject's model learned on its other tasks (NTU
 and UNIBO have 2 and 3), and the ceiling of the model's form, fitted on the very trial it is
@@ -25,7 +27,7 @@ import numpy as np
 import sta
 from bench_mocap_global import knee_errors, pairs
 from bench_mocap_sta import motion_errors
-from common import best_of, report
+from common import RESULTS, best_of, report
 
 from skel.errors import SkelError
 from skel.mocap.artefact import learn, model_poses, trial_slopes
@@ -91,15 +93,67 @@ def speed():
     return alone, inside
 
 
+def displacements(thigh, shank):
+    """Per frame: knee flexion change and each cluster's displacement over its bone (pins), the
+    data each trial's slopes are fitted to (as `skel.mocap.artefact.slopes_from_pins`)."""
+    from skel.mocap.artefact import displacement, lever_mm
+    from skel.mocap.kinematics import knee_angles
+    from skel.mocap.rigid import rigid_poses
+
+    ref = max(thigh.reference_frame(), shank.reference_frame())
+    K = {s.kind: rigid_poses(s.xyz, s.xyz[ref])[0] for s in (thigh, shank)}
+    centroids = {s.kind: np.nanmean(s.xyz[ref], axis=0) for s in (thigh, shank)}
+    lever = lever_mm(K["thigh"], K["shank"], ref, centroids)
+    flexion = knee_angles(thigh.T_world_anat, shank.T_world_anat, thigh.side).flexion
+    return flexion - flexion[ref], {s.kind: displacement(K[s.kind], s.T_world_anat, ref,
+                                                         centroids[s.kind], lever[s.kind],
+                                                         thigh.side) for s in (thigh, shank)}
+
+
+def plot(trials, models, path):
+    """The pins' cluster rotations against knee flexion change, per trial, with the slope the
+    left-out model predicts for it: where a population model could work, the lines follow the
+    points."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, axes = plt.subplots(2, 3, figsize=(13, 7), sharex=True)
+    colours = plt.rcParams["axes.prop_cycle"].by_key()["color"]
+    for i, (trial, thigh, shank) in enumerate(trials):
+        change, moved = displacements(thigh, shank)
+        x = np.linspace(np.nanmin(change), np.nanmax(change), 20)
+        for row, kind in enumerate(("thigh", "shank")):
+            for col in range(3):
+                ax = axes[row, col]
+                ax.plot(change, moved[kind][:, col], ".", ms=2, color=colours[i % 10],
+                        label=trial if row == col == 0 else None)
+                ax.plot(x, x * models[trial].slope[kind][col], "--", color=colours[i % 10])
+                ax.set_title(f"{kind}: rotation about {'xyz'[col]} (ISB)", fontsize=9)
+                ax.grid(alpha=0.3)
+    for ax in axes[1]:
+        ax.set_xlabel("knee flexion change since the reference (deg)")
+    for ax in axes[:, 0]:
+        ax.set_ylabel("cluster rotation over the bone (deg)")
+    fig.legend(loc="lower center", ncol=4, fontsize=8, markerscale=4)
+    fig.suptitle("Pins (points) and the leave-one-subject-out model (dashed) per trial")
+    fig.tight_layout(rect=(0, 0.08, 1, 0.96))
+    path.parent.mkdir(exist_ok=True)
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    print(f"wrote {path}\n")
+
+
 def main() -> None:
     trials = pairs()
     slopes = {trial: trial_slopes(thigh, shank) for trial, thigh, shank in trials}
     subject = {trial: thigh.subject for trial, thigh, _ in trials}
-    rows, knee = [], []
+    rows, knee, models = [], [], {}
     for trial, thigh, shank in trials:
         # Leave one subject out: none of this subject's trials teaches the model.
         train = [s for t, s in slopes.items() if subject[t] != subject[trial]]
-        model = learn(train, {"left_out": subject[trial]})
+        model = models[trial] = learn(train, {"left_out": subject[trial]})
         # Two diagnostics, not results: a model of the same subject learned on its other tasks
         # (where it has any), and the ceiling of this model form, fitted on the scored trial.
         extra = [("ceiling: model fitted on the scored trial", learn([slopes[trial]]))]
@@ -151,6 +205,8 @@ def main() -> None:
            "median and worst per-trial ratio to rigid (target thigh median <= 0.85, worst <= "
            "1.05; shank median <= 1, worst <= 1.1), knee RMS (deg) mean over trials", table,
            target=TARGET)
+
+    plot(trials, models, RESULTS / "mocap_model_artefact.png")
 
     alone, inside = speed()
     report("mocap_model_speed", "Artefact model on a synthetic gait trial of 1000 frames, thigh "
