@@ -81,7 +81,20 @@ def _correct(args) -> int:
     if args.method == "model" or (args.method == "global" and args.inner == "model"):
         options.update(artefact_model=args.artefact_model)
     result = correct(markers, segments, reference=args.reference, method=args.method,
-                     side=args.side, lab_axes=args.lab_axes, **options)
+                     side=args.side, lab_axes=args.lab_axes, fill_gap_s=args.fill_gaps,
+                     lowpass_hz=args.lowpass, **options)
+    if args.reference == "auto":
+        print(f"reference: frame {result.reference} (t = {markers.time[result.reference]:.3f} "
+              "s), the first where every segment's cluster is complete")
+    if result.filled:
+        import numpy as np
+
+        from .mocap.gaps import MISSING, RIGID, SPLINE
+
+        flags = np.stack(list(result.filled.values()))
+        print(f"gaps of at most {args.fill_gaps:g} s filled: {int((flags == RIGID).sum())} "
+              f"samples from the cluster's rigid body, {int((flags == SPLINE).sum())} by spline;"
+              f" {int((flags == MISSING).sum())} still missing (flags in the output)")
     for out in args.out:
         write_correction(out, result, overwrite=args.overwrite)
         print(f"wrote {out}: {len(result.time)} frames, segments {', '.join(result.poses)} "
@@ -405,9 +418,17 @@ def build_parser() -> argparse.ArgumentParser:
     corr.add_argument("markers", metavar="MARKERS", help="C3D or TRC trial")
     corr.add_argument("--segment", action="append", required=True, metavar="NAME=M1,M2,...",
                       help="a segment and its markers (at least 3); repeat per segment")
-    corr.add_argument("--reference", default="0", metavar="FRAME_OR_FILE",
-                      help="reference posture: a frame index of the trial (default 0) or a "
+    corr.add_argument("--reference", default="0", metavar="FRAME|auto|FILE",
+                      help="reference posture: a frame index of the trial (default 0), 'auto' "
+                           "(the first frame where every segment's cluster is complete) or a "
                            "static trial file whose mean posture is used")
+    corr.add_argument("--fill-gaps", type=float, default=None, metavar="SECONDS",
+                      help="fill gaps of at most this long before the correction: from the "
+                           "cluster's rigid body (the segment's other markers), else by cubic "
+                           "spline; every filled sample is flagged in the output")
+    corr.add_argument("--lowpass", type=float, default=None, metavar="HZ",
+                      help="low-pass the markers before the correction: zero-lag 4th-order "
+                           "Butterworth with this -3 dB cut-off (after any gap filling)")
     corr.add_argument("--method", default="rigid",
                       choices=["rigid", "pct", "pct-mass", "interval", "factor", "global",
                                "model"])

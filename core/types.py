@@ -543,6 +543,11 @@ class Correction:
     # What the joint model forced (method "global"): per segment, rotation (deg) and centroid
     # displacement (mm) away from its own best fit, keyed "<segment>_deg" / "<segment>_mm".
     forced: dict[str, np.ndarray] = field(default_factory=dict)
+    # How each marker's samples were obtained when gaps were filled (skel.mocap.gaps): per
+    # marker name, (N,) int8 flags, 0 observed, 1 rigid-body fill, 2 spline fill, -1 missing.
+    filled: dict[str, np.ndarray] = field(default_factory=dict)
+    # The reference frame used, when the trial gave one ("auto" names the frame it chose).
+    reference: int | None = None
 
 
 __all__ = ["Volume", "Mesh", "Markers", "Poses", "Tracks", "Shapes", "RIGID_TOLERANCE",

@@ -36,6 +36,11 @@ def write_poses(path, result: Correction, *, overwrite: bool = False) -> None:
         arrays.update({f"T_world_{n}": p.matrix for n, p in result.poses.items()})
         arrays.update({f"knee_{k}": v for k, v in result.knee.items()})
         arrays.update({f"forced_{k}": v for k, v in result.forced.items()})
+        if result.filled:
+            arrays["filled_markers"] = np.array(list(result.filled))
+            arrays["filled"] = np.stack(list(result.filled.values()), axis=1).astype(np.int8)
+        if result.reference is not None:
+            arrays["reference_frame"] = np.array(result.reference)
         write_arrays(path, arrays, overwrite=overwrite)
         return
     columns, header = [result.time], ["time_s"]
@@ -55,6 +60,9 @@ def write_poses(path, result: Correction, *, overwrite: bool = False) -> None:
     for key, value in result.forced.items():
         columns.append(np.asarray(value))
         header.append(f"forced_{key}")
+    for name, value in result.filled.items():
+        columns.append(np.asarray(value, dtype=float))
+        header.append(f"filled_{name}")
     with atomic_path(path, overwrite=overwrite) as tmp:
         np.savetxt(tmp, np.column_stack(columns), delimiter=",", header=",".join(header),
                    comments="", fmt="%.9g")
@@ -77,9 +85,15 @@ def read_poses(path) -> Correction:
             time = arrays["time"]
             poses = {k[len("T_world_"):]: _poses(time, v, k[len("T_world_"):])
                      for k, v in arrays.items() if k.startswith("T_world_")}
+            filled = {}
+            if "filled" in arrays and "filled_markers" in arrays:
+                filled = {str(n): arrays["filled"][:, j]
+                          for j, n in enumerate(arrays["filled_markers"])}
+            reference = int(arrays["reference_frame"]) if "reference_frame" in arrays else None
             return Correction(time, poses, str(arrays.get("method", "")),
                               {k[5:]: v for k, v in arrays.items() if k.startswith("knee_")},
-                              {k[7:]: v for k, v in arrays.items() if k.startswith("forced_")})
+                              {k[7:]: v for k, v in arrays.items() if k.startswith("forced_")},
+                              filled, reference)
         if not path.is_file():
             raise SkelError("no such file", source=path)
         with open(path, encoding="utf-8") as handle:
@@ -93,12 +107,14 @@ def read_poses(path) -> Correction:
                             f"{table.shape[1]}", source=path)
         column = dict(zip(header, table.T))
         time = column["time_s"]
-        poses, knee, forced = {}, {}, {}
+        poses, knee, forced, filled = {}, {}, {}, {}
         for key in header[1:]:
             if key.startswith("knee_"):
                 knee[key[5:]] = column[key]
             elif key.startswith("forced_"):
                 forced[key[7:]] = column[key]
+            elif key.startswith("filled_"):
+                filled[key[7:]] = column[key].astype(np.int8)
             elif key.endswith("_x_mm"):
                 name = key[:-len("_x_mm")]
                 xyz = np.stack([column[f"{name}_{c}"] for c in POSE_COLUMNS[:3]], axis=1)
@@ -109,7 +125,7 @@ def read_poses(path) -> Correction:
                     matrix[known] = make_transform(
                         rotation_from_quaternion(quat[known], scalar_first=True), xyz[known])
                 poses[name] = _poses(time, matrix, name)
-        return Correction(time, poses, "", knee, forced)
+        return Correction(time, poses, "", knee, forced, filled)
     except KeyError as exc:
         raise SkelError(f"column {exc.args[0]!r} is missing", source=path) from None
     except ValueError as exc:

@@ -116,9 +116,87 @@ def knee_from_reference(T_world_thigh, T_world_shank, ref: int, *, side: str,
             "internal_rotation_deg": angles.internal_rotation}
 
 
+def condition_markers(markers: Markers, segments: dict[str, list[str]], *, fill_gap_s=None,
+                      lowpass_hz=None) -> tuple[Markers, dict[str, np.ndarray]]:
+    """Each segment's gaps of at most ``fill_gap_s`` filled (from the cluster's rigid body, else by
+    spline; `skel.mocap.gaps.fill_gaps`), then every marker low-pass filtered at ``lowpass_hz``
+    (zero-lag Butterworth, `skel.mocap.gaps.lowpass`). Returns the markers and, when gaps were
+    filled, each segment marker's flags."""
+    from ..mocap.gaps import fill_gaps, lowpass
+
+    xyz = markers.xyz.copy()
+    flags = {}
+    rate = rate_of(markers)
+    if fill_gap_s is not None:
+        fill_gap_s = float(fill_gap_s)
+        if not (np.isfinite(fill_gap_s) and fill_gap_s > 0):
+            raise SkelError(f"expected a positive gap length in seconds, got {fill_gap_s}",
+                            field="--fill-gaps")
+        frames = max(1, int(round(fill_gap_s * rate)))
+        index = {name: k for k, name in enumerate(markers.names)}
+        for labels in segments.values():
+            cols = [index[label] for label in labels]
+            filled, seg_flags = fill_gaps(xyz[:, cols], max_gap_frames=frames)
+            xyz[:, cols] = filled
+            flags.update({label: seg_flags[:, j] for j, label in enumerate(labels)})
+    if lowpass_hz is not None:
+        try:
+            xyz, skipped = lowpass(xyz, rate_hz=rate, cutoff_hz=lowpass_hz)
+        except SkelError as exc:
+            raise SkelError(exc.reason, field="--lowpass") from None
+        if skipped:
+            warnings.warn(f"{skipped} samples lie in runs too short for the filter and are left "
+                          "unfiltered", stacklevel=2)
+    return Markers(markers.names, markers.time, xyz), flags
+
+
+def rate_of(markers: Markers) -> float:
+    """The trial's sampling rate (Hz) from its time stamps."""
+    step = np.diff(markers.time)
+    if len(step) == 0 or not np.all(step > 0):
+        raise SkelError("expected increasing time stamps to know the sampling rate",
+                        field="time")
+    return float(1.0 / np.median(step))
+
+
+def auto_reference(markers: Markers, segments: dict[str, list[str]]) -> int:
+    """The first frame where every segment's cluster is complete."""
+    complete = np.ones(len(markers.time), bool)
+    for labels in segments.values():
+        complete &= np.isfinite(markers.select(labels).xyz).all(axis=(1, 2))
+    if not complete.any():
+        worst = {name: int(np.isfinite(markers.select(labels).xyz).all(axis=(1, 2)).sum())
+                 for name, labels in segments.items()}
+        raise SkelError("no frame shows every marker of every segment (complete frames per "
+                        f"segment: {worst}); fill gaps (--fill-gaps) or give a static trial",
+                        field="--reference")
+    return int(np.argmax(complete))
+
+
 def correct(markers: Markers, segments: dict[str, list[str]], *, reference="0",
             method: str = "rigid", side: str = "right", lab_axes: str = "x,z,-y",
-            **options) -> Correction:
+            fill_gap_s=None, lowpass_hz=None, **options) -> Correction:
+    """Bone poses of every segment of ``markers`` by ``method`` (`_correct`), after filling gaps of
+    at most ``fill_gap_s`` seconds and low-pass filtering at ``lowpass_hz`` where asked
+    (`condition_markers`). ``reference="auto"`` takes the first frame where every segment's
+    cluster is complete (after filling); the result's ``reference`` names the frame used."""
+    flags = {}
+    if fill_gap_s is not None or lowpass_hz is not None:
+        markers, flags = condition_markers(markers, segments, fill_gap_s=fill_gap_s,
+                                           lowpass_hz=lowpass_hz)
+    if str(reference) == "auto":
+        reference = str(auto_reference(markers, segments))
+    result = _correct(markers, segments, reference=reference, method=method, side=side,
+                      lab_axes=lab_axes, **options)
+    result.filled = flags
+    if str(reference).lstrip("-").isdigit():
+        result.reference = int(reference) % len(markers.time)
+    return result
+
+
+def _correct(markers: Markers, segments: dict[str, list[str]], *, reference="0",
+             method: str = "rigid", side: str = "right", lab_axes: str = "x,z,-y",
+             **options) -> Correction:
     """Bone poses of every segment of ``markers`` by ``method`` (see skel.mocap.correct).
 
     When a thigh (femur) and a shank (tibia) are both given and the reference is a frame of the
