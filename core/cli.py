@@ -82,7 +82,7 @@ def _correct(args) -> int:
         options.update(artefact_model=args.artefact_model)
     result = correct(markers, segments, reference=args.reference, method=args.method,
                      side=args.side, lab_axes=args.lab_axes, fill_gap_s=args.fill_gaps,
-                     lowpass_hz=args.lowpass, **options)
+                     lowpass_hz=args.lowpass, angles=args.angles, **options)
     if args.reference == "auto":
         print(f"reference: frame {result.reference} (t = {markers.time[result.reference]:.3f} "
               "s), the first where every segment's cluster is complete")
@@ -456,6 +456,12 @@ def build_parser() -> argparse.ArgumentParser:
                       help="lab axes pointing anterior, up and to the subject's right in the "
                            "reference posture (default x,z,-y: X forward, Z up); knee angles "
                            "are measured from that posture")
+    corr.add_argument("--angles", action="append", default=None,
+                      metavar="JOINT=PROXIMAL,DISTAL[:left|right]",
+                      help="joint angles of two named segments (e.g. knee=thigh,shank or "
+                           "elbow=arm,forearm:left), Grood & Suntay's joint coordinate system "
+                           "with the proximal segment's z and the distal segment's y axes, "
+                           "measured from the reference posture; repeat per joint")
     corr.add_argument("--out", action="append", required=True, metavar="POSES.npz|.csv",
                       help="output file (.npz or .csv); repeat for both")
     corr.add_argument("--overwrite", action="store_true", help="replace existing outputs")

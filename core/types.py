@@ -548,6 +548,9 @@ class Correction:
     filled: dict[str, np.ndarray] = field(default_factory=dict)
     # The reference frame used, when the trial gave one ("auto" names the frame it chose).
     reference: int | None = None
+    # Joint angles of segment pairs the user named (`--angles NAME=PROXIMAL,DISTAL`): per joint,
+    # flexion, adduction and internal rotation (deg, Grood & Suntay's joint coordinate system).
+    joints: dict[str, dict[str, np.ndarray]] = field(default_factory=dict)
 
 
 __all__ = ["Volume", "Mesh", "Markers", "Poses", "Tracks", "Shapes", "RIGID_TOLERANCE",

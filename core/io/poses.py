@@ -41,6 +41,8 @@ def write_poses(path, result: Correction, *, overwrite: bool = False) -> None:
             arrays["filled"] = np.stack(list(result.filled.values()), axis=1).astype(np.int8)
         if result.reference is not None:
             arrays["reference_frame"] = np.array(result.reference)
+        for joint, values in result.joints.items():
+            arrays.update({f"joint_{joint}__{k}": v for k, v in values.items()})
         write_arrays(path, arrays, overwrite=overwrite)
         return
     columns, header = [result.time], ["time_s"]
@@ -60,6 +62,10 @@ def write_poses(path, result: Correction, *, overwrite: bool = False) -> None:
     for key, value in result.forced.items():
         columns.append(np.asarray(value))
         header.append(f"forced_{key}")
+    for joint, values in result.joints.items():
+        for key, value in values.items():
+            columns.append(np.asarray(value))
+            header.append(f"joint_{joint}__{key}")
     for name, value in result.filled.items():
         columns.append(np.asarray(value, dtype=float))
         header.append(f"filled_{name}")
@@ -90,10 +96,15 @@ def read_poses(path) -> Correction:
                 filled = {str(n): arrays["filled"][:, j]
                           for j, n in enumerate(arrays["filled_markers"])}
             reference = int(arrays["reference_frame"]) if "reference_frame" in arrays else None
+            joints = {}
+            for key, value in arrays.items():
+                if key.startswith("joint_") and "__" in key:
+                    joint, series = key[len("joint_"):].split("__", 1)
+                    joints.setdefault(joint, {})[series] = value
             return Correction(time, poses, str(arrays.get("method", "")),
                               {k[5:]: v for k, v in arrays.items() if k.startswith("knee_")},
                               {k[7:]: v for k, v in arrays.items() if k.startswith("forced_")},
-                              filled, reference)
+                              filled, reference, joints)
         if not path.is_file():
             raise SkelError("no such file", source=path)
         with open(path, encoding="utf-8") as handle:
@@ -107,7 +118,7 @@ def read_poses(path) -> Correction:
                             f"{table.shape[1]}", source=path)
         column = dict(zip(header, table.T))
         time = column["time_s"]
-        poses, knee, forced, filled = {}, {}, {}, {}
+        poses, knee, forced, filled, joints = {}, {}, {}, {}, {}
         for key in header[1:]:
             if key.startswith("knee_"):
                 knee[key[5:]] = column[key]
@@ -115,6 +126,9 @@ def read_poses(path) -> Correction:
                 forced[key[7:]] = column[key]
             elif key.startswith("filled_"):
                 filled[key[7:]] = column[key].astype(np.int8)
+            elif key.startswith("joint_") and "__" in key:
+                joint, series = key[len("joint_"):].split("__", 1)
+                joints.setdefault(joint, {})[series] = column[key]
             elif key.endswith("_x_mm"):
                 name = key[:-len("_x_mm")]
                 xyz = np.stack([column[f"{name}_{c}"] for c in POSE_COLUMNS[:3]], axis=1)
@@ -125,7 +139,7 @@ def read_poses(path) -> Correction:
                     matrix[known] = make_transform(
                         rotation_from_quaternion(quat[known], scalar_first=True), xyz[known])
                 poses[name] = _poses(time, matrix, name)
-        return Correction(time, poses, "", knee, forced, filled)
+        return Correction(time, poses, "", knee, forced, filled, None, joints)
     except KeyError as exc:
         raise SkelError(f"column {exc.args[0]!r} is missing", source=path) from None
     except ValueError as exc:

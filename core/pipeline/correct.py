@@ -173,9 +173,37 @@ def auto_reference(markers: Markers, segments: dict[str, list[str]]) -> int:
     return int(np.argmax(complete))
 
 
+def parse_angles(specs, segments, side: str = "right") -> dict[str, tuple[str, str, str]]:
+    """``["knee=thigh,shank", "left_knee=lthigh,lshank:left"]`` -> ``{"knee": ("thigh", "shank",
+    "right"), ...}``: a joint, its proximal and distal segments, and its side (``--side`` unless
+    given after a colon)."""
+    joints = {}
+    for spec in specs or ():
+        name, sep, rest = spec.partition("=")
+        pair, _, joint_side = rest.partition(":")
+        parts = [p.strip() for p in pair.split(",")]
+        joint_side = joint_side.strip() or side
+        if not sep or not name.strip() or len(parts) != 2 or not all(parts):
+            raise SkelError(f"expected JOINT=PROXIMAL,DISTAL[:left|right], got {spec!r}",
+                            field="--angles")
+        unknown = [p for p in parts if p not in segments]
+        if unknown:
+            raise SkelError(f"joint {name.strip()!r}: no segment named "
+                            f"{', '.join(map(repr, unknown))} (segments: {', '.join(segments)})",
+                            field="--angles")
+        if joint_side not in ("right", "left"):
+            raise SkelError(f"joint {name.strip()!r}: expected side left or right, got "
+                            f"{joint_side!r}", field="--angles")
+        if parts[0] == parts[1]:
+            raise SkelError(f"joint {name.strip()!r}: expected two different segments",
+                            field="--angles")
+        joints[name.strip()] = (parts[0], parts[1], joint_side)
+    return joints
+
+
 def correct(markers: Markers, segments: dict[str, list[str]], *, reference="0",
             method: str = "rigid", side: str = "right", lab_axes: str = "x,z,-y",
-            fill_gap_s=None, lowpass_hz=None, **options) -> Correction:
+            fill_gap_s=None, lowpass_hz=None, angles=None, **options) -> Correction:
     """Bone poses of every segment of ``markers`` by ``method`` (`_correct`), after filling gaps of
     at most ``fill_gap_s`` seconds and low-pass filtering at ``lowpass_hz`` where asked
     (`condition_markers`). ``reference="auto"`` takes the first frame where every segment's
@@ -191,6 +219,13 @@ def correct(markers: Markers, segments: dict[str, list[str]], *, reference="0",
     result.filled = flags
     if str(reference).lstrip("-").isdigit():
         result.reference = int(reference) % len(markers.time)
+    for joint, (proximal, distal, joint_side) in parse_angles(angles, segments, side).items():
+        if result.reference is None:
+            raise SkelError("joint angles are measured from the reference posture: give a frame "
+                            "of the trial as --reference", field="--angles")
+        result.joints[joint] = knee_from_reference(
+            result.poses[proximal].matrix, result.poses[distal].matrix, result.reference,
+            side=joint_side, lab_axes=lab_axes)
     return result
 
 
