@@ -68,10 +68,19 @@ def _info(args) -> int:
 
 
 def _correct(args) -> int:
-    from .pipeline.correct import check_segments, correct, parse_segments, write_correction
+    from .pipeline.correct import (
+        check_output,
+        check_segments,
+        correct,
+        parse_segments,
+        write_correction,
+    )
     from .pipeline.markers import load_markers
 
     segments = parse_segments(args.segment)
+    for out in args.out:
+        check_output(out)
+        _refuse_existing(Path(out), args.overwrite)       # before the work, not after it
     markers = load_markers(args.markers)
     check_segments(markers, segments, args.markers)
     options = {"form": args.form, "order": args.order, "basis": args.basis,
@@ -96,7 +105,8 @@ def _correct(args) -> int:
               f"samples from the cluster's rigid body, {int((flags == SPLINE).sum())} by spline;"
               f" {int((flags == MISSING).sum())} still missing (flags in the output)")
     for out in args.out:
-        write_correction(out, result, overwrite=args.overwrite)
+        write_correction(out, result, overwrite=args.overwrite, markers=markers,
+                         segments=segments, reference=args.reference, lab_axes=args.lab_axes)
         print(f"wrote {out}: {len(result.time)} frames, segments {', '.join(result.poses)} "
               f"({args.method})")
     return 0
@@ -462,8 +472,11 @@ def build_parser() -> argparse.ArgumentParser:
                            "elbow=arm,forearm:left), Grood & Suntay's joint coordinate system "
                            "with the proximal segment's z and the distal segment's y axes, "
                            "measured from the reference posture; repeat per joint")
-    corr.add_argument("--out", action="append", required=True, metavar="POSES.npz|.csv",
-                      help="output file (.npz or .csv); repeat for both")
+    corr.add_argument("--out", action="append", required=True,
+                      metavar="POSES.npz|.csv|ANGLES.mot|MARKERS.trc",
+                      help="output file by suffix: poses (.npz, .csv), the angles for OpenSim "
+                           "(.mot, degrees) or the bone-embedded virtual markers for OpenSim "
+                           "(.trc, OpenSim's axes, mm); repeat for several")
     corr.add_argument("--overwrite", action="store_true", help="replace existing outputs")
     corr.set_defaults(func=_correct)
 

@@ -9,7 +9,7 @@ import warnings
 import numpy as np
 
 from ..errors import SkelError
-from ..io.poses import write_poses as write_correction  # noqa: F401 (re-exported: `skel correct`)
+from ..io.poses import write_poses
 from ..mocap.correct import bone_poses
 from ..types import Correction, Markers, Poses
 from .markers import load_markers
@@ -171,6 +171,80 @@ def auto_reference(markers: Markers, segments: dict[str, list[str]]) -> int:
                         f"segment: {worst}); fill gaps (--fill-gaps) or give a static trial",
                         field="--reference")
     return int(np.argmax(complete))
+
+
+OUTPUT_SUFFIXES = (".npz", ".csv", ".mot", ".trc")
+
+
+def check_output(path) -> None:
+    """Refuse an output suffix `write_correction` cannot write, before any work."""
+    from pathlib import Path
+
+    if Path(path).suffix.lower() not in OUTPUT_SUFFIXES:
+        raise SkelError(f"unsupported suffix {Path(path).suffix or '(none)'!r}, expected one of "
+                        f"{', '.join(OUTPUT_SUFFIXES)}", source=path, field="--out")
+
+
+def angle_columns(result: Correction) -> dict[str, np.ndarray]:
+    """Every angle series of ``result`` (deg) under a .mot column label: ``knee_flexion``,
+    ``<joint>_adduction``, ..."""
+    columns = {}
+    for prefix, values in [("knee", result.knee)] + list(result.joints.items()):
+        for key, value in values.items():
+            if key.endswith("_deg"):
+                label = key[:-len("_deg")].replace("internal_rotation", "rotation")
+                columns[f"{prefix}_{label}"] = np.asarray(value)
+    return columns
+
+
+def virtual_markers(markers: Markers, segments: dict[str, list[str]], result: Correction,
+                    reference) -> Markers:
+    """Bone-embedded virtual markers: each segment's reference posture carried by its bone poses
+    (what the correction says the markers would be without skin motion)."""
+    from ..geometry import invert_transform
+    from ..mocap.cluster import principal_frame
+    from ..mocap.rigid import REFERENCE_EQUAL_TOL
+
+    if str(reference) == "auto":
+        reference = result.reference
+    names, tracks = [], []
+    for name, labels in segments.items():
+        posture = np.asarray(reference_markers(markers, reference, labels), dtype=float)
+        if posture.ndim == 0:
+            posture = markers.select(labels).xyz[int(posture)]
+        # The bone frame is the cluster's principal frame in the reference posture.
+        T_ref = principal_frame(posture, equal_tol=REFERENCE_EQUAL_TOL).T_world_cluster()[0]
+        local = posture @ invert_transform(T_ref)[:3, :3].T + invert_transform(T_ref)[:3, 3]
+        T = result.poses[name].matrix
+        tracks.append(np.einsum("nij,mj->nmi", T[:, :3, :3], local) + T[:, None, :3, 3])
+        names += labels
+    return Markers(tuple(names), markers.time, np.concatenate(tracks, axis=1))
+
+
+def write_correction(path, result: Correction, *, overwrite: bool = False, markers=None,
+                     segments=None, reference=None, lab_axes: str = "x,z,-y") -> None:
+    """POSES.npz / .csv (`skel.io.poses`), or for OpenSim the angles as .mot and the
+    bone-embedded virtual markers as .trc in OpenSim's axes (`skel.io.opensim`; .trc needs the
+    ``markers``, ``segments`` and ``reference`` of the correction)."""
+    from pathlib import Path
+
+    from ..io.opensim import write_mot, write_opensim_trc
+
+    check_output(path)
+    suffix = Path(path).suffix.lower()
+    if suffix in (".npz", ".csv"):
+        write_poses(path, result, overwrite=overwrite)
+    elif suffix == ".mot":
+        columns = angle_columns(result)
+        if not columns:
+            raise SkelError("no angles to write: name a thigh and a shank, or joints with "
+                            "--angles", source=path, field="--out")
+        write_mot(path, result.time, columns, name=Path(path).stem, overwrite=overwrite)
+    else:
+        if markers is None or segments is None:
+            raise SkelError("a .trc output needs the trial's markers and segments", source=path)
+        write_opensim_trc(path, virtual_markers(markers, segments, result, reference),
+                          lab_axes=lab_axes, overwrite=overwrite)
 
 
 def parse_angles(specs, segments, side: str = "right") -> dict[str, tuple[str, str, str]]:
