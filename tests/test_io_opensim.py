@@ -20,6 +20,7 @@ from skel.errors import SkelError
 from skel.io import write_markers
 from skel.io.opensim import to_opensim_axes, write_mot
 from skel.io.poses import read_poses
+from skel.mocap.kinematics import axes_matrix
 from skel.types import Markers
 
 
@@ -82,7 +83,7 @@ def test_mot_and_trc_for_opensim_read_back_by_its_rules(trial, tmp_path):
     truth[10:14, 3] = hinge_trial(n=80)[0][10:14, 3]
     expected = np.stack([truth[..., 0], truth[..., 2], -truth[..., 1]], axis=-1)
     np.testing.assert_allclose(virtual, expected, atol=1e-6)
-    np.testing.assert_allclose(to_opensim_axes(truth), expected)
+    np.testing.assert_allclose(to_opensim_axes(truth, axes_matrix("x,z,-y")), expected)
 
 
 def test_outputs_are_checked_before_the_work(trial, tmp_path, capsys):

@@ -7,7 +7,7 @@ tab-separated row of column labels starting with ``time``, and N rows of numbers
 degrees, time in seconds.
 
 **Axes.** OpenSim's ground frame has X forward, Y up and Z to the right. These are ISB's anterior,
-proximal and right, so lab coordinates are turned by the lab's axes (``lab_axes``, as for the knee
+proximal and right, so lab coordinates are turned by the lab's axes (``--lab-axes``, as for the knee
 angles). TRC files keep mm in their ``Units`` field, which OpenSim reads and converts.
 """
 
@@ -48,21 +48,26 @@ def write_mot(path, time, columns: dict[str, np.ndarray], *, name: str = "skel",
             f.write("".join(row % tuple(r) + "\n" for r in data.tolist()))
 
 
-def to_opensim_axes(xyz: np.ndarray, lab_axes: str = "x,z,-y") -> np.ndarray:
-    """Lab coordinates (..., 3) -> OpenSim's (X forward, Y up, Z right), same units."""
-    from ..mocap.kinematics import axes_matrix
+def to_opensim_axes(xyz: np.ndarray, lab_axes_matrix: np.ndarray) -> np.ndarray:
+    """Lab coordinates (..., 3) -> OpenSim's (X forward, Y up, Z right), same units.
 
-    # axes_matrix's columns are the lab's anterior, up and right axes in lab coordinates.
-    return np.asarray(xyz, dtype=float) @ axes_matrix(lab_axes)
+    ``lab_axes_matrix`` (3, 3): its columns are the lab's forward, up and right directions in lab
+    coordinates (`skel.mocap.kinematics.axes_matrix` of ``--lab-axes``).
+    """
+    M = np.asarray(lab_axes_matrix, dtype=float)
+    if M.shape != (3, 3) or not np.allclose(M.T @ M, np.eye(3)) or np.linalg.det(M) < 0:
+        raise SkelError("expected a rotation (3, 3) of the lab's axes", field="lab_axes")
+    return np.asarray(xyz, dtype=float) @ M
 
 
-def write_opensim_trc(path, markers: Markers, *, lab_axes: str = "x,z,-y",
+def write_opensim_trc(path, markers: Markers, lab_axes_matrix: np.ndarray, *,
                       overwrite: bool = False) -> None:
-    """Markers in OpenSim's axes as TRC (mm)."""
+    """Markers in OpenSim's axes (`to_opensim_axes`) as TRC in mm."""
     from .trc import write_trc
 
     write_trc(Path(path), Markers(markers.names, markers.time,
-                                  to_opensim_axes(markers.xyz, lab_axes)), overwrite=overwrite)
+                                  to_opensim_axes(markers.xyz, lab_axes_matrix)),
+              overwrite=overwrite)
 
 
 __all__ = ["to_opensim_axes", "write_mot", "write_opensim_trc"]

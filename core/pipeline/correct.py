@@ -243,8 +243,10 @@ def write_correction(path, result: Correction, *, overwrite: bool = False, marke
     else:
         if markers is None or segments is None:
             raise SkelError("a .trc output needs the trial's markers and segments", source=path)
+        from ..mocap.kinematics import axes_matrix
+
         write_opensim_trc(path, virtual_markers(markers, segments, result, reference),
-                          lab_axes=lab_axes, overwrite=overwrite)
+                          axes_matrix(lab_axes), overwrite=overwrite)
 
 
 def parse_angles(specs, segments, side: str = "right") -> dict[str, tuple[str, str, str]]:
