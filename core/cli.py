@@ -8,6 +8,7 @@ previous output as it was and no temporary file.
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
 import os
 import signal
@@ -25,6 +26,10 @@ def _refuse_existing(path: Path, overwrite: bool) -> None:
         raise SkelError("exists already; pass --overwrite to replace it", source=path)
 
 
+# Set by `main` for --quiet: progress bars stay off.
+_QUIET = False
+
+
 class _Bar:
     """A tqdm bar on stderr for a progress callback ``(*step, done, total)``; ``describe(*step)``
     names the step. A new total starts a new bar; leaving the ``with`` block ends its line, so
@@ -40,7 +45,9 @@ class _Bar:
         what = self.describe(*step)
         if self.bar is None or self.bar.total != total:
             self.close()
-            self.bar = self.tqdm(total=total, desc=what, file=sys.stderr, dynamic_ncols=True)
+            # disable=None: no bar when stderr is not a terminal (a log, a pipe, a batch job).
+            self.bar = self.tqdm(total=total, desc=what, file=sys.stderr, dynamic_ncols=True,
+                                 disable=True if _QUIET else None)
         self.bar.set_description_str(what, refresh=False)
         self.bar.update(done - self.bar.n)
         if done >= total:
@@ -705,6 +712,11 @@ def build_parser() -> argparse.ArgumentParser:
         # core names its inputs as Python parameters ("reference"); say them as options here
         sub.set_defaults(options={action.dest: action.option_strings[0]
                                   for action in sub._actions if action.option_strings})
+    # Every command: --quiet keeps stdout and warnings silent (errors still go to stderr).
+    for sub in commands.choices.values():
+        if not any("--quiet" in a.option_strings for a in sub._actions):
+            sub.add_argument("--quiet", action="store_true",
+                             help="print nothing but errors (no summary, warnings or progress)")
     return parser
 
 
@@ -738,7 +750,14 @@ def main(argv=None) -> int:
         warnings.formatwarning = _one_line_warning
     if threading.current_thread() is threading.main_thread():
         signal.signal(signal.SIGTERM, _on_sigterm)
+    global _QUIET
+    _QUIET = bool(getattr(args, "quiet", False))
     try:
+        if _QUIET:
+            with open(os.devnull, "w") as devnull, warnings.catch_warnings(), \
+                    contextlib.redirect_stdout(devnull):
+                warnings.simplefilter("ignore")
+                return args.func(args)
         return args.func(args)
     except _Terminated:
         print("skel: terminated", file=sys.stderr)
