@@ -96,6 +96,29 @@ def knee_errors(T_thigh, T_shank, thigh, shank, ref):
     return row
 
 
+def score(trial, thigh, shank, ref, results):
+    """Rows of each method's thigh and shank errors (mean over frames of `motion_errors`) and
+    its knee errors, from ``results`` {label: (T_thigh, T_shank, seconds, note)}."""
+    rows, knee = [], []
+    for name, (T_thigh, T_shank, seconds, note) in results.items():
+        row = {"trial": trial, "method": name}
+        for kind, T, seg in (("thigh", T_thigh, thigh), ("shank", T_shank, shank)):
+            if T is None:
+                row[f"{kind}_orient_deg"] = row[f"{kind}_origin_mm"] = float("nan")
+                continue
+            angle, origin = motion_errors(T, seg.T_world_anat, ref)
+            ok = np.isfinite(angle)
+            row[f"{kind}_orient_deg"] = float(angle[ok].mean())
+            row[f"{kind}_origin_mm"] = float(origin[ok].mean())
+        row["s_per_1000"] = 1000 * seconds / len(thigh.xyz)
+        row["note"] = note
+        rows.append(row)
+        if T_thigh is not None:
+            knee.append({"trial": trial, "method": name,
+                         **knee_errors(T_thigh, T_shank, thigh, shank, ref)})
+    return rows, knee
+
+
 def synthetic_speed():
     """Seconds of the default global fit for a 1000-frame two-segment gait trial."""
     from skel.synth.markers import gait
@@ -110,22 +133,9 @@ def main() -> None:
     rows, knee = [], []
     for trial, thigh, shank in pairs():
         ref, results = run_methods(thigh, shank, quick)
-        for name, (T_thigh, T_shank, seconds, note) in results.items():
-            row = {"trial": trial, "method": name}
-            for kind, T, seg in (("thigh", T_thigh, thigh), ("shank", T_shank, shank)):
-                if T is None:
-                    row[f"{kind}_orient_deg"] = row[f"{kind}_origin_mm"] = float("nan")
-                    continue
-                angle, origin = motion_errors(T, seg.T_world_anat, ref)
-                ok = np.isfinite(angle)
-                row[f"{kind}_orient_deg"] = float(angle[ok].mean())
-                row[f"{kind}_origin_mm"] = float(origin[ok].mean())
-            row["s_per_1000"] = 1000 * seconds / len(thigh.xyz)
-            row["note"] = note
-            rows.append(row)
-            if T_thigh is not None:
-                knee.append({"trial": trial, "method": name,
-                             **knee_errors(T_thigh, T_shank, thigh, shank, ref)})
+        trial_rows, trial_knee = score(trial, thigh, shank, ref, results)
+        rows += trial_rows
+        knee += trial_knee
     report("mocap_global_trials", "Global fit on STA bone pins: per trial", rows)
 
     names = list(dict.fromkeys(r["method"] for r in rows))

@@ -25,8 +25,7 @@ import time
 
 import numpy as np
 import sta
-from bench_mocap_global import knee_errors, pairs
-from bench_mocap_sta import motion_errors
+from bench_mocap_global import pairs, score
 from common import RESULTS, best_of, report
 
 from skel.errors import SkelError
@@ -95,19 +94,13 @@ def speed():
 
 def displacements(thigh, shank):
     """Per frame: knee flexion change and each cluster's displacement over its bone (pins), the
-    data each trial's slopes are fitted to (as `skel.mocap.artefact.slopes_from_pins`)."""
-    from skel.mocap.artefact import displacement, lever_mm
-    from skel.mocap.kinematics import knee_angles
-    from skel.mocap.rigid import rigid_poses
+    data each trial's slopes are fitted to."""
+    from skel.mocap.artefact import pin_displacements
 
     ref = max(thigh.reference_frame(), shank.reference_frame())
-    K = {s.kind: rigid_poses(s.xyz, s.xyz[ref])[0] for s in (thigh, shank)}
-    centroids = {s.kind: np.nanmean(s.xyz[ref], axis=0) for s in (thigh, shank)}
-    lever = lever_mm(K["thigh"], K["shank"], ref, centroids)
-    flexion = knee_angles(thigh.T_world_anat, shank.T_world_anat, thigh.side).flexion
-    return flexion - flexion[ref], {s.kind: displacement(K[s.kind], s.T_world_anat, ref,
-                                                         centroids[s.kind], lever[s.kind],
-                                                         thigh.side) for s in (thigh, shank)}
+    change, moved, _ = pin_displacements(thigh.xyz, shank.xyz, thigh.T_world_anat,
+                                         shank.T_world_anat, ref=ref, side=thigh.side)
+    return change, moved
 
 
 def plot(trials, models, path):
@@ -161,26 +154,14 @@ def main() -> None:
         if same:
             extra.append(("model, same subject's other tasks", learn(same)))
         ref, results = run(trial, thigh, shank, model, extra)
-        for name, (T_thigh, T_shank, seconds, note) in results.items():
-            row = {"trial": trial, "method": name}
-            for kind, T, seg in (("thigh", T_thigh, thigh), ("shank", T_shank, shank)):
-                if T is None:
-                    row[f"{kind}_deg"] = row[f"{kind}_mm"] = float("nan")
-                    continue
-                angle, origin = motion_errors(T, seg.T_world_anat, ref)
-                ok = np.isfinite(angle)
-                row[f"{kind}_deg"] = float(angle[ok].mean())
-                row[f"{kind}_mm"] = float(origin[ok].mean())
-            row["s_per_1000"] = 1000 * seconds / len(thigh.xyz)
-            row["note"] = note
-            rows.append(row)
-            if T_thigh is not None:
-                knee.append({"trial": trial, "method": name,
-                             **knee_errors(T_thigh, T_shank, thigh, shank, ref)})
+        trial_rows, trial_knee = score(trial, thigh, shank, ref, results)
+        rows += trial_rows
+        knee += trial_knee
     rigid = {r["trial"]: r for r in rows if r["method"] == "rigid"}
     for r in rows:
         for kind in ("thigh", "shank"):
-            r[f"{kind}_ratio"] = r[f"{kind}_deg"] / rigid[r["trial"]][f"{kind}_deg"]
+            key = f"{kind}_orient_deg"
+            r[f"{kind}_ratio"] = r[key] / rigid[r["trial"]][key]
     report("mocap_model_trials", "Artefact model on STA bone pins, leave one subject out: per "
            "trial (orientation deg, origin mm, ratio = orientation / rigid's)", rows)
 
@@ -192,10 +173,12 @@ def main() -> None:
         entry = {"method": name, "trials": len(group)}
         for kind in ("thigh", "shank"):
             ratio = np.array([r[f"{kind}_ratio"] for r in group])
-            entry[f"{kind}_deg_median"] = float(np.nanmedian([r[f"{kind}_deg"] for r in group]))
+            entry[f"{kind}_deg_median"] = float(np.nanmedian([r[f"{kind}_orient_deg"]
+                                                              for r in group]))
             entry[f"{kind}_ratio_median"] = float(np.nanmedian(ratio))
             entry[f"{kind}_ratio_worst"] = float(np.nanmax(ratio))
-            entry[f"{kind}_mm_median"] = float(np.nanmedian([r[f"{kind}_mm"] for r in group]))
+            entry[f"{kind}_mm_median"] = float(np.nanmedian([r[f"{kind}_origin_mm"]
+                                                             for r in group]))
         k = [r for r in knee if r["method"] == name]
         for key in ("flexion_rms", "adduction_rms", "rotation_rms"):
             entry[f"knee_{key}"] = float(np.mean([r[key] for r in k])) if k else float("nan")

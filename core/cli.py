@@ -78,6 +78,7 @@ def _correct(args) -> int:
     from .pipeline.correct import (
         check_output,
         check_segments,
+        condition_markers,
         correct,
         parse_segments,
         write_correction,
@@ -90,6 +91,11 @@ def _correct(args) -> int:
         _refuse_existing(Path(out), args.overwrite)       # before the work, not after it
     markers = load_markers(args.markers)
     check_segments(markers, segments, args.markers)
+    flags = {}
+    if args.fill_gaps is not None or args.lowpass is not None:
+        # Here rather than inside `correct`: the .trc output carries these markers' posture.
+        markers, flags = condition_markers(markers, segments, fill_gap_s=args.fill_gaps,
+                                           lowpass_hz=args.lowpass)
     options = {"form": args.form, "order": args.order, "basis": args.basis,
                "period_s": args.period}
     if args.method == "global":
@@ -97,8 +103,8 @@ def _correct(args) -> int:
     if args.method == "model" or (args.method == "global" and args.inner == "model"):
         options.update(artefact_model=args.artefact_model)
     result = correct(markers, segments, reference=args.reference, method=args.method,
-                     side=args.side, lab_axes=args.lab_axes, fill_gap_s=args.fill_gaps,
-                     lowpass_hz=args.lowpass, angles=args.angles, **options)
+                     side=args.side, lab_axes=args.lab_axes, angles=args.angles, **options)
+    result.filled = flags
     if args.reference == "auto":
         print(f"reference: frame {result.reference} (t = {markers.time[result.reference]:.3f} "
               "s), the first where every segment's cluster is complete")

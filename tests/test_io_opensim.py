@@ -96,3 +96,20 @@ def test_outputs_are_checked_before_the_work(trial, tmp_path, capsys):
     assert not (tmp_path / "a.mot").exists()
     with pytest.raises(SkelError, match="spaces"):
         write_mot(tmp_path / "b.mot", np.zeros(2), {"knee flexion": np.zeros(2)})
+
+
+def test_trc_after_filling_carries_the_filled_reference_posture(trial, tmp_path):
+    """With --fill-gaps and --reference auto the reference frame may hold a marker the raw file
+    lost: the virtual markers start from the filled posture, so they are complete there."""
+    path, names, xyz = trial
+    raw = xyz.copy()
+    raw[:3, :2] = np.nan                # no complete raw frame before 3; filled, frame 0 is
+    write_markers(path, Markers(names, np.arange(80) / 100.0, raw), overwrite=True)
+    out = tmp_path / "m.trc"
+    assert main(["correct", str(path), "--segment", "thigh=" + ",".join(names[:8]),
+                 "--reference", "auto", "--fill-gaps", "0.05", "--out", str(out)]) == 0
+    _, _, _, virtual = read_trc_by_the_rules(out)
+    assert np.isfinite(virtual).all()
+    truth = hinge_trial(n=80)[0]         # the rigid thigh cluster, with nothing lost
+    expected = np.stack([truth[..., 0], truth[..., 2], -truth[..., 1]], axis=-1)
+    np.testing.assert_allclose(virtual, expected, atol=1e-6)

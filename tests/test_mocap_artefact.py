@@ -163,9 +163,12 @@ def test_inside_the_global_fit_an_exact_model_holds_and_the_sparsity_is_stated()
                "R_world_anat_shank": T_shank[0, :3, :3]}
     fit = global_poses(xyz_t, xyz_s, reference_thigh=0, reference_shank=0, inner="model",
                        **options)
-    # The exact hinge and the model agree, so the knee model has nothing to move.
+    # The exact hinge and the model agree, so the knee model has nothing to move: the error is
+    # the model's own, bounded by its iteration tolerance (as without the knee model).
     angle, mm = motion_error(fit.T_world_thigh, T_thigh)
-    assert angle < 0.01 and mm < 0.05
+    assert angle < 2 * FLEXION_TOL_DEG * np.linalg.norm(ROT_PER_DEG)
+    assert mm < 2 * FLEXION_TOL_DEG * (np.linalg.norm(SLIDE_PER_DEG)
+                                       + 500 * np.radians(np.linalg.norm(ROT_PER_DEG)))
     # The prior's rows depend on each segment's own unknowns only.
     few = np.linspace(0, 119, 5).astype(int)      # five frames that span the flexion
     own = model_poses(xyz_t[few], xyz_s[few], reference_thigh=0, reference_shank=0, **options)

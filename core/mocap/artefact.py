@@ -39,8 +39,6 @@ poses, iterated with the poses until they agree) and the anatomical axes in the 
 from __future__ import annotations
 
 import json
-import os
-import tempfile
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -208,14 +206,10 @@ class ArtefactModel:
                 "provenance": self.provenance}
 
     def save(self, path, *, overwrite: bool = False) -> None:
-        path = Path(path)
-        if path.exists() and not overwrite:
-            raise SkelError("the file exists; pass overwrite=True to replace it", source=path)
-        fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
-        with os.fdopen(fd, "w") as out:
-            json.dump(self.to_json(), out, indent=1)
-            out.write("\n")
-        os.replace(tmp, path)
+        from ..io.atomic import atomic_path
+
+        with atomic_path(Path(path), overwrite=overwrite) as tmp:
+            Path(tmp).write_text(json.dumps(self.to_json(), indent=1) + "\n")
 
 
 def load_model(path=DEFAULT_MODEL) -> ArtefactModel:
@@ -281,10 +275,11 @@ def learn(trials: list[dict[str, TrialSlopes]], provenance: dict | None = None) 
     return ArtefactModel(slope, slope_sd, residual, info)
 
 
-def slopes_from_pins(xyz_thigh, xyz_shank, T_world_thigh_anat, T_world_shank_anat, *, ref: int,
-                     side: str, trial: str = "", subject: str = "") -> dict[str, TrialSlopes]:
-    """One pin trial's slopes: rigid fits of both clusters, displacements against the pins, knee
-    flexion change from the pins (Grood & Suntay)."""
+def pin_displacements(xyz_thigh, xyz_shank, T_world_thigh_anat, T_world_shank_anat, *,
+                      ref: int, side: str):
+    """What a pin trial's slopes are fitted to: the knee flexion change since ``ref`` (N,) from
+    the pins (Grood & Suntay), each cluster's displacement over its bone (`displacement`, (N, 6))
+    and the levers (mm)."""
     from .kinematics import knee_angles
     from .rigid import rigid_poses
 
@@ -295,11 +290,18 @@ def slopes_from_pins(xyz_thigh, xyz_shank, T_world_thigh_anat, T_world_shank_ana
         centroids[kind] = np.nanmean(xyz[ref], axis=0)
     lever = lever_mm(K["thigh"], K["shank"], ref, centroids)
     flexion = knee_angles(T_world_thigh_anat, T_world_shank_anat, side).flexion
-    change = flexion - flexion[ref]
-    return {kind: fit_slopes(displacement(K[kind], T_anat, ref, centroids[kind], lever[kind],
-                                          side), change,
-                             trial=trial, subject=subject, segment=kind, lever=lever[kind])
-            for kind, T_anat in (("thigh", T_world_thigh_anat), ("shank", T_world_shank_anat))}
+    moved = {kind: displacement(K[kind], T_anat, ref, centroids[kind], lever[kind], side)
+             for kind, T_anat in (("thigh", T_world_thigh_anat), ("shank", T_world_shank_anat))}
+    return flexion - flexion[ref], moved, lever
+
+
+def slopes_from_pins(xyz_thigh, xyz_shank, T_world_thigh_anat, T_world_shank_anat, *, ref: int,
+                     side: str, trial: str = "", subject: str = "") -> dict[str, TrialSlopes]:
+    """One pin trial's slopes (`fit_slopes`) of its `pin_displacements`."""
+    change, moved, lever = pin_displacements(xyz_thigh, xyz_shank, T_world_thigh_anat,
+                                             T_world_shank_anat, ref=ref, side=side)
+    return {kind: fit_slopes(moved[kind], change, trial=trial, subject=subject, segment=kind,
+                             lever=lever[kind]) for kind in SEGMENTS}
 
 
 def trial_slopes(thigh, shank) -> dict[str, TrialSlopes]:
@@ -437,4 +439,4 @@ def model_poses(xyz_thigh, xyz_shank, *, reference_thigh, reference_shank, ref: 
 
 __all__ = ["DEFAULT_MODEL", "DOFS", "SEGMENTS", "ArtefactModel", "ModelFit", "TrialSlopes",
            "displacement", "fit_slopes", "learn", "learn_from_pins", "lever_mm", "load_model",
-           "model_poses", "slopes_from_pins", "trial_slopes"]
+           "model_poses", "pin_displacements", "slopes_from_pins", "trial_slopes"]

@@ -261,8 +261,9 @@ def global_poses(xyz_thigh, xyz_shank, *, reference_thigh, reference_shank, inne
                         virtual=inner != "rigid")
         if model_fit is not None:
             # The model's pose already holds what the markers say (the rigid fit); its prior
-            # replaces the marker term and the stated twist prior.
-            part["w"] = np.zeros_like(part["w"])
+            # replaces the marker term (no marker residuals; the centroid g stays the centre of
+            # the correction) and the stated twist prior.
+            part.update(L=part["L"][:0], G=part["G"][:, :0], w=part["w"][:, :0])
             sd = model_fit.predicted_sd[kind][known]
             part["prior_sd"] = np.concatenate([np.radians(sd[:, :3]), sd[:, 3:]], axis=1)
             part["prior_axes"] = model_fit.R_world_anat[kind][known]

@@ -203,15 +203,15 @@ def virtual_markers(markers: Markers, segments: dict[str, list[str]], result: Co
     (what the correction says the markers would be without skin motion)."""
     from ..geometry import invert_transform
     from ..mocap.cluster import principal_frame
+    from ..mocap.correct import reference_posture
     from ..mocap.rigid import REFERENCE_EQUAL_TOL
 
     if str(reference) == "auto":
         reference = result.reference
     names, tracks = [], []
     for name, labels in segments.items():
-        posture = np.asarray(reference_markers(markers, reference, labels), dtype=float)
-        if posture.ndim == 0:
-            posture = markers.select(labels).xyz[int(posture)]
+        posture = reference_posture(markers.select(labels).xyz,
+                                    reference_markers(markers, reference, labels))
         # The bone frame is the cluster's principal frame in the reference posture.
         T_ref = principal_frame(posture, equal_tol=REFERENCE_EQUAL_TOL).T_world_cluster()[0]
         local = posture @ invert_transform(T_ref)[:3, :3].T + invert_transform(T_ref)[:3, 3]
