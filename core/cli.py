@@ -1,8 +1,12 @@
 """The `skel` command: thin, every subcommand calls skel.pipeline.
 
-Exit codes: 0 success, 2 bad input or usage (one line on stderr; the traceback only with
+Exit codes: 0 success, 1 some jobs of `skel batch` failed, 2 bad input or usage (one line on stderr; the traceback only with
 --debug), 130 interrupted (SIGINT), 143 terminated (SIGTERM); an interrupted write leaves the
 previous output as it was and no temporary file.
+
+With --json every command prints one JSON object on stdout instead of its text: ``command``,
+``ok``, ``exit_code``, ``warnings`` and what the command made (``outputs`` and its figures); on
+bad input ``error``, ``source`` and ``field``. Commands put their figures in ``args.report``.
 """
 
 from __future__ import annotations
@@ -68,9 +72,11 @@ class _Bar:
 def _info(args) -> int:
     from .pipeline.info import describe, format_description
 
+    files = []
     for path in args.files:
-        info = describe(path)
-        print(json.dumps(info, indent=2) if args.json else format_description(info))
+        files.append(describe(path))
+        print(format_description(files[-1]))
+    args.report.update(files=files)
     return 0
 
 
@@ -122,6 +128,20 @@ def _correct(args) -> int:
                          segments=segments, reference=args.reference, lab_axes=args.lab_axes)
         print(f"wrote {out}: {len(result.time)} frames, segments {', '.join(result.poses)} "
               f"({args.method})")
+    import numpy as np
+
+    args.report.update(
+        outputs=[str(out) for out in args.out], frames=len(result.time), method=args.method,
+        reference_frame=int(result.reference),
+        frames_without_pose={seg: int(np.isnan(T.matrix[:, 0, 0]).sum())
+                             for seg, T in result.poses.items()})
+    if result.filled:
+        from .mocap.gaps import MISSING, RIGID, SPLINE
+
+        flags = np.stack(list(result.filled.values()))
+        args.report.update(filled_rigid=int((flags == RIGID).sum()),
+                           filled_spline=int((flags == SPLINE).sum()),
+                           still_missing=int((flags == MISSING).sum()))
     return 0
 
 
@@ -146,6 +166,10 @@ def _learn_artefact(args) -> int:
         slopes = ", ".join(f"{name} {100 * b:+.3g} +- {100 * sd:.2g}" for name, b, sd in
                            zip(DOFS, model.slope[seg], model.slope_sd[seg]))
         print(f"  {seg} per 100 deg of flexion: {slopes}")
+    args.report.update(outputs=[str(out)], trials=len(model.provenance["trials"]),
+                       subjects=len(model.provenance["subjects"]),
+                       slope_per_100_deg={seg: dict(zip(DOFS, (100 * v).tolist()))
+                                          for seg, v in model.slope.items()})
     return 0
 
 
@@ -171,14 +195,22 @@ def _chain(args) -> int:
             else ""
         print(f"{seg} ({found['bone']}): {pairs}; registration RMS {found['rms_mm']:.2f} mm"
               f"{left}\n  frame: {found['frame']}")
-    for method, knee in study.knee.items():
-        import numpy as np
+    import numpy as np
 
+    flexion_range = {}
+    for method, knee in study.knee.items():
         flexion = knee["flexion_deg"]
         seen = np.isfinite(flexion)
+        flexion_range[method] = [float(np.min(flexion[seen])), float(np.max(flexion[seen]))] \
+            if seen.any() else None
         span = f"{np.min(flexion[seen]):.1f} to {np.max(flexion[seen]):.1f} deg" if seen.any() \
             else "no frame"
         print(f"{method}: knee flexion {span}")
+    args.report.update(outputs=[str(args.out)], frames=len(study.time),
+                       segments=list(study.segments), methods=list(study.methods),
+                       registration_rms_mm={seg: found["rms_mm"] for seg, found in
+                                            report.items()},
+                       knee_flexion_range_deg=flexion_range)
     print(f"wrote {args.out}: {len(study.time)} frames, segments {', '.join(study.segments)}, "
           f"methods {', '.join(study.methods)}")
     return 0
@@ -197,6 +229,9 @@ def _calibrate(args) -> int:
     views = ", ".join(f"{c.name} {n}" for c, n in zip(cal.cameras, cal.n_views))
     print(f"wrote {args.out}: {len(cal.cameras)} cameras (boards found: {views}), "
           f"reprojection RMS {cal.rms_px:.3g} px, lab frame = {cal.lab_frame}")
+    args.report.update(outputs=[str(args.out)], cameras=[c.name for c in cal.cameras],
+                       boards_found=[int(n) for n in cal.n_views], rms_px=float(cal.rms_px),
+                       lab_frame=str(cal.lab_frame))
     return 0
 
 
@@ -210,8 +245,10 @@ def _match(args) -> int:
     tracks, source = read_tracks_of_rig(args.tracks)
     uv, vis, m = match(tracks, cameras, threshold_px=args.threshold, source=source)
     write_matched(args.out, uv, vis, m, overwrite=args.overwrite)
-    print(f"wrote {args.out}: {m.index.shape[1]} matched points, median score "
-          f"{np.nanmedian(m.score_px) if len(m.score_px) else float('nan'):.3g} px")
+    median = float(np.nanmedian(m.score_px)) if len(m.score_px) else float("nan")
+    print(f"wrote {args.out}: {m.index.shape[1]} matched points, median score {median:.3g} px")
+    args.report.update(outputs=[str(args.out)], matched_points=int(m.index.shape[1]),
+                       median_score_px=median)
     return 0
 
 
@@ -250,9 +287,14 @@ def _triangulate(args) -> int:
         print(f"wrote {args.shapes}: K = {args.basis} basis shapes, fit RMS "
               f"{res.shapes.rms_mm:.3g} mm, in the lab frame")
     ok = np.isfinite(result.reprojection_px)
+    median = float(np.median(result.reprojection_px[ok])) if ok.any() else float("nan")
     print(f"wrote {args.out}: {result.xyz.shape[0]} frames x {result.xyz.shape[1]} points, "
-          f"{ok.mean():.0%} triangulated, median reprojection "
-          f"{np.median(result.reprojection_px[ok]) if ok.any() else float('nan'):.3g} px")
+          f"{ok.mean():.0%} triangulated, median reprojection {median:.3g} px")
+    args.report.update(outputs=[str(args.out)] + ([str(args.shapes)] if args.shapes else []),
+                       frames=int(result.xyz.shape[0]), points=int(result.xyz.shape[1]),
+                       triangulated=float(ok.mean()), median_reprojection_px=median)
+    if args.basis is not None:
+        args.report.update(basis=args.basis, fit_rms_mm=float(res.shapes.rms_mm))
     return 0
 
 
@@ -275,6 +317,10 @@ def _nrsfm(args) -> int:
         if curve is not None else ""
     print(f"wrote {args.out}: {n_frames} frames x {n_points} points, {n_cam} camera(s), "
           f"K = {result.shapes.k}{chosen}, {args.method}, residual {result.residual_px:.3g} px")
+    args.report.update(outputs=[str(args.out)], frames=int(n_frames), points=int(n_points),
+                       cameras=int(n_cam), basis=int(result.shapes.k), method=args.method,
+                       residual_px=float(result.residual_px),
+                       basis_chosen=curve is not None)
     return 0
 
 
@@ -308,7 +354,9 @@ def _render(args) -> int:
         raise SkelError("needs Blender's Python module: pip install bpy (the version of your "
                         "Blender, for Python 3.11), or run blender -b -P skel_addon/batch.py "
                         "-- ...", field="render")
-    return _addon_package().run(args)
+    code = _addon_package().run(args)
+    args.report.update(outputs=[str(args.out)])
+    return code
 
 
 def _mri(args) -> int:
@@ -333,6 +381,10 @@ def _mri(args) -> int:
     check = result.registration["check"]
     print("registration check: template and grown bone overlap by Dice " + ", ".join(
         f"{name} {value:.2f}" for name, value in check["dice"].items()))
+    args.report.update(outputs=[str(args.out)], structures=found,
+                       markers=len(result.markers_mm),
+                       registration_dice={k: float(v) for k, v in check["dice"].items()},
+                       registration_check_passed=bool(check["passed"]))
     if not check["passed"]:
         print(f"skel: error: {args.out}/registration_check.png: {check['message']}",
               file=sys.stderr)
@@ -405,6 +457,9 @@ def _track(args) -> int:
           f"{n_points - reliable} edge), {n_cam} camera(s), rank {result.rank}, "
           f"{100 * result.visible.mean():.0f}% seen"
           + (f"; overlay {args.overlay}" if args.overlay is not None else ""))
+    args.report.update(outputs=[str(p) for p in outputs], frames=int(n_frames),
+                       features=int(n_points), reliable=reliable, cameras=int(n_cam),
+                       rank=int(result.rank), seen=float(result.visible.mean()))
     return 0
 
 
@@ -423,7 +478,6 @@ def build_parser() -> argparse.ArgumentParser:
                     "NIfTI or a DICOM folder; vertex and face counts and bounds for "
                     "PLY/STL/OBJ; the container in a Skel NPZ.")
     info.add_argument("files", nargs="+", metavar="FILE", help="file or DICOM folder")
-    info.add_argument("--json", action="store_true", help="print JSON instead of text")
     info.set_defaults(func=_info)
 
     corr = commands.add_parser(
@@ -718,11 +772,16 @@ def build_parser() -> argparse.ArgumentParser:
         # core names its inputs as Python parameters ("reference"); say them as options here
         sub.set_defaults(options={action.dest: action.option_strings[0]
                                   for action in sub._actions if action.option_strings})
-    # Every command: --quiet keeps stdout and warnings silent (errors still go to stderr).
+    # Every command: --quiet keeps stdout and warnings silent (errors still go to stderr);
+    # --json prints one JSON object on stdout instead of the text, for scripts.
     for sub in commands.choices.values():
         if not any("--quiet" in a.option_strings for a in sub._actions):
             sub.add_argument("--quiet", action="store_true",
                              help="print nothing but errors (no summary, warnings or progress)")
+        if not any("--json" in a.option_strings for a in sub._actions):
+            sub.add_argument("--json", action="store_true",
+                             help="print one JSON object on stdout (what was made, its figures, "
+                                  "warnings, or the error) instead of the text")
     return parser
 
 
@@ -749,25 +808,59 @@ def _on_sigterm(signum, frame):
     raise _Terminated()
 
 
+def _jsonable(value):
+    """A report made plain for JSON: numpy scalars and arrays as numbers and lists, paths as
+    text, NaN and infinities as null (strict JSON readers such as jq refuse NaN)."""
+    if isinstance(value, dict):
+        return {str(k): _jsonable(v) for k, v in value.items()}
+    if isinstance(value, (list, tuple)):
+        return [_jsonable(v) for v in value]
+    if hasattr(value, "tolist"):
+        return _jsonable(value.tolist())
+    if isinstance(value, float):
+        return value if value == value and abs(value) != float("inf") else None
+    if value is None or isinstance(value, (bool, int, str)):
+        return value
+    return str(value)
+
+
+def _run(args, caught: list) -> int:
+    """The command, its stdout silenced for --quiet and --json; warnings kept in ``caught``
+    for --json (and still shown on stderr), dropped for --quiet."""
+    if not (_QUIET or args.json):
+        return args.func(args)
+    with open(os.devnull, "w") as devnull, warnings.catch_warnings(record=True) as seen, \
+            contextlib.redirect_stdout(devnull):
+        warnings.simplefilter("ignore" if _QUIET else "default")
+        try:
+            return args.func(args)
+        finally:
+            caught += [str(w.message) for w in seen]
+            if not _QUIET:
+                for message in caught:
+                    print(f"skel: warning: {message}", file=sys.stderr)
+
+
 def main(argv=None) -> int:
     parser = build_parser()
-    args = parser.parse_args(argv)
+    # `skel batch FOLDER --segment ...` hands the options it does not know to skel correct.
+    args, extra = parser.parse_known_args(argv)
+    if extra and not getattr(args, "passes_options", False):
+        parser.error(f"unrecognized arguments: {' '.join(extra)}")
+    args.extra = extra
     if not args.debug:
         warnings.formatwarning = _one_line_warning
     if threading.current_thread() is threading.main_thread():
         signal.signal(signal.SIGTERM, _on_sigterm)
     global _QUIET
     _QUIET = bool(getattr(args, "quiet", False))
+    args.json = bool(getattr(args, "json", False))
+    args.report, caught, error = {}, [], None
     try:
-        if _QUIET:
-            with open(os.devnull, "w") as devnull, warnings.catch_warnings(), \
-                    contextlib.redirect_stdout(devnull):
-                warnings.simplefilter("ignore")
-                return args.func(args)
-        return args.func(args)
+        code = _run(args, caught)
     except _Terminated:
         print("skel: terminated", file=sys.stderr)
-        return 128 + signal.SIGTERM
+        code = 128 + signal.SIGTERM
     except BrokenPipeError:
         # The reader of our output went away (`skel info f | head`): not an error of ours.
         os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
@@ -775,12 +868,20 @@ def main(argv=None) -> int:
     except SkelError as exc:
         if args.debug:
             raise
-        print(f"skel: error: {_for_the_command_line(exc, getattr(args, 'options', {}))}",
-              file=sys.stderr)
-        return 2
+        error = _for_the_command_line(exc, getattr(args, "options", {}))
+        print(f"skel: error: {error}", file=sys.stderr)
+        code = 2
     except KeyboardInterrupt:
         print("skel: interrupted", file=sys.stderr)
-        return 130
+        code = 130
+    if args.json:
+        record = {"command": args.command, "ok": code == 0, "exit_code": code,
+                  "warnings": caught, **args.report}
+        if error is not None:
+            record.update(error=str(error), reason=error.reason, source=error.source,
+                          field=error.field)
+        print(json.dumps(_jsonable(record), indent=2, allow_nan=False))
+    return code
 
 
 if __name__ == "__main__":

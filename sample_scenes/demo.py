@@ -486,8 +486,17 @@ def add_command(commands) -> None:
     demo = commands.add_parser("demo", help="the whole study on the sample scenes and real "
                                "data, with a report", description=DESCRIPTION)
     add_arguments(demo)
-    demo.set_defaults(func=lambda args: subprocess.run(
-        [sys.executable, "-m", "skel_study.demo", "--out", str(args.out)]).returncode)
+    demo.set_defaults(func=_run_demo)
+
+
+def _run_demo(args) -> int:
+    # The demo prints from a Python of its own: --quiet and --json silence it there.
+    silent = getattr(args, "quiet", False) or getattr(args, "json", False)
+    code = subprocess.run([sys.executable, "-m", "skel_study.demo", "--out", str(args.out)],
+                          stdout=subprocess.DEVNULL if silent else None).returncode
+    if hasattr(args, "report"):
+        args.report.update(outputs=[str(args.out / "report.html"), str(args.out / "report.md")])
+    return code
 
 
 def main(argv=None) -> int:

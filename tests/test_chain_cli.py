@@ -184,7 +184,7 @@ def test_info_describes_the_chains_file(sample, capsys, tmp_path):
     assert main(["info", str(out), "--json"]) == 0
     import json
 
-    info = json.loads(capsys.readouterr().out)
+    info, = json.loads(capsys.readouterr().out)["files"]
     assert info["kind"] == "chains" and info["segments"] == ["thigh", "shank"]
     assert info["methods"] == ["rigid"] and info["frames"] == 60
     assert info["meshes"]["shank"][0] == "tibia"

@@ -16,8 +16,9 @@ C3D_FILES = ["pyomeca_markers_analogs.c3d", "kinematics_basket_sprint.c3d",
 
 def run_info(capsys, *args):
     code = main(["info", "--json", *map(str, args)])
-    out = capsys.readouterr().out
-    return code, json.loads(out)
+    record = json.loads(capsys.readouterr().out)
+    assert record["command"] == "info" and record["ok"] == (code == 0)
+    return code, (record["files"][0] if len(record.get("files", [])) == 1 else record)
 
 
 @pytest.mark.parametrize("name", C3D_FILES)
