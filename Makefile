@@ -25,7 +25,7 @@ $(STAMP): pyproject.toml constraints.txt
 	  else echo "error: bpy needs$$missing; on Debian: sudo apt-get install $(DEBS)" >&2; exit 2; fi; \
 	fi
 	@test -x $(PY) || $(PYTHON) -m venv $(VENV)
-	$(PY) -m pip install --quiet -c constraints.txt -e '.[test,blender]'
+	$(PY) -m pip install --quiet -c constraints.txt -e '.[test,blender,dask]'
 	@touch $@
 
 test: $(STAMP)

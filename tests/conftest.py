@@ -39,6 +39,10 @@ def data_dir() -> Path:
 # without a fast test, though `segment_knee` (pipeline/mri.py) and `calibrate_rig` (cameras/
 # calibrate.py) run only in the full suite.
 SLOW = {
+    # skel batch: a Dask LocalCluster started, and a manifest with chains and an NRSfM fit
+    "tests/test_batch.py::test_on_a_dask_cluster_the_results_are_those_of_the_local_run": 3,
+    "tests/test_batch.py::test_a_manifest_runs_correct_chain_and_nrsfm_with_per_trial_options":
+        5,
     "tests/test_mri_register.py::test_library_registration_segments_the_phantom": 46,
     # the study's sections and the demo chain: several fits per K and per scene
     "tests/test_study_video.py::test_k_curves_on_the_standard_sequences_sits_beside_dai": 173,

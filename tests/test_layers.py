@@ -18,9 +18,9 @@ ROOT = Path(__file__).resolve().parents[1]
 CORE = ROOT / "core"
 
 # Lower numbers are lower layers. synth (the generators) is above the library, which never
-# imports it; cli is the top.
+# imports it; cli is the top but for batch, which runs cli's commands.
 LAYER = {"errors": 0, "types": 1, "geometry": 1, "io": 2, "nrsfm": 3, "mri": 3, "track": 3,
-         "mocap": 4, "cameras": 4, "pipeline": 5, "synth": 6, "cli": 7,
+         "mocap": 4, "cameras": 4, "pipeline": 5, "synth": 6, "cli": 7, "batch": 8,
          "__init__": 1}   # skel/__init__.py: the version and SkelError
 FOREIGN = ("bpy", "skel_study", "skel_addon", "core", "sample_scenes")
 
