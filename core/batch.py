@@ -368,6 +368,12 @@ def run_job(argv: list[str]) -> dict:
     return report
 
 
+def _lost(exc: BaseException) -> dict:
+    """The report of a job whose worker died under it (killed, out of memory)."""
+    return {"ok": False, "exit_code": 1, "seconds": 0.0,
+            "error": f"its worker process died ({type(exc).__name__}: {exc})"}
+
+
 def _one_thread() -> None:
     # Each pool worker is one of the cores: numerical libraries must not start threads of
     # their own (numpy is not imported yet in a fresh worker, so this takes effect).
@@ -399,9 +405,15 @@ class _Pool:
     def run(self, argvs):
         from concurrent.futures import as_completed
 
+        from concurrent.futures.process import BrokenProcessPool
+
         futures = {self.executor.submit(run_job, argv): key for key, argv in argvs}
         for future in as_completed(futures):
-            yield futures[future], future.result()
+            try:
+                report = future.result()
+            except BrokenProcessPool as exc:
+                report = _lost(exc)
+            yield futures[future], report
 
     def close(self):
         self.executor.shutdown(wait=True, cancel_futures=True)
@@ -431,7 +443,11 @@ class _Dask:
         for key, argv in argvs:
             futures[self.client.submit(run_job, argv, pure=False)] = key
         for future in as_completed(futures):
-            yield futures[future], future.result()
+            try:
+                report = future.result()
+            except Exception as exc:     # KilledWorker, CommClosedError: the job is lost
+                report = _lost(exc)
+            yield futures[future], report
 
     def close(self):
         self.client.close()
@@ -464,7 +480,7 @@ def run(jobs: list[Job], out: Path, *, workers: int = 0, scheduler: str | None =
             for job in (j for j in jobs if j.stage == stage):
                 state, record = _state(out, job)
                 if state == "done":
-                    rows[job.id] = _row(job, "done earlier", record["report"])
+                    rows[job.id] = _row(job, "done earlier", record.get("report", {}))
                     finished += 1
                     continue
                 if job.after in failed:
