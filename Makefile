@@ -28,14 +28,19 @@ $(STAMP): pyproject.toml constraints.txt
 	$(PY) -m pip install --quiet -c constraints.txt -e '.[test,blender,dask]'
 	@touch $@
 
+# Two processes by default (pytest-xdist; TEST_WORKERS=0 runs in one): a file's tests stay in
+# one process, and the Blender suite too (tests/conftest.py groups them).
+TEST_WORKERS ?= 2
+XDIST := $(if $(filter 0,$(TEST_WORKERS)),,-n $(TEST_WORKERS) --dist loadgroup)
+
 test: $(STAMP)
-	$(PY) -m pytest $(PYTEST_ARGS)
+	$(PY) -m pytest $(XDIST) $(PYTEST_ARGS)
 
 # The loop to run while editing (under 2 minutes on 2 cores): everything but the tests marked slow
 # (tests/conftest.py names them, with their times) and the Blender suite. `make test` and CI still
 # run everything.
 test-fast: $(STAMP)
-	$(PY) -m pytest -m "not slow and not blender" $(PYTEST_ARGS)
+	$(PY) -m pytest -m "not slow and not blender" $(XDIST) $(PYTEST_ARGS)
 
 # tests/blender under bpy 4.2.23, 4.5.15 and 5.0.1 (or BPY_VERSIONS="..."), one venv per version
 # outside the checkout (BPY_VENVS, default ~/.cache/skel-bpy). Not part of `make test` or CI.

@@ -5,6 +5,14 @@ from __future__ import annotations
 import os
 from pathlib import Path
 
+# Under pytest-xdist (`make test`: two processes on two cores) each process keeps the numerical
+# libraries to one thread, so that two processes do not run four threads on two cores. Set
+# before numpy is imported (nothing imports it before this file).
+if os.environ.get("PYTEST_XDIST_WORKER"):
+    for _name in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS",
+                  "ITK_GLOBAL_DEFAULT_NUMBER_OF_THREADS"):
+        os.environ.setdefault(_name, "1")
+
 import pytest
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -47,7 +55,7 @@ SLOW = {
     # the study's sections and the demo chain: several fits per K and per scene
     "tests/test_study_video.py::test_k_curves_on_the_standard_sequences_sits_beside_dai": 173,
     "tests/test_study_video.py::test_k_curves_without_the_data_says_so_and_still_draws_the_scenes":
-        155,
+        25,
     "tests/test_study_video.py::test_video_to_shapes_runs_the_chain_and_draws_figure_4": 115,
     "tests/test_study_video.py::test_table4_has_the_papers_column_and_the_truth_k_beats_rigid": 25,
     "tests/test_study_markers.py::test_table3_section_has_the_papers_column_and_a_figure": 12,
@@ -121,14 +129,36 @@ SLOW = {
 # test_study_video.py::test_table2_has_the_papers_column_and_the_non_rigid_model_beats_rigid.
 
 
+def _process_group(item) -> str | None:
+    """The xdist group of a test (see `pytest_collection_modifyitems`), or None."""
+    if "bpy" in item.fixturenames:
+        return "blender"
+    for defs in item._fixtureinfo.name2fixturedefs.values():
+        fixture = defs[-1]
+        shared = fixture.scope in ("module", "package", "session")
+        # data_dir is a path; conftest fixtures of the Blender suite are its own group
+        if shared and fixture.argname != "data_dir" and fixture.baseid:   # data_dir: a path
+            return item.nodeid.split("::")[0]
+    return None
+
+
+@pytest.hookimpl(tryfirst=True)     # before pytest-xdist adds the group to the node ids
 def pytest_collection_modifyitems(config, items):
     """Mark the tests of `SLOW`; warn about an entry of a collected file that matches no test
-    (a test renamed or removed: its entry would silently stop keeping the loop fast)."""
+    (a test renamed or removed: its entry would silently stop keeping the loop fast).
+
+    For `make test`'s two processes (pytest-xdist, ``--dist loadgroup``), `xdist_group` says
+    which tests share a process: every test with Blender in-process (the `bpy` fixture), so the
+    extension is built and installed once; the tests of a file with module or session fixtures
+    of its own, so those are built once; every other test goes where a process is free."""
     matched = set()
     files = set()
     for item in items:
         nodeid = item.nodeid
         files.add(nodeid.split("::")[0])
+        group = _process_group(item)
+        if group is not None:
+            item.add_marker(pytest.mark.xdist_group(group))
         key = nodeid if nodeid in SLOW else nodeid.split("[")[0]
         if key in SLOW:
             matched.add(key)

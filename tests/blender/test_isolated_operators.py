@@ -212,6 +212,12 @@ def isolated_missing(blender_python, extension_zip, user_files, tmp_path_factory
     return _run_driver(blender_python, extension_zip, user_files, tmp_path_factory, "missing")
 
 
+@pytest.fixture(autouse=True)
+def fresh_scene():
+    """These tests drive a Blender of their own, in a subprocess: no scene here to reset (and
+    no bpy in this process, so they can run beside the in-process Blender suite)."""
+
+
 @pytest.mark.parametrize("name", USE_CASES)
 def test_operator_on_user_files_in_blender_alone(isolated_use, name):
     assert isolated_use["results"].get(name) == "ok", isolated_use["results"].get(name)
