@@ -107,16 +107,12 @@ def test_table2_has_the_papers_column_and_the_non_rigid_model_beats_rigid(tmp_pa
     assert calls[-1][0] == calls[-1][1]
 
 
-def _k_curves(tmp_path, data_root):
-    return study.k_curves(tmp_path, frames=20, data_root=data_root)
+def _k_curves(tmp_path, data_root, **options):
+    return study.k_curves(tmp_path, frames=20, data_root=data_root, **options)
 
 
-def test_k_curves_without_the_data_says_so_and_still_draws_the_scenes(tmp_path):
-    sec = _k_curves(tmp_path, tmp_path / "no data here")
-    check_section(sec, tmp_path, "k_curves")
-    assert "not run" in sec["text"] and "not found" in sec["text"]
-    (table,) = sec["tables"]                     # only the synthetic scenes
-    assert len(table["rows"]) == 6
+def check_scene_rows(sec, table, n_rows):
+    assert len(table["rows"]) == n_rows          # each scene with one camera and with two
     for row in table["rows"]:
         true_k = row[3]
         errors = row[5:]
@@ -126,10 +122,21 @@ def test_k_curves_without_the_data_says_so_and_still_draws_the_scenes(tmp_path):
             assert row[0] in sec["text"]         # a miss is named in the text
 
 
+def test_k_curves_without_the_data_says_so_and_still_draws_the_scenes(tmp_path):
+    # one scene here: the three are checked, with the data, in the next test
+    sec = _k_curves(tmp_path, tmp_path / "no data here", scenes=("torso",))
+    check_section(sec, tmp_path, "k_curves")
+    assert "not run" in sec["text"] and "not found" in sec["text"]
+    (table,) = sec["tables"]                     # only the synthetic scenes
+    check_scene_rows(sec, table, 2)
+
+
 @pytest.mark.data
 def test_k_curves_on_the_standard_sequences_sits_beside_dai(tmp_path, data_dir):
     sec = _k_curves(tmp_path, data_dir)
     check_section(sec, tmp_path, "k_curves")
+    check_scene_rows(sec, sec["tables"][0], 6)
+    assert "not run" not in sec["text"]
     sequences = sec["tables"][1]
     # each sequence is fitted at its published K and shown beside its own published error
     names = column(sequences, "sequence")

@@ -311,14 +311,15 @@ def table2(out, *, frames: int = 300, progress=None) -> dict:
 
 # -- error against K ------------------------------------------------------------------------------
 
-def k_curves(out, *, frames: int = 60, data_root=None, progress=None) -> dict:
-    """Error against K for the synthetic shoe, torso and face with one and two cameras (the
-    method of `skel.synth.samples.SAMPLE_NRSFM` per scene), and BMM on the standard
+def k_curves(out, *, frames: int = 60, data_root=None, progress=None, scenes=None) -> dict:
+    """Error against K for the synthetic shoe, torso and face (or ``scenes``) with one and two
+    cameras (the method of `skel.synth.samples.SAMPLE_NRSFM` per scene), and BMM on the standard
     sequences of ``data_root``/nrsfm at the published K beside Dai et al. 2012."""
     from skel.nrsfm.metrics import shape_error
     from skel.synth.nrsfm import K_TRUE, SCENES, scene
     from skel.synth.samples import SAMPLE_NRSFM
 
+    SCENES = tuple(SCENES if scenes is None else scenes)
     root = default_data_root() if data_root is None else Path(data_root)
     have_sequences = all((root / "nrsfm" / f"{n}.mat").is_file() for n in DAI_2012)
     total = len(SCENES) * 2 * len(KS) + (len(DAI_2012) if have_sequences else 0)
@@ -339,8 +340,8 @@ def k_curves(out, *, frames: int = 60, data_root=None, progress=None) -> dict:
 
     path, rel = figure_path(out, "k_curves")
     plt = pyplot()
-    fig, axes = plt.subplots(1, len(SCENES), figsize=(12, 3.8))
-    for ax, name in zip(axes, SCENES):
+    fig, axes = plt.subplots(1, len(SCENES), figsize=(4 * len(SCENES), 3.8), squeeze=False)
+    for ax, name in zip(axes[0], SCENES):
         for cameras, style in ((1, "o-"), (2, "s--")):
             ax.plot(KS, curves[name, cameras], style,
                     label=f"{cameras} camera{'s' if cameras > 1 else ''}")
