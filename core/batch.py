@@ -122,6 +122,12 @@ def _frame_like(text: str) -> bool:
     return text == "auto" or re.fullmatch(r"-?\d+", text) is not None
 
 
+def _option_paths(argv: list[str], options) -> list[Path]:
+    """The files named by ``options`` in a command line (a frame number is not a file)."""
+    return [Path(value) for option, value in zip(argv, argv[1:])
+            if option in options and not _frame_like(value)]
+
+
 def _resolve(base: Path, path: str | Path) -> Path:
     path = Path(path).expanduser()
     return (path if path.is_absolute() else base / path).resolve()
@@ -143,7 +149,7 @@ def _table(data: dict, key: str, where: str) -> dict:
     return value
 
 
-def _trial_jobs(trial: Path, subject: str, stem: str, options: dict, out: Path, base: Path,
+def _correct_job(trial: Path, subject: str, stem: str, options: dict, out: Path, base: Path,
                 where: str) -> Job:
     options = dict(options)
     suffixes = options.pop("outputs", ["npz"])
@@ -157,9 +163,7 @@ def _trial_jobs(trial: Path, subject: str, stem: str, options: dict, out: Path, 
     argv = ["correct", str(trial), *_option_argv(options, where, base)]
     for path in outputs:
         argv += ["--out", str(path)]
-    inputs = [trial] + [Path(argv[i + 1]) for i, a in enumerate(argv[:-1])
-                        if a in ("--reference", "--artefact-model")
-                        and not _frame_like(argv[i + 1])]
+    inputs = [trial] + _option_paths(argv, ("--reference", "--artefact-model"))
     return Job("correct", subject, trial, argv, outputs, inputs, where=where)
 
 
@@ -199,8 +203,7 @@ def read_manifest(path: Path, out: Path | None = None) -> tuple[Path, list[Job]]
                             field="subject")
         folder = out / subject / "mri"
         argv = ["mri", str(scan), *_option_argv(entry, where, base), "--out", str(folder)]
-        inputs = [scan] + [Path(argv[j + 1]) for j, a in enumerate(argv[:-1])
-                           if a in ("--template-scan", "--template-labels")]
+        inputs = [scan] + _option_paths(argv, ("--template-scan", "--template-labels"))
         mri_of[subject] = Job("mri", subject, scan, argv, [folder], inputs, where=where)
         jobs.append(mri_of[subject])
     for i, entry in enumerate(data.get("trial", [])):
@@ -214,7 +217,7 @@ def read_manifest(path: Path, out: Path | None = None) -> tuple[Path, list[Job]]
         subject = str(entry.get("subject", ""))
         stem = str(entry.get("name", trial.stem))
         options = {**correct, **_table(entry, "correct", where)}
-        job = _trial_jobs(trial, subject, stem, options, out, base, where)
+        job = _correct_job(trial, subject, stem, options, out, base, where)
         jobs.append(job)
         if chain is None and "chain" not in entry:
             continue
@@ -331,17 +334,25 @@ def _write_record(path: Path, record: dict) -> None:
         tmp.write_text(json.dumps(record, indent=1), encoding="utf-8")
 
 
-def _state(out: Path, job: Job) -> tuple[str, dict | None]:
-    """'done' (finished earlier, up to date), 'ours' (an earlier batch's job: run again with
-    --overwrite), 'foreign' (an output exists that no batch of ours wrote) or 'new'."""
+def _foreign(out: Path, job: Job) -> Path | None:
+    """An output of ``job`` that exists with no record of ours: someone else's file."""
+    if _record_path(out, job).exists():
+        return None
+    return next((p for p in job.outputs if p.exists()), None)
+
+
+def _state(out: Path, job: Job) -> tuple[str, dict | None, dict]:
+    """``(state, record, inputs)``: state 'done' (finished earlier, up to date), 'ours' (an
+    earlier batch's job: run again with --overwrite), 'foreign' (an output exists that no batch
+    of ours wrote) or 'new'; the record on disk; the inputs' fingerprints now."""
+    inputs = {str(p): _fingerprint(p) for p in job.inputs}
     record = _read_record(_record_path(out, job))
     if record is None:
-        return ("foreign" if any(p.exists() for p in job.outputs) else "new"), None
-    inputs = {str(p): _fingerprint(p) for p in job.inputs}
+        return ("foreign" if _foreign(out, job) else "new"), None, inputs
     if (record.get("status") == "done" and record.get("argv") == job.argv
             and record.get("inputs") == inputs and all(p.exists() for p in job.outputs)):
-        return "done", record
-    return "ours", record
+        return "done", record, inputs
+    return "ours", record, inputs
 
 
 # --- running ----------------------------------------------------------------------------------
@@ -459,11 +470,10 @@ def run(jobs: list[Job], out: Path, *, workers: int = 0, scheduler: str | None =
     per core; 1: in this process."""
     out = Path(out)
     for job in jobs:   # someone else's files: refuse before any work
-        state, _ = _state(out, job)
-        if state == "foreign" and not overwrite:
+        theirs = _foreign(out, job)
+        if theirs is not None and not overwrite:
             raise SkelError("exists already and no earlier skel batch wrote it; pass "
-                            "--overwrite to replace it", source=next(
-                                p for p in job.outputs if p.exists()))
+                            "--overwrite to replace it", source=theirs)
     (out / RECORDS).mkdir(parents=True, exist_ok=True)
     if scheduler is not None:
         runner = _Dask(scheduler)
@@ -478,7 +488,7 @@ def run(jobs: list[Job], out: Path, *, workers: int = 0, scheduler: str | None =
         for stage in STAGES:
             todo = []
             for job in (j for j in jobs if j.stage == stage):
-                state, record = _state(out, job)
+                state, record, inputs = _state(out, job)
                 if state == "done":
                     rows[job.id] = _row(job, "done earlier", record.get("report", {}))
                     finished += 1
@@ -494,17 +504,15 @@ def run(jobs: list[Job], out: Path, *, workers: int = 0, scheduler: str | None =
                 for path in job.outputs:
                     path.parent.mkdir(parents=True, exist_ok=True)
                 _write_record(_record_path(out, job), {
-                    "status": "started", "argv": job.argv,
-                    "inputs": {str(p): _fingerprint(p) for p in job.inputs}})
-                todo.append((job, argv))
-            by_id = {job.id: job for job, _ in todo}
-            for key, report in runner.run([(job.id, argv) for job, argv in todo]):
-                job = by_id[key]
+                    "status": "started", "argv": job.argv, "inputs": inputs})
+                todo.append((job, argv, inputs))
+            by_id = {job.id: (job, inputs) for job, _, inputs in todo}
+            for key, report in runner.run([(job.id, argv) for job, argv, _ in todo]):
+                job, inputs = by_id[key]
                 status = "done" if report["ok"] else "failed"
                 if status == "failed":
                     failed.add(job.id)
-                record = {"status": status, "argv": job.argv,
-                          "inputs": {str(p): _fingerprint(p) for p in job.inputs},
+                record = {"status": status, "argv": job.argv, "inputs": inputs,
                           "report": report}
                 _write_record(_record_path(out, job), record)
                 rows[job.id] = _row(job, status, report)
@@ -611,9 +619,7 @@ def _batch(args) -> int:
     for row in bad:
         print(f"failed: {row['stage']} {row['input']}: {row['message']}")
     print(f"wrote {path}: {len(rows)} jobs, {len(bad)} failed")
-    if hasattr(args, "report"):
-        args.report.update(outputs=[str(path)], jobs=len(rows), failed=len(bad),
-                           rows=rows)
+    args.report.update(outputs=[str(path)], jobs=len(rows), failed=len(bad), rows=rows)
     return 1 if bad else 0
 
 

@@ -111,23 +111,6 @@ def _correct(args) -> int:
     result = correct(markers, segments, reference=args.reference, method=args.method,
                      side=args.side, lab_axes=args.lab_axes, angles=args.angles, **options)
     result.filled = flags
-    if args.reference == "auto":
-        print(f"reference: frame {result.reference} (t = {markers.time[result.reference]:.3f} "
-              "s), the first where every segment's cluster is complete")
-    if result.filled:
-        import numpy as np
-
-        from .mocap.gaps import MISSING, RIGID, SPLINE
-
-        flags = np.stack(list(result.filled.values()))
-        print(f"gaps of at most {args.fill_gaps:g} s filled: {int((flags == RIGID).sum())} "
-              f"samples from the cluster's rigid body, {int((flags == SPLINE).sum())} by spline;"
-              f" {int((flags == MISSING).sum())} still missing (flags in the output)")
-    for out in args.out:
-        write_correction(out, result, overwrite=args.overwrite, markers=markers,
-                         segments=segments, reference=args.reference, lab_axes=args.lab_axes)
-        print(f"wrote {out}: {len(result.time)} frames, segments {', '.join(result.poses)} "
-              f"({args.method})")
     import numpy as np
 
     args.report.update(
@@ -135,13 +118,25 @@ def _correct(args) -> int:
         reference_frame=int(result.reference),
         frames_without_pose={seg: int(np.isnan(T.matrix[:, 0, 0]).sum())
                              for seg, T in result.poses.items()})
+    if args.reference == "auto":
+        print(f"reference: frame {result.reference} (t = {markers.time[result.reference]:.3f} "
+              "s), the first where every segment's cluster is complete")
     if result.filled:
         from .mocap.gaps import MISSING, RIGID, SPLINE
 
         flags = np.stack(list(result.filled.values()))
-        args.report.update(filled_rigid=int((flags == RIGID).sum()),
-                           filled_spline=int((flags == SPLINE).sum()),
-                           still_missing=int((flags == MISSING).sum()))
+        counts = {"filled_rigid": int((flags == RIGID).sum()),
+                  "filled_spline": int((flags == SPLINE).sum()),
+                  "still_missing": int((flags == MISSING).sum())}
+        args.report.update(counts)
+        print(f"gaps of at most {args.fill_gaps:g} s filled: {counts['filled_rigid']} samples "
+              f"from the cluster's rigid body, {counts['filled_spline']} by spline; "
+              f"{counts['still_missing']} still missing (flags in the output)")
+    for out in args.out:
+        write_correction(out, result, overwrite=args.overwrite, markers=markers,
+                         segments=segments, reference=args.reference, lab_axes=args.lab_axes)
+        print(f"wrote {out}: {len(result.time)} frames, segments {', '.join(result.poses)} "
+              f"({args.method})")
     return 0
 
 

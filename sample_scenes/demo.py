@@ -491,11 +491,9 @@ def add_command(commands) -> None:
 
 def _run_demo(args) -> int:
     # The demo prints from a Python of its own: --quiet and --json silence it there.
-    silent = getattr(args, "quiet", False) or getattr(args, "json", False)
     code = subprocess.run([sys.executable, "-m", "skel_study.demo", "--out", str(args.out)],
-                          stdout=subprocess.DEVNULL if silent else None).returncode
-    if hasattr(args, "report"):
-        args.report.update(outputs=[str(args.out / "report.html"), str(args.out / "report.md")])
+                          stdout=subprocess.DEVNULL if args.quiet or args.json else None).returncode
+    args.report.update(outputs=[str(args.out / "report.html"), str(args.out / "report.md")])
     return code
 
 
