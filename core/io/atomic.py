@@ -8,7 +8,7 @@ from __future__ import annotations
 
 import contextlib
 import os
-import tempfile
+import secrets
 from pathlib import Path
 
 from ..errors import SkelError
@@ -33,15 +33,22 @@ def atomic_path(path, *, overwrite: bool = False):
                         source=path)
     if not path.parent.is_dir():
         raise SkelError(f"folder {path.parent} does not exist", source=path)
-    # Everything after mkstemp is inside the try: a signal raised as an exception (SIGINT,
-    # SIGTERM in the CLI) at any point after the file exists still removes it.
+    # Everything is inside the try: a signal raised as an exception (SIGINT, SIGTERM in the
+    # CLI) at any point after the file exists still removes it.
     name = None
     try:
-        fd, name = tempfile.mkstemp(prefix=f".{path.stem}.", suffix=f".tmp{path.suffix}",
-                                    dir=path.parent)
-        os.close(fd)
+        # The name is chosen before the file is made (not by mkstemp, which makes it first):
+        # a signal that lands just after the file exists finds the name set, and the finally
+        # below removes the file.
+        while True:
+            name = str(path.parent / f".{path.stem}.{secrets.token_hex(4)}.tmp{path.suffix}")
+            try:
+                os.close(os.open(name, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o600))
+                break
+            except FileExistsError:     # not ours: never removed below
+                name = None
         tmp = Path(name)
-        # mkstemp creates the file 0600; an output should get the permissions of any new file.
+        # The file was made 0600; an output should get the permissions of any new file.
         umask = os.umask(0)
         os.umask(umask)
         os.chmod(tmp, 0o666 & ~umask)
