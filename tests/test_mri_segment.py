@@ -113,3 +113,30 @@ def test_fill_holes_is_scipys():
     rng = np.random.default_rng(3)
     mask = ndimage.binary_opening(rng.random((30, 40, 20)) < 0.6)
     assert np.array_equal(fill_holes(mask), ndimage.binary_fill_holes(mask))
+
+
+def test_ball_morphology_is_the_exact_euclidean_distance():
+    """dilate_mm / erode_mm (SimpleITK's Maurer transform) select exactly the voxels that
+    scipy's exact Euclidean distance transform selects, on anisotropic grids; an empty or a
+    full mask has nothing to grow from or erode towards."""
+    from scipy import ndimage
+
+    from skel.mri.segment import dilate_mm, erode_mm
+
+    rng = np.random.default_rng(1)
+    for trial in range(12):
+        shape = tuple(rng.integers(6, 30, 3))
+        spacing = rng.uniform(0.3, 1.5, 3) if trial % 3 else np.ones(3)
+        mask = ndimage.binary_dilation(rng.random(shape) > 0.97, iterations=trial % 3)
+        if mask.all() or not mask.any():
+            continue
+        for radius in (0.5, 1.0, 2.0, 3.3):
+            np.testing.assert_array_equal(
+                dilate_mm(mask, radius, spacing),
+                ndimage.distance_transform_edt(~mask, sampling=spacing) <= radius)
+            np.testing.assert_array_equal(
+                erode_mm(mask, radius, spacing),
+                ndimage.distance_transform_edt(mask, sampling=spacing) > radius)
+    empty, full = np.zeros((5, 6, 7), bool), np.ones((5, 6, 7), bool)
+    assert not dilate_mm(empty, 2.0, SPACING).any() and dilate_mm(full, 2.0, SPACING).all()
+    assert erode_mm(full, 2.0, SPACING).all() and not erode_mm(empty, 2.0, SPACING).any()

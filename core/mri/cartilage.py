@@ -19,7 +19,7 @@ from scipy.spatial import cKDTree
 from ..errors import SkelError
 from ..types import Mesh, Volume
 from .elastic import warp_normals, warp_points
-from .segment import gaussian_derivatives
+from .segment import dilate_mm, gaussian_derivatives
 
 #: Gaussian derivative scale, in voxels of the finest axis.
 EDGE_SIGMA_VOX = 1.0
@@ -157,11 +157,11 @@ def shell_mask(grid: Volume, inner_mm, normals, thickness_mm, *, outside=None) -
     seeded = np.zeros(tuple(hi - lo), bool)
     cell = np.clip(np.rint(index).astype(int) - lo, 0, hi - lo - 1)
     seeded[tuple(cell.T)] = True
-    close = ndimage.distance_transform_edt(~seeded, sampling=spacing) \
-        <= reach + float(spacing.max())
+    close = dilate_mm(seeded, reach + float(spacing.max()), spacing)
     voxels = np.argwhere(close) + lo
     centres = grid.world(voxels)
-    distance, nearest = cKDTree(inner).query(centres, distance_upper_bound=reach)
+    distance, nearest = cKDTree(inner).query(centres, distance_upper_bound=reach,
+                                              workers=-1)
     near = np.isfinite(distance)
     offset = centres[near] - inner[nearest[near]]
     along = np.einsum("ij,ij->i", offset, normals[nearest[near]])
@@ -223,7 +223,8 @@ def onto_surface(carried, carried_normals, bone: Mesh, prior, *, match_mm: float
     60 deg of its own takes that point's prior thickness (the subject's interface is then as
     dense as its own mesh, whatever the template's resolution). Returns the vertices, their
     normals and their prior thickness."""
-    distance, nearest = cKDTree(carried).query(bone.vertices, distance_upper_bound=match_mm)
+    distance, nearest = cKDTree(carried).query(bone.vertices, distance_upper_bound=match_mm,
+                                               workers=-1)
     hit = np.isfinite(distance)
     vertex, source = np.flatnonzero(hit), nearest[hit]
     offset = carried[source] - bone.vertices[vertex]

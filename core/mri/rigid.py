@@ -232,7 +232,7 @@ class _Fixed:
 
 def _pairs(fixed: _Fixed, p, n_moving, cos_max, gate_mm):
     """Nearest fixed point of each moving point; mask of the pairs kept, and residuals."""
-    d, idx = fixed.tree.query(p, distance_upper_bound=gate_mm)
+    d, idx = fixed.tree.query(p, distance_upper_bound=gate_mm, workers=-1)
     found = np.isfinite(d)
     idx = np.where(found, idx, 0)
     normals = fixed.normals[idx]

@@ -26,14 +26,29 @@ CLOSE_MM = 1.0
 
 
 def dilate_mm(mask: np.ndarray, radius_mm: float, spacing) -> np.ndarray:
-    """Dilation by a ball of ``radius_mm`` (exact Euclidean distance, linear in voxels)."""
-    return ndimage.distance_transform_edt(~np.asarray(mask, bool), sampling=spacing) \
-        <= radius_mm
+    """Dilation by a ball of ``radius_mm``: the voxels whose centre lies within ``radius_mm``
+    of a voxel of ``mask`` (exact Euclidean distance, linear in voxels).
+
+    The distances are SimpleITK's signed Maurer transform, squared, which equals
+    ``scipy.ndimage.distance_transform_edt`` (the tests compare them) in a third to a half of
+    its time and on every core."""
+    import SimpleITK as sitk
+
+    mask = np.asarray(mask, bool)
+    if not mask.any() or mask.all():
+        return mask.copy()
+    image = sitk.GetImageFromArray(mask.astype(np.uint8))
+    image.SetSpacing([float(s) for s in np.asarray(spacing, float)[::-1]])  # (k, j, i) order
+    squared = sitk.SignedMaurerDistanceMap(image, insideIsPositive=False, squaredDistance=True,
+                                           useImageSpacing=True)
+    # inside the mask the signed distance is negative, so it is within any radius
+    return sitk.GetArrayViewFromImage(squared) <= float(radius_mm) ** 2
 
 
 def erode_mm(mask: np.ndarray, radius_mm: float, spacing) -> np.ndarray:
     """Erosion by a ball of ``radius_mm``: voxels farther than that from the outside."""
-    return ndimage.distance_transform_edt(np.asarray(mask, bool), sampling=spacing) > radius_mm
+    mask = np.asarray(mask, bool)
+    return ~dilate_mm(~mask, radius_mm, spacing)
 
 
 def fill_holes(mask: np.ndarray) -> np.ndarray:
