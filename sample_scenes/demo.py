@@ -15,8 +15,11 @@ Stages, in order, each with a progress line or bar:
 - out/report.md and out/report.html (self-contained) with every table and figure and the time of
   each stage.
 
-A stage whose parameters, inputs and code are unchanged since an earlier run into the same folder
-is reused (`skel_study.stages`); the report is always rewritten. The extension is built and
+The studies (everything but the Blender stages) run in ``--jobs`` spawned worker processes, one
+core each, longest first, while this process, the one that imported bpy, runs the Blender stages
+in the order above; ``--jobs 0`` runs everything here, one stage after another. A stage whose
+parameters, inputs and code are unchanged since an earlier run into the same folder is reused
+(`skel_study.stages`); the report is always rewritten. The extension is built and
 installed exactly as a user gets it (build.py zip -> Blender's own installer), into
 out/.blender_user so the user's own Blender set-up is never touched, and only when a Blender stage
 has to run. Real data are read from SKEL_DATA or ../shared/data; a section whose data is absent
@@ -36,6 +39,8 @@ import tomllib
 from pathlib import Path
 
 from tqdm import tqdm
+
+from skel_study.workers import one_thread
 
 ROOT = Path(__file__).resolve().parents[1]
 HERE = Path(__file__).resolve().parent
@@ -83,7 +88,23 @@ class Bar:
             self.shown = 4 * done // total
             line = tqdm.format_meter(done, total, time.perf_counter() - self.start, ncols=70,
                                      ascii=" #", bar_format=BAR_FORMAT)
-            print(line, flush=True, file=stream)
+            print(self.line(line), flush=True, file=stream)
+
+    def line(self, meter: str) -> str:
+        """The line printed at a quarter (not on a terminal)."""
+        return meter
+
+
+class LineBar(Bar):
+    """A `Bar` that prints a line at every quarter even on a terminal, naming its stage: the
+    bars of stages running side by side would overwrite each other."""
+
+    def __init__(self, title: str, stream=None):
+        super().__init__(title, stream)
+        self.tty = False
+
+    def line(self, meter: str) -> str:
+        return f"{meter}  {self.title}"
 
 
 def data_root() -> Path:
@@ -232,6 +253,59 @@ class Blender:
             self._render = install_extension(bpy, zip_path)
             self._bpy = bpy
         return self._bpy, self._render
+
+
+class Studies:
+    """The study stages, run by ``jobs`` spawned worker processes while this process runs the
+    Blender stages (``jobs=0``: each study here, at once, in the order submitted). A study's
+    result and time come back in the order submitted (`results`)."""
+
+    def __init__(self, out: Path, stages, say, *, jobs: int, start: float):
+        self.out, self.stages, self.say, self.start = out, stages, say, start
+        self.jobs = max(0, int(jobs))
+        self.pending = []   # (name, future or (result, timing))
+        self.executor = None
+        if self.jobs:
+            import multiprocessing
+            from concurrent.futures import ProcessPoolExecutor
+
+            self.executor = ProcessPoolExecutor(
+                max_workers=self.jobs, mp_context=multiprocessing.get_context("spawn"),
+                initializer=one_thread)
+
+    def submit(self, name: str, title: str, fn, *, inputs=(), params=None) -> None:
+        from skel_study.stages import run_stage
+
+        args = (self.out, self.stages.code, self.start, name, title, fn)
+        kwargs = dict(params=dict(params or {}), inputs=list(inputs), bar=LineBar)
+        if self.executor is None:
+            kwargs["bar"] = Bar
+            try:
+                self.pending.append(run_stage(*args, **kwargs))
+            except RuntimeError as exc:
+                raise DemoError(str(exc)) from None
+        else:
+            self.pending.append(self.executor.submit(run_stage, *args, **kwargs))
+
+    def results(self) -> list:
+        """Every study's result, in the order submitted; their times join the stages'."""
+        done = []
+        for item in self.pending:
+            if self.executor is not None:
+                try:
+                    item = item.result()
+                except RuntimeError as exc:
+                    raise DemoError(str(exc)) from None
+            result, timing = item
+            self.stages.timings.append(tuple(timing))
+            done.append(result)
+        self.cancel()
+        return done
+
+    def cancel(self) -> None:
+        if self.executor is not None:
+            self.executor.shutdown(wait=True, cancel_futures=True)
+            self.executor = None
 
 
 def relative(out: Path, *paths: Path) -> list[str]:
@@ -478,6 +552,10 @@ DESCRIPTION = ("Run every stage on the sample scenes and on the real data in ../
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--out", type=Path, default=Path("out"), metavar="DIR",
                         help="output folder (default: out)")
+    parser.add_argument("--jobs", type=int, default=min(2, os.cpu_count() or 1), metavar="N",
+                        help="worker processes that run the studies while this one runs the "
+                        "Blender stages (default: up to 2, one per core; 0 runs everything "
+                        "here, one stage after another)")
 
 
 def add_command(commands) -> None:
@@ -491,7 +569,8 @@ def add_command(commands) -> None:
 
 def _run_demo(args) -> int:
     # The demo prints from a Python of its own: --quiet and --json silence it there.
-    code = subprocess.run([sys.executable, "-m", "skel_study.demo", "--out", str(args.out)],
+    code = subprocess.run([sys.executable, "-m", "skel_study.demo", "--out", str(args.out),
+                           "--jobs", str(args.jobs)],
                           stdout=subprocess.DEVNULL if args.quiet or args.json else None).returncode
     args.report.update(outputs=[str(args.out / "report.html"), str(args.out / "report.md")])
     return code
@@ -515,7 +594,7 @@ def main(argv=None) -> int:
         print(f"skel demo: error: needs a Skel checkout: {ROOT / 'build.py'} builds the Blender "
               "extension it installs, and it is not there", file=sys.stderr)
         return 2
-    clock = time.perf_counter()
+    clock, start_epoch = time.perf_counter(), time.time()
 
     def say(text: str) -> None:
         print(f"[{time.perf_counter() - clock:6.1f}s] {text}", flush=True)
@@ -529,33 +608,34 @@ def main(argv=None) -> int:
     root = data_root()
     sections, stills, produced = [], {}, []
 
+    # The studies run in worker processes beside the Blender stages (which need this one, the
+    # process that imported bpy), longest first; each study is one core's work.
+    pool = Studies(out, stages, say, jobs=args.jobs, start=start_epoch)
+
     def study(name, title, fn, inputs=(), **params):
-        bar = Bar(title)
-        result = stages.run(name, title, lambda: fn(out, progress=bar, **params),
-                            params=params, inputs=inputs, announce=say)
-        sections.append(result)
+        pool.submit(name, title, fn, inputs=inputs, params=params)
 
     try:
+        study("mri_dess", "real knee MRI (DESS): segment, contours, thickness maps",
+              study_mri.real_dess, inputs=[root / "knee_mri_dess", root / "knee_labels_oai"],
+              data_root=root)
+        study("k_curves", "error against K: shoe, torso, face and the standard sequences",
+              study_video.k_curves, inputs=[root / "nrsfm"], data_root=root)
+        study("table3", "Table 3: 20 gait data sets with skin artefact, every method",
+              study_markers.table3)
+        study("video", "video -> tracks -> 3D shapes (the shoe)", study_video.video_to_shapes)
+        study("sta_pins", "real skin artefact with bone pins (ISB STA): every method",
+              study_markers.sta_pins, inputs=[root / "sta_isb"], data_root=root)
+        study("table4", "Table 4: the shoe from calibrated cameras", study_video.table4)
+        study("table2", "Table 2: the face from two uncalibrated cameras", study_video.table2)
+        study("knee_angles", "knee angles over the gait cycle through the Table 1 chain",
+              study_markers.knee_angles)
         produced += stages.run(
             "knee_mri", "knee MRI phantom: segment with the add-on's Segment Knee MRI",
             lambda: make_knee_mri(blender, sub, out), params=knee_mri_recipe(),
             announce=say)["outputs"]
         study("mri_phantom", "knee MRI phantom: score, contours, thickness maps",
               study_mri.phantom, inputs=[out / "knee_mri"], folder=out / "knee_mri")
-        study("mri_dess", "real knee MRI (DESS): segment, contours, thickness maps",
-              study_mri.real_dess, inputs=[root / "knee_mri_dess", root / "knee_labels_oai"],
-              data_root=root)
-        study("table3", "Table 3: 20 gait data sets with skin artefact, every method",
-              study_markers.table3)
-        study("sta_pins", "real skin artefact with bone pins (ISB STA): every method",
-              study_markers.sta_pins, inputs=[root / "sta_isb"], data_root=root)
-        study("knee_angles", "knee angles over the gait cycle through the Table 1 chain",
-              study_markers.knee_angles)
-        study("table2", "Table 2: the face from two uncalibrated cameras", study_video.table2)
-        study("k_curves", "error against K: shoe, torso, face and the standard sequences",
-              study_video.k_curves, inputs=[root / "nrsfm"], data_root=root)
-        study("table4", "Table 4: the shoe from calibrated cameras", study_video.table4)
-        study("video", "video -> tracks -> 3D shapes (the shoe)", study_video.video_to_shapes)
         for name in SCENES:
             recipe = scene_recipe(name)
             if "data" in recipe and not (root / recipe["data"]).is_file():
@@ -582,22 +662,31 @@ def main(argv=None) -> int:
         study("table4_rendered", "Table 4 end to end on the rendered rig: calibrate, track, "
               "match, triangulate, factorise", study_rig.table4_rendered,
               inputs=[out / "rig"], folder=out / "rig", **study_rig.RIG)
+        sections += pool.results()
     except (DemoError, SkelError) as exc:
+        pool.cancel()
         print(f"skel demo: error: {' '.join(str(exc).split())}", file=sys.stderr)
         return 2
+    except BaseException:
+        pool.cancel()
+        raise
     sections.append(videos_section(out, {n: stills[n] for n in VIDEOS + SCENES if n in stills}))
     from skel_study.study import section
 
+    side = (f" The studies ran in {pool.jobs} worker process(es) while this one ran the "
+            "Blender stages, so the stages' times add up to more than the run's wall clock."
+            if pool.jobs else "")
     sections.append(section("stages", "Time of each stage",
                             "Wall-clock seconds on this machine. A stage whose parameters, "
-                            "inputs and code had not changed since an earlier run was reused.",
-                            tables=[stage_table(stages.timings)]))
+                            "inputs and code had not changed since an earlier run was reused."
+                            + side, tables=[stage_table(stages.timings,
+                                                        wall=time.perf_counter() - clock)]))
     sections.sort(key=lambda s: REPORT_ORDER.index(s["id"]) if s["id"] in REPORT_ORDER
                   else len(REPORT_ORDER))
     md, html = write_report(out, sections, title="Skel: the paper's study on Skel's scenes",
                             preface=preface(out, root))
     total = time.perf_counter() - clock
-    print("\nstages:")
+    print(f"\nstages ({pool.jobs} worker process(es) beside Blender's):")
     for title, seconds, reused in stages.timings:
         print(f"  {seconds:7.1f} s  {'(reused) ' if reused else ''}{title}")
     print(f"  {total:7.1f} s  this run\noutputs:")

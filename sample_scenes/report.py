@@ -53,12 +53,15 @@ def _md_table(table: dict) -> str:
     return "\n".join(lines)
 
 
-def stage_table(timings) -> dict:
+def stage_table(timings, wall: float | None = None) -> dict:
     """``timings``: ``(stage, seconds, reused)`` triples -> a table (the total of this run
-    counts only what ran)."""
+    counts only what ran); ``wall``, the run's wall-clock time, is less than that total when
+    stages ran side by side."""
     rows = [[title, seconds, "reused" if reused else "ran"] for title, seconds, reused in timings]
     ran = sum(seconds for _, seconds, reused in timings if not reused)
-    rows.append(["total of this run", ran, ""])
+    rows.append(["total of this run (the stages' times added)", ran, ""])
+    if wall is not None:
+        rows.append(["wall clock of this run (stages side by side)", wall, ""])
     return {"caption": "Time of each stage (s); a reused stage shows the time it took when it "
                        "ran", "header": ["stage", "time (s)", "this run"], "rows": rows}
 

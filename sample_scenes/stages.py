@@ -107,4 +107,29 @@ class Stages:
         return result
 
 
-__all__ = ["Stages", "code_digest", "stage_key"]
+def run_stage(out, code: str, start: float, name: str, title: str, fn, *, params: dict,
+              inputs=(), bar=None):
+    """One stage in a worker process (`skel demo` runs its studies beside the Blender stages).
+
+    ``fn(out, progress=bar(title), **params)`` runs through `Stages.run`, so its record is
+    written and an up-to-date one reused, as in the parent; ``start`` is the parent's
+    ``time.time()`` at its start, for the time stamps of the announcements. Returns
+    ``(result, (title, seconds, reused))``; a failure comes back as an exception of one line
+    (an exception of the worker's own type may not survive the return to the parent).
+    """
+
+    def announce(text: str) -> None:
+        print(f"[{time.time() - start:6.1f}s] {text}", flush=True)
+
+    stages = Stages(Path(out), code=code)
+    progress = bar(title) if bar is not None else None
+    try:
+        result = stages.run(name, title, lambda: fn(out, progress=progress, **params),
+                            params=params, inputs=inputs, announce=announce)
+    except Exception as exc:  # noqa: BLE001 - handed to the parent as one line
+        raise RuntimeError(f"{title}: {type(exc).__name__}: {' '.join(str(exc).split())}") \
+            from None
+    return result, stages.timings[-1]
+
+
+__all__ = ["Stages", "code_digest", "stage_key", "run_stage"]

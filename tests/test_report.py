@@ -58,7 +58,7 @@ def test_report_has_every_table_and_embeds_every_figure(tmp_path):
                          "rows": [[1, 3.3, 3.28], [2, None, 2.95]]}],
                 figures=[{"path": rel, "caption": "error against K"}]),
         section("times", "Time of each stage", "- one\n- two",
-                tables=[stage_table([("a", 2.0, False), ("b", 5.0, True)])]),
+                tables=[stage_table([("a", 2.0, False), ("b", 5.0, True)], wall=1.5)]),
     ]
     md, html = write_report(tmp_path, sections, title="Report", preface="made by a test")
     text = md.read_text()
@@ -72,7 +72,8 @@ def test_report_has_every_table_and_embeds_every_figure(tmp_path):
     assert base64.b64decode(data) == (tmp_path / rel).read_bytes()
     assert not re.search(r'(src|href)="(?!data:|#)', page)
     # the stage table's total counts only what ran this time
-    assert "| total of this run | 2.00 |" in text
+    assert "| total of this run (the stages' times added) | 2.00 |" in text
+    assert "| wall clock of this run (stages side by side) | 1.50 |" in text
 
 
 def test_a_missing_figure_or_a_repeated_section_is_an_error(tmp_path):
@@ -120,6 +121,62 @@ def test_a_failed_stage_leaves_no_record(tmp_path):
     with pytest.raises(RuntimeError):
         stages.run("s", "a stage", fail, announce=lambda _: None)
     assert not (tmp_path / ".stages" / "s.json").exists()
+
+
+STUDIES = """
+import os
+
+def ok(out, progress=None, value=0):
+    progress(1, 1)
+    (out / f"ok{value}.txt").write_text("done")
+    return {"id": f"s{value}", "outputs": [f"ok{value}.txt"], "pid": os.getpid(),
+            "threads": os.environ.get("OMP_NUM_THREADS")}
+
+def fails(out, progress=None):
+    raise ValueError("no such knee")
+"""
+
+
+@pytest.mark.parametrize("jobs", [0, 2])
+def test_studies_run_beside_this_process_and_come_back_in_order(tmp_path, monkeypatch, jobs):
+    import os
+    import time
+
+    from skel_study.demo import DemoError, Studies
+
+    # a module of study functions the spawned workers import (they get this sys.path)
+    (tmp_path / "fake_studies.py").write_text(STUDIES)
+    monkeypatch.syspath_prepend(str(tmp_path))
+    import fake_studies
+
+    out = tmp_path / "out"
+    out.mkdir()
+
+    def run():
+        stages = Stages(out, code="v1")
+        pool = Studies(out, stages, print, jobs=jobs, start=time.time())
+        for value in (1, 2, 3):
+            pool.submit(f"s{value}", f"study {value}", fake_studies.ok, params={"value": value})
+        return pool.results(), stages.timings
+
+    results, timings = run()
+    assert [r["id"] for r in results] == ["s1", "s2", "s3"]
+    assert [t[0] for t in timings] == ["study 1", "study 2", "study 3"]
+    assert not any(t[2] for t in timings)
+    # in workers of their own, one numerical thread each; or here
+    assert all((r["pid"] == os.getpid()) == (jobs == 0) for r in results)
+    if jobs:
+        assert {r["threads"] for r in results} == {"1"}
+    assert all((out / ".stages" / f"s{v}.json").is_file() for v in (1, 2, 3))
+    results_again, timings_again = run()
+    assert results_again == results and all(t[2] for t in timings_again)   # reused
+
+    pool = Studies(out, Stages(out, code="v1"), print, jobs=jobs, start=time.time())
+    with pytest.raises(DemoError, match="a bad study: ValueError: no such knee"):
+        pool.submit("bad", "a bad study", fake_studies.fails)   # here, it fails at once
+        pool.results()
+    pool.cancel()
+    assert not (out / ".stages" / "bad.json").exists()
 
 
 def test_code_digest_follows_the_source(tmp_path):
