@@ -48,11 +48,9 @@ def test_affine_warp_of_a_patch_is_recovered():
     points = np.array([[60.0, 70.0], [95.0, 85.0], [75.0, 100.0]])
     eye = np.broadcast_to(np.eye(2), (3, 2, 2)).copy()
     template = sample(before, points, eye, grid)
-    gx = np.gradient(after, axis=1).astype(np.float32)
-    gy = np.gradient(after, axis=0).astype(np.float32)
     truth = points @ matrix.T + shift
     start = truth + [[0.8, -0.6], [-0.7, 0.5], [0.4, 0.9]]
-    x, A, corr = align(after, gx, gy, template, grid, start, eye, iterations=20)
+    x, A, corr = align(after, template, grid, start, eye, iterations=20)
     assert np.abs(x - truth).max() < 0.05
     assert np.abs(A - matrix).max() < 0.02
     assert corr.min() > 0.99

@@ -88,17 +88,30 @@ def ncc(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     return np.where(den > 0, (a * b).sum(axis=1) / np.maximum(den, 1e-12), 0.0)
 
 
-def align(image, gx, gy, template, grid, x, A, *, iterations: int = 8):
+def _sample_gradient(image, x, A, grid):
+    """The patch (P, n) of ``image`` at ``x[p] + A[p] @ grid`` and the image's x and y
+    derivatives there: central differences of samples one pixel either side (the same as
+    sampling a derivative image, as bilinear interpolation commutes with them), one remap."""
+    P, n = len(x), len(grid)
+    cx = x[:, :1] + (A[:, 0, :1] * grid[:, 0] + A[:, 0, 1:] * grid[:, 1])
+    cy = x[:, 1:] + (A[:, 1, :1] * grid[:, 0] + A[:, 1, 1:] * grid[:, 1])
+    mx = np.concatenate([cx, cx + 1, cx - 1, cx, cx], axis=1).astype(np.float32)
+    my = np.concatenate([cy, cy, cy, cy + 1, cy - 1], axis=1).astype(np.float32)
+    s = cv2.remap(image, mx, my, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
+    s = s.reshape(P, 5, n)
+    return s[:, 0], 0.5 * (s[:, 1] - s[:, 2]), 0.5 * (s[:, 3] - s[:, 4])
+
+
+def align(image, template, grid, x, A, *, iterations: int = 8, tol: float = 1e-2):
     """Gauss-Newton fit of affine warps and a gain/offset per feature.
 
     Minimises ``sum_n (alpha I(x + A d_n) + beta - T(d_n))^2`` over x (2), A (2 x 2), alpha and
     beta for every feature at once (forwards additive, Lucas & Kanade 1981 / Baker & Matthews
-    2004).
+    2004); a feature stops once its step in x is below ``tol``.
 
     Parameters
     ----------
-    image, gx, gy : ndarray of float32, shape (H, W)
-        The image and its x and y derivatives.
+    image : ndarray of float32, shape (H, W)
     template : ndarray of shape (P, n)
         Each feature's reference patch on ``grid``.
     grid : ndarray of shape (n, 2)
@@ -107,6 +120,11 @@ def align(image, gx, gy, template, grid, x, A, *, iterations: int = 8):
         Starting positions.
     A : ndarray of shape (P, 2, 2)
         Starting warps.
+    iterations : int
+        Most steps of a feature.
+    tol : float
+        Step in x, pixels, below which a feature has converged (cv2.remap interpolates at
+        1/32 pixel: smaller steps are noise).
 
     Returns
     -------
@@ -116,41 +134,35 @@ def align(image, gx, gy, template, grid, x, A, *, iterations: int = 8):
     """
     x = np.array(x, dtype=float)
     A = np.array(A, dtype=float)
-    n = grid.shape[0]
-    ones = np.ones((len(x), n, 1))
-    # the image and its derivatives as the channels of one image: one remap per iteration
-    stack = cv2.merge([image, gx, gy])
+    tc = template - template.mean(axis=1, keepdims=True)
+    active = np.arange(len(x))
     for _ in range(iterations):
-        samples = sample(stack, x, A, grid)
-        patch, Gx, Gy = samples[..., 0], samples[..., 1], samples[..., 2]
+        if not len(active):
+            break
+        patch, Gx, Gy = _sample_gradient(image, x[active], A[active], grid)
         # gain and offset by least squares, then one joint step of all eight parameters
         Ic = patch - patch.mean(axis=1, keepdims=True)
-        alpha = (Ic * (template - template.mean(axis=1, keepdims=True))).sum(1) \
-            / np.maximum((Ic * Ic).sum(1), 1e-9)
-        beta = template.mean(1) - alpha * patch.mean(1)
-        r = alpha[:, None] * patch + beta[:, None] - template
+        alpha = (Ic * tc[active]).sum(1) / np.maximum((Ic * Ic).sum(1), 1e-9)
         a = alpha[:, None]
-        J = np.concatenate([np.stack([a * Gx, a * Gy, a * Gx * grid[:, 0], a * Gx * grid[:, 1],
-                                      a * Gy * grid[:, 0], a * Gy * grid[:, 1]], axis=-1),
-                            patch[..., None], ones], axis=-1)
+        r = a * Ic - tc[active]   # alpha patch + beta - template, beta = mean(T) - alpha mean(I)
+        aGx, aGy = a * Gx, a * Gy
+        J = np.concatenate([np.stack([aGx, aGy, aGx * grid[:, 0], aGx * grid[:, 1],
+                                      aGy * grid[:, 0], aGy * grid[:, 1], patch], axis=-1),
+                            np.ones(patch.shape + (1,))], axis=-1)
         Jt = np.swapaxes(J, 1, 2)
         H = Jt @ J
         g = (Jt @ r[..., None])[..., 0]
         H += 1e-6 * np.trace(H, axis1=1, axis2=2)[:, None, None] * np.eye(8)
         step = -np.linalg.solve(H, g[..., None])[..., 0]
-        x += step[:, :2]
-        A += step[:, 2:6].reshape(-1, 2, 2)
-        if np.abs(step[:, :2]).max() < 1e-3:
-            break
+        x[active] += step[:, :2]
+        A[active] += step[:, 2:6].reshape(-1, 2, 2)
+        active = active[np.abs(step[:, :2]).max(axis=1) >= tol]
     return x, A, ncc(sample(image, x, A, grid), template)
 
 
-def _prepare(frame: np.ndarray, sigma: float):
-    img = cv2.GaussianBlur(frame.astype(np.float32), (0, 0), sigma) if sigma > 0 \
-        else frame.astype(np.float32)
-    gx = cv2.Sobel(img, cv2.CV_32F, 1, 0, ksize=1, scale=0.5)
-    gy = cv2.Sobel(img, cv2.CV_32F, 0, 1, ksize=1, scale=0.5)
-    return img, gx, gy
+def _prepare(frame: np.ndarray, sigma: float) -> np.ndarray:
+    img = frame.astype(np.float32)
+    return cv2.GaussianBlur(img, (0, 0), sigma) if sigma > 0 else img
 
 
 def pyramidal_lk(frames, points, *, window: int = 15, levels: int = 3):
@@ -234,7 +246,7 @@ def track_affine(frames, points, *, window: int = 15, levels: int = 3, refresh: 
     affine = np.full((n_frames, P, 2, 2), np.nan)
     visible = np.zeros((n_frames, P), bool)
     uv[0], affine[0], visible[0] = points, eye, True
-    img, gx, gy = _prepare(frames[0], sigma)
+    img = _prepare(frames[0], sigma)
     first = sample(img, points, eye, grid)
     template = first.copy()
     A_ref = eye.copy()          # warp of the reference patch from the first frame
@@ -250,8 +262,8 @@ def track_affine(frames, points, *, window: int = 15, levels: int = 3, refresh: 
             p1, st1, _ = cv2.calcOpticalFlowPyrLK(frames[f - 1], frames[f], p0, None, **params)
             pb, st2, _ = cv2.calcOpticalFlowPyrLK(frames[f], frames[f - 1], p1, None, **params)
             fb = np.linalg.norm(pb - p0, axis=-1).ravel()
-            img, gx, gy = _prepare(frames[f], sigma)
-            xn, An, corr = align(img, gx, gy, template[idx], grid, p1.reshape(-1, 2).astype(float),
+            img = _prepare(frames[f], sigma)
+            xn, An, corr = align(img, template[idx], grid, p1.reshape(-1, 2).astype(float),
                                  A_rel[idx])
             inside = (xn[:, 0] >= 0) & (xn[:, 0] <= width - 1) & (xn[:, 1] >= 0) \
                 & (xn[:, 1] <= height - 1)
@@ -267,7 +279,7 @@ def track_affine(frames, points, *, window: int = 15, levels: int = 3, refresh: 
             x[idx], A_rel[idx] = xn[ok], An[ok]
             if f % refresh == 0 and len(idx):
                 A_tot = A_rel[idx] @ A_ref[idx]
-                xc, Ac, c0 = align(img, gx, gy, first[idx], grid, x[idx], A_tot)
+                xc, Ac, c0 = align(img, first[idx], grid, x[idx], A_tot)
                 keep = (c0 >= min_ncc) & (np.linalg.norm(xc - x[idx], axis=1) < drift_px)
                 if not strict:
                     keep_ref = np.ones_like(keep)

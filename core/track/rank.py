@@ -167,9 +167,9 @@ def _samples(images, x, A, half):
     cx = np.empty((C, F, P, side, side), np.float32)
     cy = np.empty_like(cx)
     for out, i in ((cx, 0), (cy, 1)):
-        rows = x[..., i, None] + A[..., i, 1, None] * o                          # (C, F, P, side)
-        np.add(rows[..., :, None], (A[..., i, 0, None] * o)[..., None, :], out=out,
-               casting="unsafe")
+        rows = (x[..., i, None] + A[..., i, 1, None] * o).astype(np.float32)     # (C, F, P, side)
+        np.add(rows[..., :, None], (A[..., i, 0, None] * o).astype(np.float32)[..., None, :],
+               out=out)
     cx, cy = cx.reshape(C, F, P, -1), cy.reshape(C, F, P, -1)
     out = np.empty((C, F, P, side * side), np.float32)
     for c in range(C):
@@ -177,11 +177,6 @@ def _samples(images, x, A, half):
             out[c, f] = cv2.remap(images[c, f], cx[c, f], cy[c, f], cv2.INTER_LINEAR,
                                   borderMode=cv2.BORDER_REPLICATE)
     return out
-
-
-def _dot(a, b):
-    """Sum over the last axis of a * b (broadcast)."""
-    return np.einsum("...n,...n->...", a, b)
 
 
 def _terms(images, x, A, template, half, *, chunk: int = 16):
@@ -198,50 +193,69 @@ def _chunk_terms(images, x, A, template, half):
     """`_terms` of some frames."""
     side = 2 * half + 3
     S = _samples(images, x, A, half + 1).reshape(x.shape[:3] + (side, side))
-    patch = S[..., 1:-1, 1:-1].reshape(x.shape[:3] + (-1,))
-    gdx = 0.5 * (S[..., 1:-1, 2:] - S[..., 1:-1, :-2]).reshape(patch.shape)
-    gdy = 0.5 * (S[..., 2:, 1:-1] - S[..., :-2, 1:-1]).reshape(patch.shape)
-    T = template[:, None]                                                      # (C, 1, P, n)
-    Tc = T - T.mean(-1, keepdims=True)
-    Ic = patch - patch.mean(-1, keepdims=True)
-    icic = np.maximum(_dot(Ic, Ic), 1e-6)
-    ictc = _dot(Ic, Tc)
+    inner = (..., slice(1, -1), slice(1, -1))
+    # the patch and its central differences, each less its mean (the offset), as (side - 2)^2
+    # views of S; every sum below is one einsum over a patch (float32, of centred values)
+    Ic, gdx, gdy = S[inner], 0.5 * (S[..., 1:-1, 2:] - S[..., 1:-1, :-2]), \
+        0.5 * (S[..., 2:, 1:-1] - S[..., :-2, 1:-1])
+    n = (side - 2) ** 2
+    Ic, gdx, gdy = (v - (np.einsum("...ij->...", v) / n)[..., None, None] for v in (Ic, gdx, gdy))
+    C, P = template.shape[:2]
+    T = template.reshape(C, 1, P, side - 2, side - 2)
+    Tc = T - T.mean(axis=(-2, -1), keepdims=True)
+
+    def dot(u, v):
+        return np.einsum("...ij,...ij->...", u, v).astype(float)
+
+    icic = np.maximum(dot(Ic, Ic), 1e-6)
+    ictc = dot(Ic, Tc)
     alpha = ictc / icic
-    r = alpha[..., None] * Ic - Tc
-    # project the gain and offset directions [I - mean, 1] out of the patch's gradients
-    # (linear, so it commutes with the warp and the gain applied below)
-    for gd in (gdx, gdy):
-        gd -= gd.mean(axis=-1, keepdims=True)
-        gd -= (_dot(gd, Ic) / icic)[..., None] * Ic
-    mxx, mxy, myy = (_dot(u, v).astype(float) for u, v in ((gdx, gdx), (gdx, gdy), (gdy, gdy)))
-    mx, my = _dot(gdx, r).astype(float), _dot(gdy, r).astype(float)
+    # the gradients g with the gain and offset directions [I - mean, 1] projected out,
+    # g' = g_c - (g.Ic / Ic.Ic) Ic: M = g'.g', and against the residual r = alpha Ic - Tc
+    # (orthogonal to Ic) g'.r = alpha g.Ic - g.Tc
+    gix, giy = dot(gdx, Ic), dot(gdy, Ic)
+    mxx = dot(gdx, gdx) - gix * gix / icic
+    mxy = dot(gdx, gdy) - gix * giy / icic
+    myy = dot(gdy, gdy) - giy * giy / icic
+    mx, my = alpha * gix - dot(gdx, Tc), alpha * giy - dot(gdy, Tc)
     # image gradient from the patch's: grad_d I(x + A d) = A^T grad_x I, so the displacement
     # Jacobian is alpha A^-T (projected patch gradients): H = alpha^2 A^-T M A^-1 and
     # e = alpha A^-T m, written out for 2 x 2 matrices (a broadcast matmul of them is slow)
     det = A[..., 0, 0] * A[..., 1, 1] - A[..., 0, 1] * A[..., 1, 0]
     i00, i01 = A[..., 1, 1] / det, -A[..., 0, 1] / det
     i10, i11 = -A[..., 1, 0] / det, A[..., 0, 0] / det
-    a = alpha.astype(float)
     u0, u1 = mxx * i00 + mxy * i10, mxy * i00 + myy * i10          # M A^-1, first column
     v0, v1 = mxx * i01 + mxy * i11, mxy * i01 + myy * i11          # second column
-    h01 = i00 * v0 + i10 * v1
-    H = (a * a)[..., None, None] * np.stack([i00 * u0 + i10 * u1, h01, h01,
-                                             i01 * v0 + i11 * v1], axis=-1).reshape(a.shape
-                                                                                   + (2, 2))
-    e = a[..., None] * np.stack([i00 * mx + i10 * my, i01 * mx + i11 * my], axis=-1)
-    corr = ictc / np.sqrt(icic * np.maximum(_dot(Tc, Tc), 1e-6))
+    a2 = alpha * alpha
+    H = np.empty(alpha.shape + (2, 2))
+    H[..., 0, 0] = a2 * (i00 * u0 + i10 * u1)
+    H[..., 0, 1] = H[..., 1, 0] = a2 * (i00 * v0 + i10 * v1)
+    H[..., 1, 1] = a2 * (i01 * v0 + i11 * v1)
+    e = np.empty(alpha.shape + (2,))
+    e[..., 0] = alpha * (i00 * mx + i10 * my)
+    e[..., 1] = alpha * (i01 * mx + i11 * my)
+    corr = ictc / np.sqrt(icic * np.maximum(dot(Tc, Tc), 1e-6))
     return H, e, corr
 
 
 def _warps(Q, G):
     """A_cfp = J_cf J_c0^-1 with J_cf = Q_cf G_p; identity where J_c0 or A is degenerate."""
-    J = Q[:, :, None] @ G[None, None]                                          # (C, F, P, 2, 2)
+    J = np.einsum("cfir,prj->cfpij", Q, G)                                     # (C, F, P, 2, 2)
     J0 = J[:, :1]
-    good = np.abs(np.linalg.det(J0)) > 1e-3
-    J0 = np.where(good[..., None, None], J0, np.eye(2))
-    A = J @ np.linalg.inv(J0)
+    det0 = J0[..., 0, 0] * J0[..., 1, 1] - J0[..., 0, 1] * J0[..., 1, 0]
+    good = np.abs(det0) > 1e-3
+    # A = J J0^-1, written out for 2 x 2 matrices (a broadcast matmul of them is slow)
+    d = np.where(good, det0, 1.0)
+    i00 = np.where(good, J0[..., 1, 1] / d, 1.0)
+    i01 = np.where(good, -J0[..., 0, 1] / d, 0.0)
+    i10 = np.where(good, -J0[..., 1, 0] / d, 0.0)
+    i11 = np.where(good, J0[..., 0, 0] / d, 1.0)
+    A = np.empty_like(J)
+    for i in range(2):
+        A[..., i, 0] = J[..., i, 0] * i00 + J[..., i, 1] * i10
+        A[..., i, 1] = J[..., i, 0] * i01 + J[..., i, 1] * i11
     # a patch squashed to a line or blown up tenfold is a failed fit of G: no warp
-    det = np.linalg.det(A)
+    det = A[..., 0, 0] * A[..., 1, 1] - A[..., 0, 1] * A[..., 1, 0]
     good = good & (np.abs(det) > 0.01) & (np.abs(det) < 100)
     return np.where(good[..., None, None], A, np.eye(2))
 
