@@ -103,3 +103,19 @@ def test_too_many_basis_shapes_pickles_and_existing_outputs_are_refused(tmp_path
     err = _error(tmp_path, capsys, ["nrsfm", str(tracks), "--basis", "two", "--out",
                                     str(tmp_path / "s.npz")])
     assert "--basis" in err
+
+
+@pytest.mark.parametrize("name, k", [("shoe", 2), ("face", 4)])
+def test_the_default_auto_basis_chooses_the_true_k(tmp_path, capsys, name, k):
+    # the CLI's defaults (BMM, --basis auto): screened by held-out prediction, the chosen K
+    # fitted by BMM; 0.3 px of noise, as tests/test_nrsfm_select.py
+    truth = scene(name, k=k, frames=120, noise_px=0.3, seed=2)
+    tracks = _tracks(tmp_path, uv=truth.uv, visible=truth.visible)
+    out = tmp_path / "shapes.npz"
+    assert main(["nrsfm", str(tracks), "--out", str(out)]) == 0
+    assert f"K = {k} (chosen by held-out prediction" in capsys.readouterr().out
+    with np.load(out, allow_pickle=False) as data:
+        assert int(data["k"]) == k and str(data["method"]) == "bmm"
+        # the sweep stopped after the first K that did not improve on the chosen one
+        fitted = np.isfinite(data["k_heldout_px"]).all(axis=1)
+        assert list(data["k_candidates"][fitted]) == list(range(1, k + 2))

@@ -19,7 +19,7 @@ def fit(uv, visible, k):
 def test_the_true_number_of_basis_shapes_is_chosen(name, k):
     # 0.3 px of noise; the held-out error falls until K reaches the truth, then stops falling
     truth = scene(name, k=k, frames=120, noise_px=0.3, seed=2)
-    curve = choose_k(fit, truth.uv, truth.visible, ks=range(1, k + 3))
+    curve = choose_k(fit, truth.uv, truth.visible, ks=range(1, k + 3), stop_early=False)
     assert curve.best == k
     mean = np.nanmean(curve.heldout_px, axis=1)
     assert np.all(np.diff(mean[:k]) < 0)

@@ -2,9 +2,11 @@
 
 For each K a fraction of the visible entries is hidden, the model fitted to the rest and the
 hidden positions predicted (RMS 2D error, pixels); the training residual always falls with K, so
-it cannot choose. The rule is Breiman's "one standard error": the smallest K whose mean held-out
-error is within one standard error (over the folds) of the lowest. The curve is returned for
-plots and checks. Reasoning: docs/nrsfm.md.
+it cannot choose. The rule goes up from the smallest K and takes K + 1 only while it predicts the
+hidden entries better than K by more than one standard error of the paired per-fold difference
+(the folds are the same for every K, so the difference is measured fold by fold, not between two
+means); the first K whose successor does not is chosen, and the sweep stops there. The curve is
+returned for plots and checks. Reasoning and measurements: docs/nrsfm.md.
 """
 
 from __future__ import annotations
@@ -71,8 +73,20 @@ def _folds(visible: np.ndarray, folds: int, share: float, seed: int) -> list[np.
     return masks
 
 
+def improves(worse: np.ndarray, better: np.ndarray) -> bool:
+    """Whether held-out errors ``better`` (per fold) are lower than ``worse`` by more than one
+    standard error of their paired difference (folds where either fit failed are left out; with
+    one usable fold, by any amount; with none, not)."""
+    d = (worse - better)[np.isfinite(worse) & np.isfinite(better)]
+    if d.size == 0:
+        return False
+    se = d.std(ddof=1) / np.sqrt(d.size) if d.size > 1 else 0.0
+    return bool(d.mean() > se)
+
+
 def choose_k(fit: Callable[..., Reconstruction], uv, visible=None, *, ks=None,
              folds: int = FOLDS, share: float = HOLDOUT, seed: int = 0,
+             stop_early: bool = True,
              progress: Callable[[int, int], None] | None = None) -> KCurve:
     """The number of basis shapes by held-out prediction (see the module notes).
 
@@ -83,11 +97,15 @@ def choose_k(fit: Callable[..., Reconstruction], uv, visible=None, *, ks=None,
     uv, visible
         Tracks as for every factorisation (`skel.nrsfm.common.check_tracks`).
     ks : iterable of int, optional
-        Candidates; default 1 to min(8, P // 3).
+        Candidates, tried in increasing order; default 1 to min(8, P // 3).
     folds, share, seed
         Number of disjoint hidden sets, the share of entries each hides, and its seed.
+    stop_early : bool
+        Stop fitting once the choice is made (the K after the chosen one is the last fitted;
+        the rows of the K not fitted are NaN). False fits every candidate, for plots; the
+        choice is the same.
     progress : callable, optional
-        Called with (done, total) after each fit.
+        Called with (done, total) after each fit (and with (total, total) on an early stop).
 
     Returns
     -------
@@ -95,7 +113,8 @@ def choose_k(fit: Callable[..., Reconstruction], uv, visible=None, *, ks=None,
     """
     uv, visible = check_tracks(uv, visible)
     n_points = uv.shape[2]
-    ks = np.arange(1, min(8, n_points // 3) + 1) if ks is None else np.asarray(list(ks), int)
+    ks = np.arange(1, min(8, n_points // 3) + 1) if ks is None else np.sort(np.asarray(list(ks),
+                                                                                     int))
     if ks.size == 0 or np.any(ks < 1) or np.any(3 * ks > n_points):
         raise SkelError(f"expected candidates K with 1 <= K <= P / 3 = {n_points // 3}, got "
                         f"{ks.tolist()}", field="basis")
@@ -103,6 +122,7 @@ def choose_k(fit: Callable[..., Reconstruction], uv, visible=None, *, ks=None,
     heldout = np.full((len(ks), folds), np.nan)
     train = np.full((len(ks), folds), np.nan)
     total, done = len(ks) * folds, 0
+    best = None
     for i, k in enumerate(ks):
         for j, hidden in enumerate(masks):
             keep = visible & ~hidden
@@ -118,15 +138,19 @@ def choose_k(fit: Callable[..., Reconstruction], uv, visible=None, *, ks=None,
             done += 1
             if progress is not None:
                 progress(done, total)
-    mean = np.nanmean(heldout, axis=1)
-    if not np.isfinite(mean).any():
+        # a K none of whose fits succeeded is passed over
+        if (best is None and i > 0 and np.isfinite(heldout[i - 1]).any()
+                and not improves(heldout[i - 1], heldout[i])):
+            best = int(ks[i - 1])
+            if stop_early:
+                break
+    if not np.isfinite(heldout).any():
         raise SkelError("no candidate K could be fitted", field="basis")
-    sem = np.nanstd(heldout, axis=1, ddof=1) / np.sqrt(np.isfinite(heldout).sum(axis=1)) \
-        if folds > 1 else np.zeros(len(ks))
-    lowest = int(np.nanargmin(mean))
-    threshold = mean[lowest] + np.nan_to_num(sem[lowest])
-    best = int(ks[np.flatnonzero(mean <= threshold)[0]])
+    if best is None:                     # every step improved: the largest K that could be fitted
+        best = int(ks[np.flatnonzero(np.isfinite(heldout).any(axis=1))[-1]])
+    if done < total and progress is not None:
+        progress(total, total)
     return KCurve(ks=ks, heldout_px=heldout, train_px=train, best=best)
 
 
-__all__ = ["KCurve", "choose_k", "HOLDOUT", "FOLDS"]
+__all__ = ["KCurve", "choose_k", "improves", "HOLDOUT", "FOLDS"]

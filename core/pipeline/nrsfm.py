@@ -40,15 +40,20 @@ def _checked(tracks, path) -> Tracks:
 
 
 def fitter(method: str, *, screening: bool = False) -> Callable[..., Reconstruction]:
-    """``fit(uv, visible, k) -> Reconstruction`` for a method name; ``screening`` gives the
-    faster variant used to compare K (Bregler without its joint polish)."""
+    """``fit(uv, visible, k) -> Reconstruction`` for a method name; ``screening`` gives the fit
+    that compares K for either method: Bregler's least-squares alternation from the rigid start,
+    without its joint polish. It fits the image model alone; BMM's shape step adds a prior that
+    biases its image predictions, so that every extra K looks a little better (docs/nrsfm.md)."""
+    if method not in METHODS:
+        raise SkelError(f"expected one of {list(METHODS)}, got {method!r}", field="--method")
+    if screening:
+        from ..nrsfm.bregler import bregler
+        return lambda uv, visible, k: bregler(uv, visible, k=k, init="rigid", polish=False)
     if method == "bregler":
         from ..nrsfm.bregler import bregler
-        return lambda uv, visible, k: bregler(uv, visible, k=k, polish=not screening)
-    if method == "bmm":
-        from ..nrsfm.bmm import bmm
-        return lambda uv, visible, k: bmm(uv, visible, k=k)
-    raise SkelError(f"expected one of {list(METHODS)}, got {method!r}", field="--method")
+        return lambda uv, visible, k: bregler(uv, visible, k=k)
+    from ..nrsfm.bmm import bmm
+    return lambda uv, visible, k: bmm(uv, visible, k=k)
 
 
 def parse_basis(value) -> int | None:
