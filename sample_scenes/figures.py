@@ -24,9 +24,14 @@ def contours(volume: Volume, labels: Volume, path: Path, n: int = 4) -> None:
 
     path = Path(path)
 
-    data, lab = np.asarray(volume.data, float), np.asarray(labels.data)
+    data, lab = np.asarray(volume.data), np.asarray(labels.data)
     # the sagittal axis: the voxel axis most aligned with world x (left-right)
     axis = int(np.argmax(np.abs(np.asarray(volume.affine)[0, :3])))
+    vmax = float(np.percentile(data, 99.5))
+
+    def sagittal(values, index):            # a view of one slice (np.take gathers a copy)
+        return np.moveaxis(values, axis, 0)[index]
+
     hits = np.flatnonzero(np.moveaxis(lab == 2, axis, 0).any(axis=(1, 2)))
     picks = np.linspace(hits[0], hits[-1], n + 2)[1:-1].astype(int) if hits.size \
         else np.linspace(0, data.shape[axis] - 1, n + 2)[1:-1].astype(int)
@@ -47,10 +52,10 @@ def contours(volume: Volume, labels: Volume, path: Path, n: int = 4) -> None:
         return plane
 
     for ax, index in zip(axes, picks):
-        ax.imshow(oriented(np.take(data, index, axis=axis)), cmap="gray", origin="lower",
-                  vmax=np.percentile(data, 99.5))
+        ax.imshow(oriented(sagittal(data, index).astype(float)), cmap="gray", origin="lower",
+                  vmax=vmax)
         for code, colour in colours.items():
-            mask = oriented(np.take(lab, index, axis=axis) == code)
+            mask = oriented(sagittal(lab, index) == code)
             if mask.any():
                 ax.contour(mask.astype(float), levels=[0.5], colors=colour, linewidths=0.8)
         ax.set_title(f"slice {index}")

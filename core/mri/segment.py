@@ -29,9 +29,9 @@ def dilate_mm(mask: np.ndarray, radius_mm: float, spacing) -> np.ndarray:
     """Dilation by a ball of ``radius_mm``: the voxels whose centre lies within ``radius_mm``
     of a voxel of ``mask`` (exact Euclidean distance, linear in voxels).
 
-    The distances are SimpleITK's signed Maurer transform, squared, which equals
-    ``scipy.ndimage.distance_transform_edt`` (the tests compare them) in a third to a half of
-    its time and on every core."""
+    The distances are SimpleITK's signed Maurer transform, squared: the voxels are those of
+    ``scipy.ndimage.distance_transform_edt`` (the tests compare them), in less time (a 4.8 M
+    voxel bone box: 0.5-0.7 s against 1.2-2.0 s on 2 shared cores) and on every core."""
     import SimpleITK as sitk
 
     mask = np.asarray(mask, bool)

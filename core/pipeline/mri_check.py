@@ -22,8 +22,12 @@ def write_check_png(path, subject: Volume, stages: dict, *, every: int = 10) -> 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    data = np.asarray(subject.data, float)
+    data = np.asarray(subject.data)
     axis = int(np.argmax(np.abs(np.asarray(subject.affine)[0, :3])))   # left-right
+
+    def sagittal(volume, index):      # a view of one slice (np.take would gather a copy)
+        return np.moveaxis(volume, axis, 0)[index]
+
     reached = np.zeros(subject.shape[axis], bool)
     for labels in stages.values():
         reached |= np.moveaxis(labels > 0, axis, 0).any(axis=(1, 2))
@@ -43,13 +47,13 @@ def write_check_png(path, subject: Volume, stages: dict, *, every: int = 10) -> 
                6: "magenta"}
     fig, axes = plt.subplots(len(stages), len(picks), squeeze=False,
                              figsize=(2.6 * len(picks), 2.8 * len(stages)))
-    vmax = float(np.percentile(data, 99.5))
+    vmax = float(np.percentile(data[::2, ::2, ::2], 99.5))   # every 8th voxel is plenty
     for row, (stage, labels) in enumerate(stages.items()):
         for col, index in enumerate(picks):
             ax = axes[row, col]
-            ax.imshow(oriented(np.take(data, index, axis=axis)), cmap="gray", origin="lower",
-                      vmax=vmax)
-            plane = oriented(np.take(labels, index, axis=axis))
+            ax.imshow(oriented(sagittal(data, index).astype(float)), cmap="gray",
+                      origin="lower", vmax=vmax)
+            plane = oriented(sagittal(labels, index))
             for code, colour in colours.items():
                 if (plane == code).any():
                     ax.contour((plane == code).astype(float), levels=[0.5], colors=colour,
