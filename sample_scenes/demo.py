@@ -260,10 +260,10 @@ class Studies:
     Blender stages (``jobs=0``: each study here, at once, in the order submitted). A study's
     result and time come back in the order submitted (`results`)."""
 
-    def __init__(self, out: Path, stages, say, *, jobs: int, start: float):
-        self.out, self.stages, self.say, self.start = out, stages, say, start
+    def __init__(self, out: Path, stages, *, jobs: int, start: float):
+        self.out, self.stages, self.start = out, stages, start
         self.jobs = max(0, int(jobs))
-        self.pending = []   # (name, future or (result, timing))
+        self.pending = []   # per study: its future, or (result, timing) when run here
         self.executor = None
         if self.jobs:
             import multiprocessing
@@ -580,6 +580,8 @@ def main(argv=None) -> int:
     parser = argparse.ArgumentParser(prog="skel demo", description=DESCRIPTION)
     add_arguments(parser)
     args = parser.parse_args(argv)
+    if args.jobs < 0:
+        parser.error(f"--jobs: expected 0 or more worker processes, got {args.jobs}")
     out = args.out.resolve()
     out.mkdir(parents=True, exist_ok=True)
     import skel
@@ -610,7 +612,7 @@ def main(argv=None) -> int:
 
     # The studies run in worker processes beside the Blender stages (which need this one, the
     # process that imported bpy), longest first; each study is one core's work.
-    pool = Studies(out, stages, say, jobs=args.jobs, start=start_epoch)
+    pool = Studies(out, stages, jobs=args.jobs, start=start_epoch)
 
     def study(name, title, fn, inputs=(), **params):
         pool.submit(name, title, fn, inputs=inputs, params=params)

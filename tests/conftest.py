@@ -70,6 +70,7 @@ SLOW = {
     # choosing K: a fit for every candidate K
     "tests/test_nrsfm_select.py::test_the_true_number_of_basis_shapes_is_chosen": 117,
     "tests/test_nrsfm_cli.py::test_auto_basis_writes_the_curve_that_chose_k": 36,
+    "tests/test_nrsfm_cli.py::test_the_default_auto_basis_chooses_the_true_k": 60,
     "tests/test_nrsfm_bregler.py::test_the_table_2_trend_on_the_synthetic_torso": 37,
     "tests/test_nrsfm_homogeneous.py::test_residual_decreases_up_to_k5_as_in_table_3": 27,
     # large inputs

@@ -154,7 +154,7 @@ def test_studies_run_beside_this_process_and_come_back_in_order(tmp_path, monkey
 
     def run():
         stages = Stages(out, code="v1")
-        pool = Studies(out, stages, print, jobs=jobs, start=time.time())
+        pool = Studies(out, stages, jobs=jobs, start=time.time())
         for value in (1, 2, 3):
             pool.submit(f"s{value}", f"study {value}", fake_studies.ok, params={"value": value})
         return pool.results(), stages.timings
@@ -171,7 +171,7 @@ def test_studies_run_beside_this_process_and_come_back_in_order(tmp_path, monkey
     results_again, timings_again = run()
     assert results_again == results and all(t[2] for t in timings_again)   # reused
 
-    pool = Studies(out, Stages(out, code="v1"), print, jobs=jobs, start=time.time())
+    pool = Studies(out, Stages(out, code="v1"), jobs=jobs, start=time.time())
     with pytest.raises(DemoError, match="a bad study: ValueError: no such knee"):
         pool.submit("bad", "a bad study", fake_studies.fails)   # here, it fails at once
         pool.results()
