@@ -115,28 +115,19 @@ def test_fill_holes_is_scipys():
     assert np.array_equal(fill_holes(mask), ndimage.binary_fill_holes(mask))
 
 
-def test_ball_morphology_is_the_exact_euclidean_distance():
-    """dilate_mm / erode_mm (SimpleITK's Maurer transform) select exactly the voxels that
-    scipy's exact Euclidean distance transform selects, on anisotropic grids; an empty or a
-    full mask has nothing to grow from or erode towards."""
-    from scipy import ndimage
 
-    from skel.mri.segment import dilate_mm, erode_mm
+def test_the_default_mri_steps_do_not_load_simpleitk():
+    """Importing SimpleITK before ezc3d breaks ezc3d's C3D writer in that process (both are
+    SWIG modules), and the Blender add-on runs `skel mri` in Blender's own process before it
+    imports or writes markers: the default (intensity) path's steps must not load SimpleITK."""
+    import subprocess
+    import sys
 
-    rng = np.random.default_rng(1)
-    for trial in range(12):
-        shape = tuple(rng.integers(6, 30, 3))
-        spacing = rng.uniform(0.3, 1.5, 3) if trial % 3 else np.ones(3)
-        mask = ndimage.binary_dilation(rng.random(shape) > 0.97, iterations=trial % 3)
-        if mask.all() or not mask.any():
-            continue
-        for radius in (0.5, 1.0, 2.0, 3.3):
-            np.testing.assert_array_equal(
-                dilate_mm(mask, radius, spacing),
-                ndimage.distance_transform_edt(~mask, sampling=spacing) <= radius)
-            np.testing.assert_array_equal(
-                erode_mm(mask, radius, spacing),
-                ndimage.distance_transform_edt(mask, sampling=spacing) > radius)
-    empty, full = np.zeros((5, 6, 7), bool), np.ones((5, 6, 7), bool)
-    assert not dilate_mm(empty, 2.0, SPACING).any() and dilate_mm(full, 2.0, SPACING).all()
-    assert erode_mm(full, 2.0, SPACING).all() and not erode_mm(empty, 2.0, SPACING).any()
+    code = ("import sys, numpy as np\n"
+            "import skel.pipeline.mri, skel.mri.cartilage, skel.mri.elastic, skel.mri.affine\n"
+            "from skel.mri.segment import dilate_mm, erode_mm\n"
+            "m = np.zeros((6, 6, 6), bool); m[2:4, 2:4, 2:4] = True\n"
+            "dilate_mm(m, 1.0, (1.0, 1.0, 1.0)); erode_mm(m, 1.0, (1.0, 1.0, 1.0))\n"
+            "assert 'SimpleITK' not in sys.modules, 'SimpleITK was loaded'\n")
+    run = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True)
+    assert run.returncode == 0, run.stderr

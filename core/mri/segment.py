@@ -26,29 +26,17 @@ CLOSE_MM = 1.0
 
 
 def dilate_mm(mask: np.ndarray, radius_mm: float, spacing) -> np.ndarray:
-    """Dilation by a ball of ``radius_mm``: the voxels whose centre lies within ``radius_mm``
-    of a voxel of ``mask`` (exact Euclidean distance, linear in voxels).
+    """Dilation by a ball of ``radius_mm`` (exact Euclidean distance, linear in voxels).
 
-    The distances are SimpleITK's signed Maurer transform, squared: the voxels are those of
-    ``scipy.ndimage.distance_transform_edt`` (the tests compare them), in less time (a 4.8 M
-    voxel bone box: 0.5-0.7 s against 1.2-2.0 s on 2 shared cores) and on every core."""
-    import SimpleITK as sitk
-
-    mask = np.asarray(mask, bool)
-    if not mask.any() or mask.all():
-        return mask.copy()
-    image = sitk.GetImageFromArray(mask.astype(np.uint8))
-    image.SetSpacing([float(s) for s in np.asarray(spacing, float)[::-1]])  # (k, j, i) order
-    squared = sitk.SignedMaurerDistanceMap(image, insideIsPositive=False, squaredDistance=True,
-                                           useImageSpacing=True)
-    # inside the mask the signed distance is negative, so it is within any radius
-    return sitk.GetArrayViewFromImage(squared) <= float(radius_mm) ** 2
+    scipy's, not SimpleITK's faster Maurer transform: importing SimpleITK before ezc3d breaks
+    ezc3d's C3D writer in that process (both are SWIG modules; docs/limitations.md)."""
+    return ndimage.distance_transform_edt(~np.asarray(mask, bool), sampling=spacing) \
+        <= radius_mm
 
 
 def erode_mm(mask: np.ndarray, radius_mm: float, spacing) -> np.ndarray:
     """Erosion by a ball of ``radius_mm``: voxels farther than that from the outside."""
-    mask = np.asarray(mask, bool)
-    return ~dilate_mm(~mask, radius_mm, spacing)
+    return ndimage.distance_transform_edt(np.asarray(mask, bool), sampling=spacing) > radius_mm
 
 
 def fill_holes(mask: np.ndarray) -> np.ndarray:
