@@ -638,6 +638,16 @@ def main(argv=None) -> int:
             announce=say)["outputs"]
         study("mri_phantom", "knee MRI phantom: score, contours, thickness maps",
               study_mri.phantom, inputs=[out / "knee_mri"], folder=out / "knee_mri")
+        # the rig next, so that its Table 4 runs in a worker beside the remaining Blender stages
+        from skel_study.study import rig as study_rig
+
+        produced += stages.run("rig_render", "shoe and board rendered by Blender from "
+                               f"{study_rig.RIG['cameras']} calibrated cameras",
+                               lambda: make_rig_render(blender, sub, out),
+                               params=study_rig.RIG, announce=say)["outputs"]
+        study("table4_rendered", "Table 4 end to end on the rendered rig: calibrate, track, "
+              "match, triangulate, factorise", study_rig.table4_rendered,
+              inputs=[out / "rig"], folder=out / "rig", **study_rig.RIG)
         for name in SCENES:
             recipe = scene_recipe(name)
             if "data" in recipe and not (root / recipe["data"]).is_file():
@@ -655,15 +665,6 @@ def main(argv=None) -> int:
                                 announce=say)
             stills[name] = result["still"]
             produced += result["outputs"]
-        from skel_study.study import rig as study_rig
-
-        produced += stages.run("rig_render", "shoe and board rendered by Blender from "
-                               f"{study_rig.RIG['cameras']} calibrated cameras",
-                               lambda: make_rig_render(blender, sub, out),
-                               params=study_rig.RIG, announce=say)["outputs"]
-        study("table4_rendered", "Table 4 end to end on the rendered rig: calibrate, track, "
-              "match, triangulate, factorise", study_rig.table4_rendered,
-              inputs=[out / "rig"], folder=out / "rig", **study_rig.RIG)
         sections += pool.results()
     except (DemoError, SkelError) as exc:
         pool.cancel()
