@@ -46,11 +46,11 @@ def fitter(method: str, *, screening: bool = False) -> Callable[..., Reconstruct
     biases its image predictions, so that every extra K looks a little better (docs/nrsfm.md)."""
     if method not in METHODS:
         raise SkelError(f"expected one of {list(METHODS)}, got {method!r}", field="--method")
+    from ..nrsfm.bregler import bregler
+
     if screening:
-        from ..nrsfm.bregler import bregler
         return lambda uv, visible, k: bregler(uv, visible, k=k, init="rigid", polish=False)
     if method == "bregler":
-        from ..nrsfm.bregler import bregler
         return lambda uv, visible, k: bregler(uv, visible, k=k)
     from ..nrsfm.bmm import bmm
     return lambda uv, visible, k: bmm(uv, visible, k=k)

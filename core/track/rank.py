@@ -179,6 +179,16 @@ def _samples(images, x, A, half):
     return out
 
 
+def _det2(M):
+    """Determinants of a stack of 2 x 2 matrices (..., 2, 2), written out."""
+    return M[..., 0, 0] * M[..., 1, 1] - M[..., 0, 1] * M[..., 1, 0]
+
+
+def _inv2(M, det):
+    """The entries (i00, i01, i10, i11) of the inverses of 2 x 2 matrices of determinant det."""
+    return M[..., 1, 1] / det, -M[..., 0, 1] / det, -M[..., 1, 0] / det, M[..., 0, 0] / det
+
+
 def _terms(images, x, A, template, half, *, chunk: int = 16):
     """Per (c, f, p): the 2 x 2 Gauss-Newton matrix H and gradient e of the brightness cost in
     the displacement (level pixels), with gain and offset eliminated, and the correlation of
@@ -221,9 +231,7 @@ def _chunk_terms(images, x, A, template, half):
     # image gradient from the patch's: grad_d I(x + A d) = A^T grad_x I, so the displacement
     # Jacobian is alpha A^-T (projected patch gradients): H = alpha^2 A^-T M A^-1 and
     # e = alpha A^-T m, written out for 2 x 2 matrices (a broadcast matmul of them is slow)
-    det = A[..., 0, 0] * A[..., 1, 1] - A[..., 0, 1] * A[..., 1, 0]
-    i00, i01 = A[..., 1, 1] / det, -A[..., 0, 1] / det
-    i10, i11 = -A[..., 1, 0] / det, A[..., 0, 0] / det
+    i00, i01, i10, i11 = _inv2(A, _det2(A))
     u0, u1 = mxx * i00 + mxy * i10, mxy * i00 + myy * i10          # M A^-1, first column
     v0, v1 = mxx * i01 + mxy * i11, mxy * i01 + myy * i11          # second column
     a2 = alpha * alpha
@@ -242,20 +250,17 @@ def _warps(Q, G):
     """A_cfp = J_cf J_c0^-1 with J_cf = Q_cf G_p; identity where J_c0 or A is degenerate."""
     J = np.einsum("cfir,prj->cfpij", Q, G)                                     # (C, F, P, 2, 2)
     J0 = J[:, :1]
-    det0 = J0[..., 0, 0] * J0[..., 1, 1] - J0[..., 0, 1] * J0[..., 1, 0]
+    det0 = _det2(J0)
     good = np.abs(det0) > 1e-3
     # A = J J0^-1, written out for 2 x 2 matrices (a broadcast matmul of them is slow)
-    d = np.where(good, det0, 1.0)
-    i00 = np.where(good, J0[..., 1, 1] / d, 1.0)
-    i01 = np.where(good, -J0[..., 0, 1] / d, 0.0)
-    i10 = np.where(good, -J0[..., 1, 0] / d, 0.0)
-    i11 = np.where(good, J0[..., 0, 0] / d, 1.0)
+    inverse = _inv2(J0, np.where(good, det0, 1.0))
+    i00, i01, i10, i11 = (np.where(good, v, eye) for v, eye in zip(inverse, (1.0, 0.0, 0.0, 1.0)))
     A = np.empty_like(J)
     for i in range(2):
         A[..., i, 0] = J[..., i, 0] * i00 + J[..., i, 1] * i10
         A[..., i, 1] = J[..., i, 0] * i01 + J[..., i, 1] * i11
     # a patch squashed to a line or blown up tenfold is a failed fit of G: no warp
-    det = A[..., 0, 0] * A[..., 1, 1] - A[..., 0, 1] * A[..., 1, 0]
+    det = _det2(A)
     good = good & (np.abs(det) > 0.01) & (np.abs(det) < 100)
     return np.where(good[..., None, None], A, np.eye(2))
 
