@@ -132,6 +132,35 @@ def test_warp_points_inverts_the_map_of_warp_volume(case):
     np.testing.assert_allclose(warp_points(template, d, tol_mm=1e-4), subject, atol=1e-2)
 
 
+def test_points_in_a_corner_see_the_field_of_the_whole_grid(case):
+    # warp_points samples a copy of the field on the box the points can reach; the iterates
+    # (here a cluster in one corner, some beyond the grid) must be those of the whole field.
+    from scipy.ndimage import map_coordinates
+
+    d = case["deformation"]
+    rng = np.random.default_rng(5)
+    grid = Volume(np.zeros(SHAPE), d.affine)
+    p = grid.world(rng.uniform(-3, 5, (200, 3)))
+    A_inv = np.linalg.inv(d.affine[:3, :3])
+
+    def d_at(x):
+        ijk = (x - d.affine[:3, 3]) @ A_inv.T
+        return np.stack([map_coordinates(d.displacement_mm[..., c], ijk.T, order=1,
+                                         mode="nearest") for c in range(3)], axis=1)
+
+    u = p.copy()
+    for _ in range(100):
+        u = p + d_at(u)
+    # steps below 1e-5 mm with a Lipschitz constant ~0.3 leave < 1e-5 mm to the fixed point
+    np.testing.assert_allclose(warp_points(p, d, tol_mm=1e-5), u, atol=1e-4)
+    n = rng.normal(size=p.shape)
+    h = float(np.mean(np.linalg.norm(d.affine[:3, :3], axis=0)))
+    G = np.stack([(d_at(u + h * e) - d_at(u - h * e)) / (2 * h) for e in np.eye(3)], axis=2)
+    expected = np.einsum("nkc,nk->nc", np.eye(3) - G, n)
+    expected /= np.linalg.norm(expected, axis=1, keepdims=True)
+    np.testing.assert_allclose(warp_normals(p, n, d, warped_points_mm=u), expected, atol=1e-6)
+
+
 def _linear_deformation(G, shape=(12, 14, 16)):
     affine = _grid_affine(angle_deg=35.0, origin=(-5.0, -6.0, -7.0))
     x = Volume(np.zeros(shape), affine).world(np.moveaxis(np.indices(shape), 0, -1))

@@ -472,13 +472,35 @@ def _check_points(points, field: str) -> np.ndarray:
     return p
 
 
-def _sample_d(deformation: Deformation, points_mm: np.ndarray) -> np.ndarray:
-    """Trilinear d at world points (N, 3); nearest border value beyond the grid."""
-    A = deformation.affine
-    ijk = (points_mm - A[:3, 3]) @ np.linalg.inv(A[:3, :3]).T
+class _Sampler:
+    """Trilinear d at world points, nearest border value beyond the grid, from a contiguous
+    copy of the field's components on the box of voxels the points can reach: their bounding
+    box grown by ``reach_mm`` (clipped to the grid, so the border values are the grid's).
+    Sampling a component of the (I, J, K, 3) field directly would copy all of it per call."""
+
+    def __init__(self, deformation: Deformation, points_mm: np.ndarray, reach_mm: float):
+        A = np.asarray(deformation.affine, float)
+        self.A_inv = np.linalg.inv(A[:3, :3])
+        self.origin = A[:3, 3]
+        d = deformation.displacement_mm
+        shape = np.array(d.shape[:3])
+        ijk = (points_mm - self.origin) @ self.A_inv.T
+        pad = reach_mm / np.linalg.norm(A[:3, :3], axis=0) + 2
+        lo = np.clip(np.floor(ijk.min(axis=0) - pad).astype(int), 0, shape - 1)
+        hi = np.clip(np.ceil(ijk.max(axis=0) + pad).astype(int) + 1, lo + 1, shape)
+        self.lo = lo
+        box = tuple(slice(a, b) for a, b in zip(lo, hi))
+        self.fields = [np.ascontiguousarray(d[box + (c,)]) for c in range(3)]
+
+    def __call__(self, points_mm: np.ndarray) -> np.ndarray:
+        ijk = ((points_mm - self.origin) @ self.A_inv.T - self.lo).T
+        return np.stack([ndimage.map_coordinates(f, ijk, order=1, mode="nearest")
+                         for f in self.fields], axis=1)
+
+
+def _max_displacement_mm(deformation: Deformation) -> float:
     d = deformation.displacement_mm
-    return np.stack([ndimage.map_coordinates(d[..., c], ijk.T, order=1, mode="nearest")
-                     for c in range(3)], axis=1)
+    return float(np.sqrt(np.max(np.einsum("...c,...c->...", d, d)))) if d.size else 0.0
 
 
 def warp_points(points_mm, deformation: Deformation, *, tol_mm: float = 1e-3,
@@ -506,10 +528,14 @@ def warp_points(points_mm, deformation: Deformation, *, tol_mm: float = 1e-3,
     p = _check_points(points_mm, "points_mm")
     u = p.copy()
     active = np.ones(len(p), bool)
+    if not len(p):
+        return u
+    # every iterate u = p + d(u) lies within max |d| of its point
+    sample = _Sampler(deformation, p, _max_displacement_mm(deformation))
     for _ in range(max_iter):
         if not active.any():
             break
-        new = p[active] + _sample_d(deformation, u[active])
+        new = p[active] + sample(u[active])
         step = np.linalg.norm(new - u[active], axis=1)
         u[active] = new
         active[np.flatnonzero(active)[step <= tol_mm]] = False
@@ -526,11 +552,13 @@ def _grad_d(deformation: Deformation, points_mm: np.ndarray) -> np.ndarray:
     one mean voxel (the slope of the trilinear interpolant)."""
     h = float(np.mean(np.linalg.norm(deformation.affine[:3, :3], axis=0)))
     G = np.empty((len(points_mm), 3, 3))
+    if not len(points_mm):
+        return G
+    sample = _Sampler(deformation, points_mm, h)
     for k in range(3):
         e = np.zeros(3)
         e[k] = h
-        G[:, :, k] = (_sample_d(deformation, points_mm + e)
-                      - _sample_d(deformation, points_mm - e)) / (2 * h)
+        G[:, :, k] = (sample(points_mm + e) - sample(points_mm - e)) / (2 * h)
     return G
 
 

@@ -53,6 +53,12 @@ COARSE_POINTS = 5000
 # The coarse level only has to hand the last level a start inside its basin: it stops at this
 # multiple of the final step tolerance.
 COARSE_TOL_FACTOR = 10.0
+# ICP also stops when its step has not come below its smallest so far for STALL_ITERATIONS
+# iterations: a converging iteration's steps shrink, while on two different bones (template and
+# subject) the adaptive gate can leave it cycling between two poses, each one's pairs choosing the
+# other, with steps of one size, which no step tolerance ends (it ran to max_iter on every bone
+# of the OAI knees).
+STALL_ITERATIONS = 5
 # A sigma of residuals below this (mm) counts as zero: noise-free data.
 SIGMA_FLOOR_MM = 1e-9
 # LM stops when an iteration lowers the cost by less than this fraction. Near the solution the
@@ -317,6 +323,7 @@ def _icp(fixed: _Fixed, p0, n0, T, opt: _Options, max_iter, gate_mm):
     """
     extent = float(np.max(np.linalg.norm(p0 - p0.mean(axis=0), axis=1)))
     history, converged, it, ok, r, last_moved = [], False, 0, None, None, None
+    steps = []
     for it in range(1, max_iter + 1):
         p, n = _moved(T, p0, n0)
         idx, ok, d, r, gate_mm = _select(fixed, p, n, opt, gate_mm)
@@ -334,6 +341,10 @@ def _icp(fixed: _Fixed, p0, n0, T, opt: _Options, max_iter, gate_mm):
             converged = True
             break
         last_moved = moved
+        steps.append(moved)
+        if len(steps) > STALL_ITERATIONS and \
+                min(steps[-STALL_ITERATIONS:]) >= min(steps[:-STALL_ITERATIONS]):
+            break                           # cycling (see STALL_ITERATIONS)
     return T, it, converged, history, gate_mm, ok, r
 
 
