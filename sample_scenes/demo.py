@@ -263,7 +263,8 @@ class Studies:
     def __init__(self, out: Path, stages, *, jobs: int, start: float):
         self.out, self.stages, self.start = out, stages, start
         self.jobs = max(0, int(jobs))
-        self.pending = []   # per study: its future, or (result, timing) when run here
+        # per study: [its future, or (result, timing) once known; a section?; time counted?]
+        self.pending = []
         self.executor = None
         if self.jobs:
             import multiprocessing
@@ -273,7 +274,10 @@ class Studies:
                 max_workers=self.jobs, mp_context=multiprocessing.get_context("spawn"),
                 initializer=one_thread)
 
-    def submit(self, name: str, title: str, fn, *, inputs=(), params=None) -> None:
+    def submit(self, name: str, title: str, fn, *, inputs=(), params=None,
+               section: bool = True) -> int:
+        """Queue a study; returns its handle for `result`. ``section``: its result is one of
+        the report's sections (returned by `results`); else an input of a Blender stage."""
         from skel_study.stages import run_stage
 
         args = (self.out, self.stages.code, self.start, name, title, fn)
@@ -281,26 +285,35 @@ class Studies:
         if self.executor is None:
             kwargs["bar"] = Bar
             try:
-                self.pending.append(run_stage(*args, **kwargs))
+                item = run_stage(*args, **kwargs)
             except RuntimeError as exc:
                 raise DemoError(str(exc)) from None
         else:
-            self.pending.append(self.executor.submit(run_stage, *args, **kwargs))
+            item = self.executor.submit(run_stage, *args, **kwargs)
+        self.pending.append([item, section, False])
+        return len(self.pending) - 1
+
+    def result(self, handle: int):
+        """One study's result, waiting for it; its time joins the stages' once."""
+        entry = self.pending[handle]
+        item, _, counted = entry
+        if self.executor is not None and not isinstance(item, tuple):
+            try:
+                item = entry[0] = item.result()
+            except RuntimeError as exc:
+                raise DemoError(str(exc)) from None
+        result, timing = item
+        if not counted:
+            self.stages.timings.append(tuple(timing))
+            entry[2] = True
+        return result
 
     def results(self) -> list:
-        """Every study's result, in the order submitted; their times join the stages'."""
-        done = []
-        for item in self.pending:
-            if self.executor is not None:
-                try:
-                    item = item.result()
-                except RuntimeError as exc:
-                    raise DemoError(str(exc)) from None
-            result, timing = item
-            self.stages.timings.append(tuple(timing))
-            done.append(result)
+        """The sections' results, in the order submitted (every study waited for)."""
+        done = [(self.result(handle), section)
+                for handle, (_, section, _) in enumerate(self.pending)]
         self.cancel()
-        return done
+        return [result for result, section in done if section]
 
     def cancel(self) -> None:
         if self.executor is not None:
@@ -323,10 +336,11 @@ def skel_command(say, log: Path, *args) -> None:
         raise DemoError(f"skel {args[0]} failed (exit {run.returncode}); see {log}")
 
 
-def knee_files(say, out: Path) -> Path:
+def knee_files(out: Path, progress=None) -> dict:
     """The knee flexion video's input made the way a user makes it: the sample's own files
     (a knee MRI with gadolinium markers and a C3D whose labels are in another order), then
-    `skel mri` and `skel chain` on them. Returns the CHAINS.npz."""
+    `skel mri` and `skel chain` on them, into out/knee_flexion. A study (it needs no Blender),
+    so it runs in a worker while the Blender stages before its video run here."""
     import shutil
 
     from skel.synth.samples import KNEE_SAMPLE_SEGMENTS, write_knee_sample
@@ -334,23 +348,31 @@ def knee_files(say, out: Path) -> Path:
     folder = out / "knee_flexion"
     if folder.exists():                    # the demo's own output of an earlier run
         shutil.rmtree(folder)
+
+    def say(text: str) -> None:
+        print(f"           knee_flexion: {text}", flush=True)
+
     say("write the subject's files: subject.nii.gz (16 gadolinium markers), template, "
         "trial.c3d (skel.synth.samples.write_knee_sample)")
     paths = write_knee_sample(folder)
     log = folder / "commands.log"
     skel_command(say, log, "mri", paths["subject"], "--template-scan", paths["template"],
                  "--template-labels", paths["template_labels"], "--out", folder / "mri")
+    if progress is not None:
+        progress(1, 2)
     chains = folder / "CHAINS.npz"
     segments = [a for seg, names in KNEE_SAMPLE_SEGMENTS.items()
                 for a in ("--segment", f"{seg}={','.join(names)}")]
     skel_command(say, log, "chain", paths["trial"], "--mri", folder / "mri", *segments,
                  "--out", chains)
-    return chains
+    if progress is not None:
+        progress(2, 2)
+    return {"outputs": relative(out, folder, chains), "chains": relative(out, chains)[0]}
 
 
-def make_figure_video(blender: Blender, say, name: str, out: Path) -> dict:
+def make_figure_video(blender: Blender, say, name: str, out: Path, knee=None) -> dict:
     """One of the figures' videos through the installed add-on's batch renderer (the code
-    `skel render` runs)."""
+    `skel render` runs); ``knee()`` gives `knee_files`' result (the knee flexion video's)."""
     from types import SimpleNamespace
 
     bpy, _ = blender.start()
@@ -360,7 +382,7 @@ def make_figure_video(blender: Blender, say, name: str, out: Path) -> dict:
     video = folder / f"{name}.mp4"
     cache = out / "cache"
     if name == "knee_flexion":
-        source, truth = knee_files(say, out), None
+        source, truth = out / knee()["chains"], None
     else:
         # The sample data come from the checkout's core (the generators the extension ships).
         from skel.synth.samples import sample_files
@@ -618,6 +640,9 @@ def main(argv=None) -> int:
         pool.submit(name, title, fn, inputs=inputs, params=params)
 
     try:
+        # first, as a Blender stage waits for it
+        knee = pool.submit("knee_files", "knee flexion video's input: the subject's files, "
+                           "skel mri, skel chain", knee_files, section=False)
         study("mri_dess", "real knee MRI (DESS): segment, contours, thickness maps",
               study_mri.real_dess, inputs=[root / "knee_mri_dess", root / "knee_labels_oai"],
               data_root=root)
@@ -661,7 +686,8 @@ def main(argv=None) -> int:
             produced += result["outputs"]
         for name in VIDEOS:
             result = stages.run(f"video_{name}", f"{name}: build the scene, render {name}.mp4",
-                                lambda: make_figure_video(blender, sub, name, out),
+                                lambda: make_figure_video(
+                                    blender, sub, name, out, knee=lambda: pool.result(knee)),
                                 announce=say)
             stills[name] = result["still"]
             produced += result["outputs"]

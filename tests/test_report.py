@@ -155,19 +155,24 @@ def test_studies_run_beside_this_process_and_come_back_in_order(tmp_path, monkey
     def run():
         stages = Stages(out, code="v1")
         pool = Studies(out, stages, jobs=jobs, start=time.time())
+        # an input of a Blender stage: waited for on its own, not a section of the report
+        handle = pool.submit("s0", "study 0", fake_studies.ok, params={"value": 0},
+                             section=False)
         for value in (1, 2, 3):
             pool.submit(f"s{value}", f"study {value}", fake_studies.ok, params={"value": value})
+        assert pool.result(handle)["id"] == "s0" and (out / "ok0.txt").is_file()
+        assert pool.result(handle)["id"] == "s0"           # asked twice, counted once
         return pool.results(), stages.timings
 
     results, timings = run()
     assert [r["id"] for r in results] == ["s1", "s2", "s3"]
-    assert [t[0] for t in timings] == ["study 1", "study 2", "study 3"]
+    assert [t[0] for t in timings] == ["study 0", "study 1", "study 2", "study 3"]
     assert not any(t[2] for t in timings)
     # in workers of their own, one numerical thread each; or here
     assert all((r["pid"] == os.getpid()) == (jobs == 0) for r in results)
     if jobs:
         assert {r["threads"] for r in results} == {"1"}
-    assert all((out / ".stages" / f"s{v}.json").is_file() for v in (1, 2, 3))
+    assert all((out / ".stages" / f"s{v}.json").is_file() for v in (0, 1, 2, 3))
     results_again, timings_again = run()
     assert results_again == results and all(t[2] for t in timings_again)   # reused
 
