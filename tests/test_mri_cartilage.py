@@ -68,6 +68,10 @@ def test_shell_mask_holds_the_voxels_between_the_surfaces():
     mask = shell_mask(grid, inner, normals, np.full(len(inner), 2.0))
     k = np.flatnonzero(mask[20, 5])
     assert (k * 0.5 > 5.0).all() and (k * 0.5 <= 7.0).all() and len(k) == 4
+    # ``outside`` only removes voxels (candidates outside it are not even queried)
+    outside = np.random.default_rng(0).random(grid.shape) < 0.5
+    restricted = shell_mask(grid, inner, normals, np.full(len(inner), 2.0), outside=outside)
+    assert np.array_equal(restricted, mask & outside) and restricted.any()
 
 
 def test_bad_input_is_refused():

@@ -158,6 +158,9 @@ def shell_mask(grid: Volume, inner_mm, normals, thickness_mm, *, outside=None) -
     cell = np.clip(np.rint(index).astype(int) - lo, 0, hi - lo - 1)
     seeded[tuple(cell.T)] = True
     close = dilate_mm(seeded, reach + float(spacing.max()), spacing)
+    box = tuple(slice(a, b) for a, b in zip(lo, hi))
+    if outside is not None:                 # the rest would be dropped below: no query
+        close &= np.asarray(outside, bool)[box]
     voxels = np.argwhere(close) + lo
     centres = grid.world(voxels)
     distance, nearest = cKDTree(inner).query(centres, distance_upper_bound=reach,
