@@ -75,9 +75,13 @@ def register_affine(moving: Volume, fixed: Volume, *, levels=LEVELS,
         f = F[tuple(index.T)]
         d = fixed_c.world(index) - c_f
 
-        def residual(p, stage=stage, d=d, f=f, M=M, grid=moving_c):
-            y = d @ _matrix(p, stage).T + c_m + p[-3:]
-            return ndimage.map_coordinates(M, grid.index(y).T, order=1,
+        to_index = np.linalg.inv(np.asarray(moving_c.affine, float))    # world -> voxel
+
+        def residual(p, stage=stage, d=d, f=f, M=M, to_index=to_index):
+            # the voxel index of y = A d + c_m + u in one product (y itself is not needed)
+            A_index = to_index[:3, :3] @ _matrix(p, stage)
+            offset = to_index[:3, :3] @ (c_m + p[-3:]) + to_index[:3, 3]
+            return ndimage.map_coordinates(M, (d @ A_index.T + offset).T, order=1,
                                            mode="nearest") - f
 
         if stage == "rigid":
