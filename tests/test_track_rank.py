@@ -104,3 +104,35 @@ def test_choose_rank_stops_the_sweep_with_the_rank_of_the_full_sweep(turning_pla
     assert best == best_all == 3
     assert len(errors) < len(errors_all) == 15
     assert all(errors[r] == errors_all[r] for r in errors)
+
+
+def test_a_refit_that_fails_after_dropping_drift_keeps_the_fit_before(turning_plane,
+                                                                      monkeypatch):
+    # one reliable feature jumps 20 px in the last 3 frames: the first fit marks entries as
+    # drift and the model is refitted without them; a refit that comes out worse (here: made to
+    # fail, as alternating least squares can on too few entries of a frame) is not taken
+    import skel.track.rank as rank_module
+
+    video = turning_plane
+    reliable = video.kind == "reliable"
+    lk = track_affine(video.frames, video.uv[0, reliable])
+    tracks = np.zeros((1,) + video.uv.shape)
+    known = np.zeros((1,) + video.uv.shape[:2], bool)
+    tracks[0][:, reliable] = np.nan_to_num(lk.uv)
+    known[0][:, reliable] = lk.visible
+    j = int(np.flatnonzero(reliable)[0])
+    tracks[0, 27:, j] += [20.0, 0.0]
+    fits = []
+    fill = rank_module.low_rank_fill
+
+    def failing_refit(W, mask, r):
+        Q, B = fill(W, mask, r)
+        fits.append(mask.sum())
+        return (Q, B) if len(fits) == 1 else (1e3 * Q, B)
+
+    monkeypatch.setattr(rank_module, "low_rank_fill", failing_refit)
+    result = rank_flow(video.frames[None], video.uv[None, 0], tracks, known, ~reliable,
+                       rank=3, levels=2)
+    assert len(fits) == 2 and fits[1] < fits[0]        # refitted without the drift, once
+    error = np.linalg.norm(result.uv[0] - video.uv, axis=-1)
+    assert np.sqrt(np.mean(error[:, video.kind == "edge"] ** 2)) < 0.2

@@ -137,7 +137,9 @@ def track(videos, features, *, rank: int | None, kind=None, window: int = 15,
     -------
     TrackResult
     """
-    frames = np.stack([np.asarray(v) for v in videos])
+    # one video: a view, not a copy (a video of 500 VGA frames is 150 MB)
+    frames = np.asarray(videos[0])[None] if len(videos) == 1 else \
+        np.stack([np.asarray(v) for v in videos])
     C, F = frames.shape[:2]
     if len(features) != C:
         raise SkelError(f"expected one feature list per video ({C}), got {len(features)}",

@@ -139,19 +139,31 @@ def local_fit(x_ref: np.ndarray, b_ref: np.ndarray, x: np.ndarray, *, neighbours
     w = np.exp(-0.5 * (dist / sigma[:, None]) ** 2)
     if exclude_self:
         np.fill_diagonal(w, 0.0)
-    D = np.concatenate([np.ones(d.shape[:2] + (1,)), d], axis=-1)            # (P, N, 3)
-    N = np.einsum("pn,pni,pnj->pij", w, D, D)
+    # the weighted normal equations of [1, dx, dy] as sums of weighted products (P, 3, 3) and
+    # matrix products with the coefficients (a three-operand einsum is far slower)
+    wx, wy = w * d[..., 0], w * d[..., 1]
+    s0, sx, sy = w.sum(1), wx.sum(1), wy.sum(1)
+    sxx, sxy, syy = (wx * d[..., 0]).sum(1), (wx * d[..., 1]).sum(1), (wy * d[..., 1]).sum(1)
+    N = np.stack([np.stack([s0, sx, sy], -1), np.stack([sx, sxx, sxy], -1),
+                  np.stack([sy, sxy, syy], -1)], -2)
     N += np.diag([0.0, 1e-3, 1e-3]) * (N[:, :1, :1] * sigma[:, None, None] ** 2)
-    rhs = np.einsum("pn,pni,nr->pir", w, D, b_ref)
+    rhs = np.stack([w @ b_ref, wx @ b_ref, wy @ b_ref], axis=1)                # (P, 3, r)
     c = np.linalg.solve(N, rhs)                                              # (P, 3, r)
     return c[:, 0], np.swapaxes(c[:, 1:], 1, 2)
 
 
 def _pyramid(frames: np.ndarray, levels: int) -> list:
+    """Images (C, F, h, w) of every level, finest first (cv2.pyrDown into preallocated
+    arrays: no copies)."""
     pyr = [frames]
     for _ in range(1, levels):
         prev = pyr[-1]
-        pyr.append(np.stack([np.stack([cv2.pyrDown(im) for im in cam]) for cam in prev]))
+        C, F, h, w = prev.shape
+        level = np.empty((C, F, (h + 1) // 2, (w + 1) // 2), prev.dtype)
+        for c in range(C):
+            for f in range(F):
+                cv2.pyrDown(prev[c, f], dst=level[c, f])
+        pyr.append(level)
     return pyr
 
 
@@ -189,17 +201,17 @@ def _inv2(M, det):
     return M[..., 1, 1] / det, -M[..., 0, 1] / det, -M[..., 1, 0] / det, M[..., 0, 0] / det
 
 
-def _terms(images, x, A, template, half, *, chunk: int = 16):
+def _terms(images, x, A, template, half, *, chunk: int = 16, corr_only: bool = False):
     """Per (c, f, p): the 2 x 2 Gauss-Newton matrix H and gradient e of the brightness cost in
     the displacement (level pixels), with gain and offset eliminated, and the correlation of
-    the warped patch with the template. ``chunk`` frames at a time, so that the intermediate
-    arrays stay in the cache."""
+    the warped patch with the template (``corr_only``: the correlation alone, a 1-tuple).
+    ``chunk`` frames at a time, so that the intermediate arrays stay in the cache."""
     parts = [_chunk_terms(images[:, f:f + chunk], x[:, f:f + chunk], A[:, f:f + chunk],
-                          template, half) for f in range(0, x.shape[1], chunk)]
+                          template, half, corr_only) for f in range(0, x.shape[1], chunk)]
     return tuple(np.concatenate(part, axis=1) for part in zip(*parts))
 
 
-def _chunk_terms(images, x, A, template, half):
+def _chunk_terms(images, x, A, template, half, corr_only=False):
     """`_terms` of some frames."""
     side = 2 * half + 3
     S = _samples(images, x, A, half + 1).reshape(x.shape[:3] + (side, side))
@@ -209,7 +221,6 @@ def _chunk_terms(images, x, A, template, half):
     Ic, gdx, gdy = S[inner], 0.5 * (S[..., 1:-1, 2:] - S[..., 1:-1, :-2]), \
         0.5 * (S[..., 2:, 1:-1] - S[..., :-2, 1:-1])
     n = (side - 2) ** 2
-    Ic, gdx, gdy = (v - (np.einsum("...ij->...", v) / n)[..., None, None] for v in (Ic, gdx, gdy))
     C, P = template.shape[:2]
     T = template.reshape(C, 1, P, side - 2, side - 2)
     Tc = T - T.mean(axis=(-2, -1), keepdims=True)
@@ -217,6 +228,11 @@ def _chunk_terms(images, x, A, template, half):
     def dot(u, v):
         return np.einsum("...ij,...ij->...", u, v).astype(float)
 
+    if corr_only:   # the same sums as below
+        Ic = Ic - (np.einsum("...ij->...", Ic) / n)[..., None, None]
+        return (dot(Ic, Tc) / np.sqrt(np.maximum(dot(Ic, Ic), 1e-6)
+                                      * np.maximum(dot(Tc, Tc), 1e-6)),)
+    Ic, gdx, gdy = (v - (np.einsum("...ij->...", v) / n)[..., None, None] for v in (Ic, gdx, gdy))
     icic = np.maximum(dot(Ic, Ic), 1e-6)
     ictc = dot(Ic, Tc)
     alpha = ictc / icic
@@ -351,7 +367,8 @@ def rank_flow(frames, x0, tracks, known, free, *, rank: int, window: int = 11,
     outlier_px : float
         A reliable track's entry farther than this (or than 4 robust standard deviations of
         all entries, if more) from the rank-r fit of the reliable tracks is taken for drift and
-        dropped (refitting until none is).
+        dropped (refitting until none is, at most four fits; a refit whose median distance is
+        larger than the fit before it has failed, and the fit before it is kept).
     progress : callable, optional
         ``progress(done, total)`` after each round.
 
@@ -379,12 +396,20 @@ def rank_flow(frames, x0, tracks, known, free, *, rank: int, window: int = 11,
 
     # Q from the reliable tracks; entries far from the rank-r model are drift: dropped
     Wr = np.swapaxes(tracks[:, :, rel], 2, 3).reshape(2 * C * F, -1)
+    previous = None
     for _ in range(4):
         mask = np.repeat(known[:, :, None, rel], 2, axis=2).reshape(2 * C * F, -1)
         Qm, Br = low_rank_fill(Wr, mask, rank)
         resid = np.linalg.norm(np.swapaxes((Qm @ Br).reshape(C, F, 2, -1), 2, 3)
                                - tracks[:, :, rel], axis=-1)
-        limit = max(outlier_px, 4.0 * 1.4826 * float(np.median(resid[known[:, :, rel]])))
+        median = float(np.median(resid[known[:, :, rel]]))
+        if previous is not None and median > previous[0]:
+            # dropping the drift made the refit worse (a failed fit of the rest: alternating
+            # least squares on too few entries of some frame): keep the fit before
+            Qm, Br = previous[1:]
+            break
+        previous = (median, Qm, Br)
+        limit = max(outlier_px, 4.0 * 1.4826 * median)
         drift = known[:, :, rel] & (resid > limit)
         drift[:, 0] = False  # the given first positions are not tracked, hence never drift
         if not drift.any():
@@ -421,11 +446,13 @@ def rank_flow(frames, x0, tracks, known, free, *, rank: int, window: int = 11,
     templates = [_samples(pyr[level][:, :1], x0[:, None] / 2.0 ** level, eye,
                           half)[:, 0] for level in range(levels)]
 
-    def terms(level, threshold):
+    def terms(level, threshold, corr_only=False):
         s = 2.0 ** level
         images = pyr[level]
         _, G = local_fit(ref, B, ref)
         x = np.swapaxes(Q @ B.T, -1, -2) / s
+        if corr_only:   # the final positions' correlations only
+            return _terms(images, x, _warps(Q, G), templates[level], half, corr_only=True)[0]
         H, e, corr = _terms(images, x, _warps(Q, G), templates[level], half)
         h, w = images.shape[2:]
         inside = (x[..., 0] >= half) & (x[..., 0] <= w - 1 - half) \
@@ -461,7 +488,7 @@ def rank_flow(frames, x0, tracks, known, free, *, rank: int, window: int = 11,
         if progress is not None:
             progress(done, total)
 
-    _, _, corr, _ = terms(0, min_ncc)
+    corr = terms(0, min_ncc, corr_only=True)
     history.append(("final", float(np.median(corr[:, :, free]))))
     uv = np.swapaxes(Q @ B.T, -1, -2)
     h, w = frames.shape[2:]
