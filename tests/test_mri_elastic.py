@@ -276,3 +276,19 @@ def test_mismatched_grids_and_bad_options_are_refused():
         warp_points(np.zeros((4, 2)), d)
     with pytest.raises(SkelError, match="displacement_mm"):
         Deformation(np.zeros((10, 10, 10)), affine)
+
+
+def test_the_field_is_the_same_on_one_thread_and_on_three(case, monkeypatch):
+    # the three components go to threads as separate, identical operations: bit for bit
+    from skel.mri import elastic
+
+    moving, fixed = case["moving"], case["fixed"]
+    runs = []
+    for threads in (1, 3):
+        monkeypatch.setattr(elastic, "_component_threads", lambda n=threads: n)
+        runs.append(register_elastic(moving, fixed, levels=2, spacing_mm=0.8,
+                                     iterations=(5, 5)).displacement_mm)
+    assert np.array_equal(runs[0], runs[1]) and np.abs(runs[0]).max() > 0
+    monkeypatch.undo()
+    monkeypatch.setenv("OMP_NUM_THREADS", "1")          # a worker that is one core
+    assert elastic._component_threads() == 1

@@ -10,7 +10,9 @@ The update, the composition and why demons rather than optical flow: docs/mri.md
 
 from __future__ import annotations
 
+import os
 import warnings
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 from typing import Callable, Sequence
 
@@ -219,10 +221,25 @@ def _warp_level(image, grid, offset_idx):
                                    output=np.float32)
 
 
-def _smooth(v: np.ndarray, sigma_vox) -> np.ndarray:
+def _smooth(v: np.ndarray, sigma_vox, each=map) -> np.ndarray:
     if np.all(np.asarray(sigma_vox) <= 0):
         return v
-    return np.stack([ndimage.gaussian_filter(c, sigma_vox, mode="nearest") for c in v])
+    return np.stack(list(each(lambda c: ndimage.gaussian_filter(c, sigma_vox, mode="nearest"),
+                              v)))
+
+
+def _component_threads() -> int:
+    """Threads for a field's three components (scipy.ndimage releases the GIL: 1.4-1.7x on two
+    idle cores): the cores this process may use, at most 3, and one where OMP_NUM_THREADS says
+    the process is one core's worth (the demo's and the test suite's workers)."""
+    try:
+        cores = len(os.sched_getaffinity(0))
+    except AttributeError:
+        cores = os.cpu_count() or 1
+    limit = os.environ.get("OMP_NUM_THREADS", "")
+    if limit.isdigit() and int(limit) > 0:
+        cores = min(cores, int(limit))
+    return max(1, min(3, cores))
 
 
 def _det_identity_plus(grad):
@@ -243,7 +260,7 @@ def _jacobian_of_phi(v: np.ndarray, A_inv: np.ndarray) -> np.ndarray:
 
 
 def _demons_level(S, M, level: _Level, v, mask, *, sigma_fluid_vox, sigma_diff_vox, n_iter,
-                  tick):
+                  tick, each=map):
     """Diffeomorphic demons at one level; v (3, ...) world mm with phi(u) = u + v(u)."""
     A = level.affine[:3, :3]
     A_inv = np.linalg.inv(A)
@@ -262,10 +279,10 @@ def _demons_level(S, M, level: _Level, v, mask, *, sigma_fluid_vox, sigma_diff_v
         scale = np.divide(diff, denom, out=np.zeros_like(diff), where=denom > 1e-9)
         if mask is not None:
             scale *= mask
-        w = _smooth(J * scale, sigma_fluid_vox)
+        w = _smooth(J * scale, sigma_fluid_vox, each)
         w_idx = _to_index(w, A_inv)
-        v = w + np.stack([_warp_level(c, grid, w_idx) for c in v])
-        v = _smooth(v, sigma_diff_vox)
+        v = w + np.stack(list(each(lambda c: _warp_level(c, grid, w_idx), v)))
+        v = _smooth(v, sigma_diff_vox, each)
         tick(1)
         if len(history) > STALL_WINDOW and \
                 history[-1] > (1 - STALL_FRACTION) * history[-1 - STALL_WINDOW]:
@@ -393,15 +410,18 @@ def register_elastic(moving: Volume, fixed: Volume, *, levels: int = 4, spacing_
                           _downsample(fixed.data, finest.shape), mask_f, normalize)
     v = np.zeros((3, *grids[0].shape), np.float32)
     ran = []
-    for k, level in enumerate(grids):
-        v = _regrid_field(v, level.shape)
-        S, M = _downsample(S_f, level.shape), _downsample(M_f, level.shape)
-        m = None if mask_f is None else _downsample(mask_f, level.shape) > 0.5
-        factor = 2 ** (levels - 1 - k)
-        v, n = _demons_level(S, M, level, v, m, tick=tick, n_iter=n_iter[k],
-                             sigma_fluid_vox=sigma_fluid_mm * factor / level.spacing,
-                             sigma_diff_vox=sigma_diffusion_mm * factor / level.spacing)
-        ran.append(n)
+    # the three components of each smoothing and warp in threads: the same operations, so the
+    # same field, whatever the number of threads
+    with ThreadPoolExecutor(_component_threads()) as pool:
+        for k, level in enumerate(grids):
+            v = _regrid_field(v, level.shape)
+            S, M = _downsample(S_f, level.shape), _downsample(M_f, level.shape)
+            m = None if mask_f is None else _downsample(mask_f, level.shape) > 0.5
+            factor = 2 ** (levels - 1 - k)
+            v, n = _demons_level(S, M, level, v, m, tick=tick, n_iter=n_iter[k], each=pool.map,
+                                 sigma_fluid_vox=sigma_fluid_mm * factor / level.spacing,
+                                 sigma_diff_vox=sigma_diffusion_mm * factor / level.spacing)
+            ran.append(n)
     A_inv = np.linalg.inv(finest.affine[:3, :3])
     sel = (lambda x: x[mask_f]) if mask_f is not None else (lambda x: x)
     grid = np.indices(finest.shape, dtype=np.float32)
