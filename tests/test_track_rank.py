@@ -11,13 +11,20 @@ from skel.track.lk import pyramidal_lk, track_affine
 from skel.track.rank import choose_rank, low_rank_fill, rank_flow
 
 
-def _rank_tracks(video, rank=3):
+def _lk_tracks(video):
+    """The reliable features tracked by affine LK, as rank_flow takes them: (reliable, tracks,
+    known)."""
     reliable = video.kind == "reliable"
     lk = track_affine(video.frames, video.uv[0, reliable])
     tracks = np.zeros((1,) + video.uv.shape)
     known = np.zeros((1,) + video.uv.shape[:2], bool)
     tracks[0][:, reliable] = np.nan_to_num(lk.uv)
     known[0][:, reliable] = lk.visible
+    return reliable, tracks, known
+
+
+def _rank_tracks(video, rank=3):
+    reliable, tracks, known = _lk_tracks(video)
     return rank_flow(video.frames[None], video.uv[None, 0], tracks, known, ~reliable,
                      rank=rank, levels=2)
 
@@ -114,12 +121,7 @@ def test_a_refit_that_fails_after_dropping_drift_keeps_the_fit_before(turning_pl
     import skel.track.rank as rank_module
 
     video = turning_plane
-    reliable = video.kind == "reliable"
-    lk = track_affine(video.frames, video.uv[0, reliable])
-    tracks = np.zeros((1,) + video.uv.shape)
-    known = np.zeros((1,) + video.uv.shape[:2], bool)
-    tracks[0][:, reliable] = np.nan_to_num(lk.uv)
-    known[0][:, reliable] = lk.visible
+    reliable, tracks, known = _lk_tracks(video)
     j = int(np.flatnonzero(reliable)[0])
     tracks[0, 27:, j] += [20.0, 0.0]
     fits = []
