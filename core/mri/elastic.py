@@ -228,14 +228,19 @@ def _smooth(v: np.ndarray, sigma_vox, each=map) -> np.ndarray:
                               v)))
 
 
+def usable_cores() -> int:
+    """The cores this process may run on (its CPU affinity where the OS has one)."""
+    try:
+        return len(os.sched_getaffinity(0))
+    except AttributeError:
+        return os.cpu_count() or 1
+
+
 def _component_threads() -> int:
     """Threads for a field's three components (scipy.ndimage releases the GIL: 1.4-1.7x on two
     idle cores): the cores this process may use, at most 3, and one where OMP_NUM_THREADS says
     the process is one core's worth (the demo's and the test suite's workers)."""
-    try:
-        cores = len(os.sched_getaffinity(0))
-    except AttributeError:
-        cores = os.cpu_count() or 1
+    cores = usable_cores()
     limit = os.environ.get("OMP_NUM_THREADS", "")
     if limit.isdigit() and int(limit) > 0:
         cores = min(cores, int(limit))

@@ -19,7 +19,7 @@ from scipy import ndimage
 from ..errors import SkelError
 from ..io.itk import F, F4, sitk, to_image, transform_to_ras
 from ..types import Volume
-from .elastic import Deformation
+from .elastic import Deformation, usable_cores
 
 #: OAI codes: each bone and its cartilage.
 BONES = {1: 2, 3: 4, 5: 6}
@@ -549,7 +549,7 @@ def register_knee(template: Volume, template_labels: Volume, subject: Volume, *,
     from .elastic import jacobian_determinant
 
     s = sitk()
-    s.ProcessObject.SetGlobalDefaultNumberOfThreads(max(1, _cores()))
+    s.ProcessObject.SetGlobalDefaultNumberOfThreads(max(1, usable_cores()))
     seconds = {}
     clock = time.perf_counter()
 
@@ -636,14 +636,6 @@ def _threads(n: int):
         yield
     finally:
         s.ProcessObject.SetGlobalDefaultNumberOfThreads(before)
-
-
-def _cores() -> int:
-    import os
-    try:
-        return len(os.sched_getaffinity(0))
-    except AttributeError:
-        return os.cpu_count() or 1
 
 
 __all__ = ["register_knee", "register_deformable", "KneeRegistration", "BoneRegistration",
