@@ -22,10 +22,16 @@ file (FFV1), the way `skel track` runs it.
    visibility of these sequences (a singular camera update; reported to the maintainer).
 3. Speed: 110 features over the shoe's 500 frames: the tracker (rank chosen automatically)
    against plain pyramidal LK on the same frames (target: <= 3x).
+
+Every scene is drawn with several seeds (``--seeds``, default 0, 1, 2: the motion's courses,
+the texture, the features and the noise): one draw is one sample of a tracker whose result
+turns on which features drift (docs/limitations.md). The fixed ranks of the shoe and the
+speed use the first seed; a last table gives the median and the worst over the seeds.
 """
 
 from __future__ import annotations
 
+import argparse
 import tempfile
 import time
 from pathlib import Path
@@ -53,12 +59,33 @@ def error_3d(uv, scene, k):
         return float("nan")
 
 
+def summary(accuracy):
+    """Per scene (rank chosen automatically): the median and the worst over the seeds."""
+    rows = []
+    for name, _, _ in SCENES:
+        runs = [r for r in accuracy if r["scene"] == name and r["rank"].endswith("(auto)")]
+        if not runs:
+            continue
+        row = {"scene": name, "seeds": len(runs)}
+        for key, worst in (("skel_reliable_seen_px", max), ("skel_edge_seen_px", max),
+                           ("seen_%", min)):
+            values = [r[key] for r in runs]
+            row[f"{key} median"] = float(np.median(values))
+            row[f"{key} worst"] = float(worst(values))
+        rows.append(row)
+    return rows
+
+
 def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--seeds", default="0,1,2", help="comma-separated scene seeds")
+    seeds = [int(v) for v in parser.parse_args().seeds.split(",")]
     accuracy, end_to_end, speed = [], [], []
     with tempfile.TemporaryDirectory() as folder:
-        for name, frames, cameras in SCENES:
+        for (name, frames, cameras), seed in ((scene, seed) for scene in SCENES
+                                              for seed in seeds):
             start = time.perf_counter()
-            sc = video(name, frames=frames, cameras=cameras, seed=0)
+            sc = video(name, frames=frames, cameras=cameras, seed=seed)
             render_s = time.perf_counter() - start
             paths = [Path(folder) / f"{name}{c}.avi" for c in range(cameras)]
             for c, path in enumerate(paths):
@@ -70,7 +97,7 @@ def main() -> None:
             plain = np.stack([pyramidal_lk(v, sc.uv[c, 0])[0] for c, v in enumerate(videos)])
             plain_s = time.perf_counter() - start
             k = K_TRUE[name]
-            ranks = [None] + ([3 * k + 1, 9] if name == "shoe" else [])
+            ranks = [None] + ([3 * k + 1, 9] if name == "shoe" and seed == seeds[0] else [])
             for rank in ranks:
                 start = time.perf_counter()
                 result = track(videos, list(sc.uv[:, 0]), rank=rank, kind=sc.kind, fps=sc.fps)
@@ -79,7 +106,7 @@ def main() -> None:
                 write_tracks(out, result)
                 tracks = read_tracks(out)
                 accuracy.append({
-                    "scene": name, "cameras": cameras, "frames": frames,
+                    "scene": name, "seed": seed, "cameras": cameras, "frames": frames,
                     "rank": f"{result.rank}" + (" (auto)" if rank is None else ""),
                     "plain_reliable_px": rms(plain[:, :, reliable], sc.uv[:, :, reliable],
                                              seen[:, :, reliable]),
@@ -99,20 +126,24 @@ def main() -> None:
                     "render_s": render_s, "track_s": track_s})
                 if rank is None:
                     end_to_end.append({
-                        "scene": name, "cameras": cameras, "K": k, "rank": result.rank,
+                        "scene": name, "seed": seed, "cameras": cameras, "K": k,
+                        "rank": result.rank,
                         "3d_error_from_tracks": error_3d(result.uv, sc, k),
                         "3d_error_from_true_2d": error_3d(sc.uv, sc, k),
                         "3d_error_from_plain_lk": error_3d(plain, sc, k),
                         "tracks_file_points_seen_%": 100 * float(tracks.visible.mean())})
-                if name == "shoe" and rank is None:
+                if name == "shoe" and rank is None and seed == seeds[0]:
                     speed.append({"what": "110 features, 500 frames 640x480", "plain_lk_s":
                                   plain_s, "skel_s": track_s, "ratio": track_s / plain_s,
                                   "target_ratio": 3.0})
-                print(f"  {name} r={result.rank}: done", flush=True)
+                print(f"  {name} seed {seed} r={result.rank}: done", flush=True)
     report("track_accuracy", "Tracking: RMS error (px) against ground truth, plain pyramidal "
            "LK vs Skel (affine LK + rank-constrained flow)", accuracy)
     report("track_end_to_end", "Video -> tracks -> nrsfm (BMM): Akhter's 3D error", end_to_end)
     report("track_speed", "Tracking speed (shoe)", speed)
+    report("track_seeds", "Tracking over the seeds (rank chosen automatically): median and "
+           "worst, where seen (targets: reliable <= 1 px, edge <= 1.5 px, seen >= 80 %)",
+           summary(accuracy))
 
 
 if __name__ == "__main__":

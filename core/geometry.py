@@ -119,8 +119,41 @@ def left_jacobian(omega) -> np.ndarray:
     return np.eye(3) + a[..., None, None] * W + b[..., None, None] * (W @ W)
 
 
+def _smooth_rows(G, rhs, chains, S):
+    """Rows of Q minimising ``sum_m (q_m G_m q_m^T - 2 q_m rhs_m) + sum over each chain of
+    d_t S d_t^T`` with d_t the second difference of its rows in time: per chain one
+    symmetric banded system (`scipy.linalg.solveh_banded`) of block-pentadiagonal matrix
+    ``blockdiag(G_t) + (D^T D) kron S``, its g rows (sharing G) as right-hand sides."""
+    from scipy.linalg import solveh_banded
+
+    n, L, g = chains.shape
+    r = S.shape[0]
+    Q = np.empty_like(rhs)
+    if L < 3:   # no second difference: every row alone
+        return np.einsum("mij,mj->mi", np.linalg.inv(G), rhs)
+    D = np.diff(np.eye(L), 2, axis=0)
+    DtD = D.T @ D
+    u = 3 * r - 1                                   # instants t and t + 2 are coupled
+    a_idx, b_idx = np.meshgrid(np.arange(r), np.arange(r), indexing="ij")
+    for rows in chains:
+        blocks = [G[rows[:, 0]] + DtD.diagonal()[:, None, None] * S,
+                  np.diagonal(DtD, 1)[:, None, None] * S,
+                  np.diagonal(DtD, 2)[:, None, None] * S]
+        ab = np.zeros((u + 1, L * r))
+        for k, block in enumerate(blocks):
+            # entry (t r + a, (t + k) r + b) of the upper triangle at ab[u + i - j, j]
+            keep = (k > 0) | (b_idx >= a_idx)
+            a, b = a_idx[keep], b_idx[keep]
+            t = np.arange(L - k)[:, None]
+            ab[u - k * r + a - b, (t + k) * r + b] = block[:, a, b]
+        q = solveh_banded(ab, rhs[rows.reshape(-1)].reshape(L, g, r).transpose(0, 2, 1)
+                          .reshape(L * r, g), check_finite=False)
+        Q[rows.reshape(-1)] = q.reshape(L, r, g).transpose(0, 2, 1).reshape(L * g, r)
+    return Q
+
+
 def low_rank_fill(W: np.ndarray, mask: np.ndarray, rank: int, *, iterations: int = 300,
-                  tol: float = 1e-6, ridge: float = 1e-9):
+                  tol: float = 1e-6, ridge: float = 1e-9, chains=None, smooth: float = 0.0):
     """Rank-``rank`` factors of a matrix with missing entries, by alternating least squares.
 
     Starts from the SVD of the matrix with each column's missing entries set to its known mean,
@@ -134,6 +167,17 @@ def low_rank_fill(W: np.ndarray, mask: np.ndarray, rank: int, *, iterations: int
         The matrix; entries where ``mask`` is False are ignored.
     mask : ndarray of bool, shape (M, N)
     rank : int
+    chains : ndarray of int, shape (n, L, g), optional
+        The rows in time order: ``chains[i, t]`` are the g rows of instant t of sequence i (the
+        x and y rows of a camera's frame), which must share their mask. With ``smooth``, every
+        row is in exactly one chain.
+    smooth : float
+        Weight of the second difference in time of each chain's rows of Q, measured as the
+        RMS acceleration it gives the columns (``sum_t ||(q_t - 2 q_t-1 + q_t-2) B||^2 / N``,
+        in the units of W squared per instant squared, against the squared error of one known
+        entry). It decides the directions of Q that the entries known at an instant leave open
+        (an instant where fewer than ``rank`` columns are known) by the neighbouring instants,
+        as smooth motion would, instead of leaving them to the ridge; 0 fits every row alone.
 
     Returns
     -------
@@ -147,6 +191,11 @@ def low_rank_fill(W: np.ndarray, mask: np.ndarray, rank: int, *, iterations: int
     counts = mask.sum(axis=0)
     if (counts == 0).any():
         raise SkelError("a reliable feature is seen in no frame", field="tracks")
+    if smooth > 0:
+        chains = np.asarray(chains)
+        if chains.ndim != 3 or np.sort(chains.ravel()).tolist() != list(range(len(W))):
+            raise SkelError(f"expected chains (n, L, g) holding every row of the {len(W)} once, "
+                            f"got shape {chains.shape}", field="chains")
     known = np.where(mask, W, 0.0)
     filled = np.where(mask, W, (known.sum(axis=0) / counts)[None])
     U, s, Vt = np.linalg.svd(filled, full_matrices=False)
@@ -169,7 +218,10 @@ def low_rank_fill(W: np.ndarray, mask: np.ndarray, rank: int, *, iterations: int
         Bt = B.T
         G = (Mu @ (Bt[:, :, None] * Bt[:, None, :]).reshape(n, -1)).reshape(-1, rank, rank)
         G += (ridge * np.trace(G, axis1=1, axis2=2) / rank + 1e-12)[:, None, None] * eye
-        Q = np.einsum("mij,mj->mi", np.linalg.inv(G)[which], known @ Bt)
+        if smooth > 0:
+            Q = _smooth_rows(G[which], known @ Bt, chains, smooth * (B @ Bt) / n)
+        else:
+            Q = np.einsum("mij,mj->mi", np.linalg.inv(G)[which], known @ Bt)
         cost = float(np.sum(M * (Q @ B - W) ** 2)) / max(M.sum(), 1) / scale
         if previous - cost < tol * cost:
             break

@@ -7,7 +7,8 @@ import pytest
 
 from skel.errors import SkelError
 from skel.synth.video import plane
-from skel.track.lk import align, check_points, patch_grid, pyramidal_lk, sample, track_affine
+from skel.track.lk import (align, check_points, patch_grid, pyramidal_lk, redetect, sample,
+                           track_affine)
 
 
 def _texture(shape, shift=(0.0, 0.0), matrix=None, seed=0):
@@ -75,6 +76,63 @@ def test_forward_backward_check_marks_an_occluded_feature_lost():
     assert result.visible[:, far].all()
     error = np.linalg.norm(result.uv[:, far] - video.uv[:, far], axis=-1)
     assert error.max() < 0.3
+
+
+def _hide(video, j, frames, half=14):
+    """The video with feature j covered by a flat square in ``frames`` (it moves with it)."""
+    out = video.frames.copy()
+    for f in frames:
+        x, y = np.round(video.uv[f, j]).astype(int)
+        out[f, y - half:y + half + 1, x - half:x + half + 1] = 60
+    return out
+
+
+def test_redetect_finds_features_from_a_prediction_eight_pixels_off():
+    video = plane(frames=20, reliable=6, edge=0, turn_deg=20.0, seed=1)
+    f = 19
+    A = np.broadcast_to(video.affine[f, :, :2], (6, 2, 2))
+    rng = np.random.default_rng(0)
+    off = rng.normal(size=(6, 2))
+    off *= 8.0 / np.linalg.norm(off, axis=1, keepdims=True)
+    x, A_fit, found = redetect(video.frames[f].astype(np.float32),
+                               video.frames[0].astype(np.float32), video.uv[0],
+                               video.uv[f] + off, A, patch_grid(7), radius_px=12, min_ncc=0.8)
+    assert found.all()
+    # the plane's texture is exact and noise-free: the fit is as good as align's own
+    assert np.abs(x - video.uv[f]).max() < 0.05
+    assert np.abs(A_fit - A).max() < 0.02
+    # a search square that does not reach the feature finds nothing (or nothing near it)
+    far = redetect(video.frames[f].astype(np.float32), video.frames[0].astype(np.float32),
+                   video.uv[0], video.uv[f] + 5 * off, A, patch_grid(7), radius_px=12,
+                   min_ncc=0.8)
+    assert not far[2].any()
+
+
+def test_a_feature_hidden_for_a_while_is_found_again_where_the_prediction_puts_it():
+    video = plane(frames=30, reliable=6, edge=0, turn_deg=10.0, seed=1)
+    clean = track_affine(video.frames, video.uv[0])
+    j = int(np.flatnonzero(clean.visible.all(axis=0))[0])
+    frames = _hide(video, j, range(10, 16))
+    lost = track_affine(frames, video.uv[0])
+    assert not lost.visible[10:16, j].any()
+    # a prediction 3 px off the truth, the true warps, usable everywhere
+    F, P = video.uv.shape[:2]
+    prediction = (video.uv + 3.0, np.broadcast_to(video.affine[:, None, :, :2], (F, P, 2, 2)),
+                  np.ones((F, P), bool))
+    found = track_affine(frames, video.uv[0], prediction=prediction, search_px=8)
+    assert not found.visible[10:16, j].any()     # hidden: the flat square matches nothing
+    assert found.visible[16:, j].all()
+    error = np.linalg.norm(found.uv[16:, j] - video.uv[16:, j], axis=-1)
+    assert error.max() < 0.3
+    # the features that were never lost are tracked as without the prediction
+    others = clean.visible.all(axis=0) & (np.arange(P) != j) & lost.visible.all(axis=0)
+    np.testing.assert_allclose(found.uv[:, others], lost.uv[:, others])
+
+
+def test_a_prediction_of_the_wrong_shape_is_refused():
+    video = plane(frames=5, reliable=3, edge=0, seed=1)
+    with pytest.raises(SkelError, match="prediction"):
+        track_affine(video.frames, video.uv[0], prediction=(video.uv, video.uv, video.uv))
 
 
 def test_plain_pyramidal_lk_drifts_along_a_1d_texture():

@@ -43,6 +43,70 @@ def test_low_rank_fill_recovers_missing_entries_of_an_exact_low_rank_matrix():
     assert np.abs(Q @ B - W).max() < 1e-4
 
 
+def _smooth_motion_matrix(rng, frames=120, columns=24, rank=6):
+    """Tracks (2F, N) of rank ``rank`` whose motion factor varies smoothly in time, and a
+    mask in which 20 frames in the middle see only rank - 2 of the columns (a frame's reliable
+    entries too few to fix its row of Q)."""
+    t = np.linspace(0.0, 1.0, frames)[:, None]
+    Q = np.concatenate([np.sin(2 * np.pi * (t * rng.uniform(0.3, 1.0, rank) + rng.random(rank))),
+                        np.cos(2 * np.pi * (t * rng.uniform(0.3, 1.0, rank)
+                                            + rng.random(rank)))], axis=1)
+    Q = Q.reshape(frames, 2, rank).reshape(2 * frames, rank) * 50.0
+    W = Q @ rng.normal(size=(rank, columns))
+    mask = np.ones(W.shape, bool)
+    mask[2 * 50:2 * 70, rank - 2:] = False
+    return W, mask
+
+
+def test_low_rank_fill_smooth_motion_fills_frames_that_see_too_few_columns():
+    rng = np.random.default_rng(3)
+    W, mask = _smooth_motion_matrix(rng)
+    F = W.shape[0] // 2
+    chains = np.arange(2 * F).reshape(1, F, 2)
+    Q0, B0 = low_rank_fill(W, mask, 6)
+    Q1, B1 = low_rank_fill(W, mask, 6, chains=chains, smooth=1.0)
+    scale = np.sqrt(np.mean(W ** 2))
+    err0 = np.sqrt(np.mean((Q0 @ B0 - W)[~mask] ** 2)) / scale
+    err1 = np.sqrt(np.mean((Q1 @ B1 - W)[~mask] ** 2)) / scale
+    # alone, each of those rows of Q has 4 equations for 6 unknowns: the fill is arbitrary;
+    # the neighbouring frames decide the rest (a smooth motion's second differences are
+    # ~(2 pi / F)^2 of it: the prior costs next to nothing on the known entries)
+    assert err0 > 0.3
+    assert err1 < 0.01
+    assert np.sqrt(np.mean((Q1 @ B1 - W)[mask] ** 2)) / scale < 0.01
+
+
+def test_low_rank_fill_smooth_banded_solve_is_the_dense_one():
+    from skel.geometry import _smooth_rows
+
+    rng = np.random.default_rng(1)
+    n, L, g, r = 2, 7, 2, 3
+    chains = rng.permutation(n * L * g).reshape(n, L, g)
+    A = rng.normal(size=(n * L * g, r, r))
+    G = A @ np.swapaxes(A, 1, 2) + np.eye(r)
+    for rows in chains:                      # the rows of an instant share their matrix
+        G[rows[:, 1]] = G[rows[:, 0]]
+    rhs = rng.normal(size=(n * L * g, r))
+    S0 = rng.normal(size=(r, r))
+    S = S0 @ S0.T
+    Q = _smooth_rows(G, rhs, chains, S)
+    D = np.diff(np.eye(L), 2, axis=0)
+    for rows in chains:
+        H = np.kron(D.T @ D, S)
+        for t in range(L):
+            H[t * r:(t + 1) * r, t * r:(t + 1) * r] += G[rows[t, 0]]
+        for j in range(g):
+            q = np.linalg.solve(H, rhs[rows[:, j]].reshape(-1)).reshape(L, r)
+            np.testing.assert_allclose(Q[rows[:, j]], q, atol=1e-10)
+
+
+def test_low_rank_fill_smooth_needs_every_row_in_one_chain():
+    W = np.ones((8, 5))
+    with pytest.raises(SkelError, match="chains"):
+        low_rank_fill(W, np.ones(W.shape, bool), 2, chains=np.arange(6).reshape(1, 3, 2),
+                      smooth=1.0)
+
+
 def test_rank_constraint_tracks_edge_features_that_plain_lk_loses(turning_plane):
     video = turning_plane
     edge = video.kind == "edge"
@@ -127,8 +191,8 @@ def test_a_refit_that_fails_after_dropping_drift_keeps_the_fit_before(turning_pl
     fits = []
     fill = rank_module.low_rank_fill
 
-    def failing_refit(W, mask, r):
-        Q, B = fill(W, mask, r)
+    def failing_refit(W, mask, r, **options):
+        Q, B = fill(W, mask, r, **options)
         fits.append(mask.sum())
         return (Q, B) if len(fits) == 1 else (1e3 * Q, B)
 

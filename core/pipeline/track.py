@@ -22,9 +22,17 @@ from ..io.points import KINDS, read_features  # noqa: F401 (re-exported)
 from ..io.tracks import write_tracks as _write_tracks
 from ..track.features import auto_features, classify  # noqa: F401 (re-exported)
 from ..track.lk import check_points, track_affine
-from ..track.rank import choose_rank, rank_flow
+from ..track.rank import MIN_AREA, choose_rank, model_warps, rank_flow
 
 BLUE, RED = (255, 0, 0), (0, 0, 255)  # BGR
+REDETECT_PASSES = 1
+# Half side of the square searched about the rank model's prediction, pixels: where the model
+# holds, its predictions of the lost reliable features are within a pixel (the shoe of
+# bench/bench_track.py: median 0.4 px), and patches found farther off are mostly other texture
+# (beyond 3 px, two in three more than 2 px from the truth).
+SEARCH_PX = 3.0
+# A patch the rank model shows at less than `skel.track.rank.MIN_AREA` of its first area (the
+# surface within about 75 degrees of edge-on, or turned away) is not looked for.
 
 
 @dataclass(frozen=True)
@@ -110,7 +118,8 @@ def read_video(path, *, folder_fps: float = 30.0) -> tuple[np.ndarray, float]:
 
 
 def track(videos, features, *, rank: int | None, kind=None, window: int = 15,
-          refresh: int = 10, fps: float = 30.0, progress=None) -> TrackResult:
+          refresh: int = 10, fps: float = 30.0, redetect_passes: int = REDETECT_PASSES,
+          progress=None) -> TrackResult:
     """Track the features through the videos of a fixed set of cameras.
 
     Parameters
@@ -130,6 +139,11 @@ def track(videos, features, *, rank: int | None, kind=None, window: int = 15,
         Frames between reference-patch updates.
     fps : float
         Frame rate, for ``time``.
+    redetect_passes : int
+        Rounds of re-detection: the reliable features tracked again, each looked for where the
+        rank model of the round before predicts it in the frames Lucas-Kanade lost it
+        (`skel.track.lk.track_affine`'s ``prediction``; only where the predicted patch keeps
+        at least `MIN_AREA` of its first area), then the rank-constrained flow again.
     progress : callable, optional
         ``progress(step, done, total)``.
 
@@ -167,11 +181,36 @@ def track(videos, features, *, rank: int | None, kind=None, window: int = 15,
             progress("choosing the rank", 0, 1)
         rank, _ = choose_rank(np.nan_to_num(tracks[:, :, reliable]), known[:, :, reliable])
 
-    def step(done, total):
+    def step(done, total, label=""):
         if progress is not None:
-            progress(f"rank-constrained flow, r = {rank}", done, total)
+            progress(f"rank-constrained flow{label}, r = {rank}", done, total)
     result = rank_flow(frames, x0, tracks, known, ~reliable, rank=rank, progress=step)
+    if redetect_passes and reliable.any():
+        # the reliable features lost by Lucas-Kanade (most of them after turning away and back)
+        # looked for where the rank model puts them, tracked on from there; then the flow again
+        for n in range(redetect_passes):
+            A = model_warps(result, x0[0])
+            det = A[..., 0, 0] * A[..., 1, 1] - A[..., 0, 1] * A[..., 1, 0]
+            for c in range(C):
+                def step_lk(done, total, c=c, n=n):
+                    if progress is not None:
+                        progress(f"re-detection {n + 1}, camera {c + 1}/{C}", done, total)
+                usable = (det[c][:, reliable] > MIN_AREA) & inside(result.uv[c][:, reliable],
+                                                                    width, height, window // 2)
+                lk = track_affine(frames[c], x0[c, reliable], window=window, refresh=refresh,
+                                  prediction=(result.uv[c][:, reliable], A[c][:, reliable],
+                                              usable), search_px=SEARCH_PX, progress=step_lk)
+                tracks[c][:, reliable] = lk.uv
+                known[c][:, reliable] = lk.visible
+            result = rank_flow(frames, x0, tracks, known, ~reliable, rank=rank,
+                               progress=lambda d, t, n=n: step(d, t, f" (pass {n + 2})"))
     return TrackResult(uv=result.uv, visible=result.observed, kind=kind, rank=rank, fps=fps)
+
+
+def inside(uv, width: int, height: int, margin: int = 0) -> np.ndarray:
+    """Positions (..., 2) at least ``margin`` pixels inside a width x height image."""
+    return (uv[..., 0] >= margin) & (uv[..., 0] <= width - 1 - margin) \
+        & (uv[..., 1] >= margin) & (uv[..., 1] <= height - 1 - margin)
 
 
 def write_tracks(path, result: TrackResult, *, overwrite: bool = False) -> None:

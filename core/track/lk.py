@@ -160,6 +160,68 @@ def align(image, template, grid, x, A, *, iterations: int = 8, tol: float = 1e-2
     return x, A, ncc(sample(image, x, A, grid), template)
 
 
+def redetect(image, first_image, x0, x_pred, A_pred, grid, *, radius_px: float,
+             min_ncc: float, margin: float = 0.05):
+    """Features found again near predicted positions: normalised cross-correlation
+    (cv2.matchTemplate) of each feature's first patch, warped as predicted, over a square of
+    ``radius_px`` about the prediction; the best peak, if no other peak farther than 4 px comes
+    within ``margin`` of it (a repeated texture), is refined by `align` against the first patch
+    and taken when it correlates at least ``min_ncc`` and moves less than 2 px.
+
+    Parameters
+    ----------
+    image, first_image : ndarray of float32, shape (H, W)
+        This frame and the first frame.
+    x0, x_pred : ndarray of shape (P, 2)
+        First and predicted positions.
+    A_pred : ndarray of shape (P, 2, 2)
+        Predicted warps of the patches from the first frame.
+    grid : ndarray of shape (n, 2)
+        `patch_grid` offsets of a square patch.
+
+    Returns
+    -------
+    x : ndarray of shape (P, 2)
+    A : ndarray of shape (P, 2, 2)
+        The fitted positions and warps (from the first frame).
+    found : ndarray of bool, shape (P,)
+    """
+    side = int(round(np.sqrt(len(grid))))
+    half = side // 2
+    h, w = image.shape
+    P = len(x0)
+    peaks = np.full((P, 2), np.nan)
+    for p in range(P):
+        det = np.linalg.det(A_pred[p])
+        if not np.isfinite(det) or abs(det) < 1e-6:
+            continue
+        # the first patch as this frame shows it: I_f(x_f + e) = I_0(x_0 + A^-1 e)
+        T = sample(first_image, x0[p][None], np.linalg.inv(A_pred[p])[None], grid)
+        cx, cy = np.round(x_pred[p]).astype(int)
+        r = int(np.ceil(radius_px))
+        x_lo, y_lo = max(0, cx - r - half), max(0, cy - r - half)
+        x_hi, y_hi = min(w, cx + r + half + 1), min(h, cy + r + half + 1)
+        if x_hi - x_lo < side + 1 or y_hi - y_lo < side + 1:
+            continue
+        R = cv2.matchTemplate(image[y_lo:y_hi, x_lo:x_hi], T.reshape(side, side),
+                              cv2.TM_CCOEFF_NORMED)
+        _, best, _, (i, j) = cv2.minMaxLoc(R)
+        R[max(0, j - 4):j + 5, max(0, i - 4):i + 5] = -1.0
+        if best >= min_ncc and R.max() < best - margin:
+            peaks[p] = (x_lo + i + half, y_lo + j + half)
+    found = np.isfinite(peaks[:, 0])
+    x = np.full((P, 2), np.nan)
+    A = np.full((P, 2, 2), np.nan)
+    if found.any():
+        f = np.flatnonzero(found)
+        first = sample(first_image, x0[f], np.broadcast_to(np.eye(2), (len(f), 2, 2)), grid)
+        xf, Af, corr = align(image, first, grid, peaks[f], A_pred[f])
+        ok = (corr >= min_ncc) & (np.linalg.norm(xf - peaks[f], axis=1) < 2.0)
+        found[f[~ok]] = False
+        x[f[ok]], A[f[ok]] = xf[ok], Af[ok]
+    return x, A, found
+
+
 def _prepare(frame: np.ndarray, sigma: float) -> np.ndarray:
     img = frame.astype(np.float32)
     return cv2.GaussianBlur(img, (0, 0), sigma) if sigma > 0 else img
@@ -193,7 +255,7 @@ def pyramidal_lk(frames, points, *, window: int = 15, levels: int = 3):
 def track_affine(frames, points, *, window: int = 15, levels: int = 3, refresh: int = 10,
                  fb_px: float = 1.0, min_ncc: float = 0.8, drift_px: float = 2.0,
                  sigma: float = 0.0, reacquire: bool = True, strict: bool = True,
-                 progress=None) -> LkResult:
+                 prediction=None, search_px: float = 30.0, progress=None) -> LkResult:
     """Track features through a video with affine Lucas-Kanade (docs/track.md).
 
     Parameters
@@ -224,6 +286,14 @@ def track_affine(frames, points, *, window: int = 15, levels: int = 3, refresh: 
         Keep following a feature that failed the checks (by pyramidal LK alone, not marked
         seen, its reference patch kept) and count it seen again when it passes them again;
         without it a lost feature stays lost.
+    prediction : tuple of ndarray, optional
+        ``(uv (F, P, 2), affine (F, P, 2, 2), usable (F, P))``: where each feature should be
+        and how its patch should be warped from the first frame (a model's, e.g. the rank
+        model of `skel.track.rank`). A feature that is not tracked in a frame where its
+        prediction is usable is looked for there (`redetect`, within ``search_px``); found,
+        it is seen, and tracked on from there with a new reference patch.
+    search_px : float
+        Half side of the square searched about a prediction, pixels.
     progress : callable, optional
         ``progress(done, total)`` after each frame.
 
@@ -240,6 +310,13 @@ def track_affine(frames, points, *, window: int = 15, levels: int = 3, refresh: 
     if refresh < 1:
         raise SkelError(f"expected at least 1 frame, got {refresh}", field="refresh")
     P = len(points)
+    if prediction is not None:
+        shapes = [np.shape(v) for v in prediction]
+        if len(prediction) != 3 or shapes != [(n_frames, P, 2), (n_frames, P, 2, 2),
+                                              (n_frames, P)]:
+            raise SkelError(f"expected (uv, affine, usable) of shapes ({n_frames}, {P}, 2), "
+                            f"({n_frames}, {P}, 2, 2) and ({n_frames}, {P}), got {shapes}",
+                            field="prediction")
     grid = patch_grid(window // 2)
     eye = np.broadcast_to(np.eye(2), (P, 2, 2)).copy()
     uv = np.full((n_frames, P, 2), np.nan)
@@ -247,6 +324,7 @@ def track_affine(frames, points, *, window: int = 15, levels: int = 3, refresh: 
     visible = np.zeros((n_frames, P), bool)
     uv[0], affine[0], visible[0] = points, eye, True
     img = _prepare(frames[0], sigma)
+    first_img = img
     first = sample(img, points, eye, grid)
     template = first.copy()
     A_ref = eye.copy()          # warp of the reference patch from the first frame
@@ -294,10 +372,22 @@ def track_affine(frames, points, *, window: int = 15, levels: int = 3, refresh: 
             uv[f, idx] = x[idx]
             affine[f, idx] = A_rel[idx] @ A_ref[idx]
             visible[f, idx] = True
+        if prediction is not None:
+            lost = np.flatnonzero(~visible[f] & prediction[2][f])
+            if len(lost):
+                img = _prepare(frames[f], sigma)
+                xr, Ar, found = redetect(img, first_img, points[lost], prediction[0][f, lost],
+                                         prediction[1][f, lost], grid, radius_px=search_px,
+                                         min_ncc=min_ncc)
+                back = lost[found]
+                x[back], A_ref[back], A_rel[back] = xr[found], Ar[found], eye[back]
+                template[back] = sample(img, x[back], eye[back], grid)
+                alive[back] = True
+                uv[f, back], affine[f, back], visible[f, back] = x[back], Ar[found], True
         if progress is not None:
             progress(f + 1, n_frames)
     return LkResult(uv=uv, visible=visible, affine=affine)
 
 
-__all__ = ["LkResult", "track_affine", "pyramidal_lk", "align", "sample", "ncc", "patch_grid",
-           "check_frames", "check_points"]
+__all__ = ["LkResult", "track_affine", "pyramidal_lk", "align", "redetect", "sample", "ncc",
+           "patch_grid", "check_frames", "check_points"]

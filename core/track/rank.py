@@ -21,6 +21,24 @@ import numpy as np
 from ..errors import SkelError
 from ..geometry import low_rank_fill
 
+# Weight of the smoothness in time of the motion factor Q (`skel.geometry.low_rank_fill`'s
+# ``smooth``): an RMS acceleration of the tracks of 1 px / frame^2 costs as much as a 1 px error
+# of one reliable entry. Smooth motion accelerates far less, so where a frame's reliable
+# entries determine Q this changes little; where they do not (fewer than r reliable features
+# seen) it fills Q from the neighbouring frames. docs/track.md.
+MOTION_SMOOTH = 1.0
+# A patch that the model shows at less than this of its first area is not counted seen by its
+# correlation alone: the surface is within about 75 degrees of edge-on there, or has turned
+# away (a negative area: the warp is a reflection), and a squashed patch correlates with
+# whatever texture it is dragged over. On bench/bench_track.py's scenes it halves the entries
+# reported seen that were hidden (the shoe: 12.9 to 5.6 %) for 1.5 % of the seen ones.
+MIN_AREA = 0.25
+
+
+def _chains(C: int, F: int) -> np.ndarray:
+    """The rows of the (2 C F)-row track matrix in time order: (camera, frame, x / y)."""
+    return np.arange(2 * C * F).reshape(C, F, 2)
+
 
 @dataclass(frozen=True)
 class RankResult:
@@ -48,7 +66,8 @@ class RankResult:
 
 
 def choose_rank(tracks: np.ndarray, known: np.ndarray, *, ranks=None, runs: float = 0.1,
-                seed: int = 0, patience: int | None = 3, rise: float = 1.5):
+                seed: int = 0, patience: int | None = 3, rise: float = 1.5,
+                motion_smooth: float = 0.0):
     """The rank that best predicts hidden stretches of the reliable tracks.
 
     In each track a contiguous run of ``runs`` of the frames where it is known (never the first
@@ -71,6 +90,12 @@ def choose_rank(tracks: np.ndarray, known: np.ndarray, *, ranks=None, runs: floa
         row predict worse than ``rise`` times the best error so far (a rank above what the
         tracks support only overfits more); None tries every candidate.
     rise : float
+    motion_smooth : float
+        `MOTION_SMOOTH`'s weight for these fits; 0 (the default) fits every frame's row of Q
+        alone. The prior makes the held-out fits of high ranks well posed (the face of
+        `bench/bench_track.py`: 64 px at every rank alone, 0.5 px at rank 12 with 1.0), and so
+        it picks ranks (11-12) at which `rank_flow` itself is less accurate than at the low ranks
+        chosen without it (docs/track.md).
 
     Returns
     -------
@@ -98,7 +123,7 @@ def choose_rank(tracks: np.ndarray, known: np.ndarray, *, ranks=None, runs: floa
     for r in sorted(int(r) for r in ranks):
         if r > min(W.shape):
             continue
-        Q, B = low_rank_fill(W, train, r)
+        Q, B = low_rank_fill(W, train, r, chains=_chains(C, F), smooth=motion_smooth)
         errors[r] = float(np.sqrt(2 * np.mean(((Q @ B - W)[test]) ** 2))) if test.any() \
             else float("nan")
         best = min(np.nan_to_num(e, nan=np.inf) for e in errors.values())
@@ -329,6 +354,7 @@ def _q_step(Q, B, H, e, wgt, s, rho, tracks, known):
 def rank_flow(frames, x0, tracks, known, free, *, rank: int, window: int = 11,
               levels: int = 3, iterations: int = 3, alternations: int = 2,
               min_ncc: float = 0.7, smooth: float = 0.05, outlier_px: float = 1.0,
+              motion_smooth: float = MOTION_SMOOTH, min_area: float = MIN_AREA,
               progress=None) -> RankResult:
     """Rank-constrained tracks of all features (docs/track.md).
 
@@ -369,6 +395,12 @@ def rank_flow(frames, x0, tracks, known, free, *, rank: int, window: int = 11,
         all entries, if more) from the rank-r fit of the reliable tracks is taken for drift and
         dropped (refitting until none is, at most four fits; a refit whose median distance is
         larger than the fit before it has failed, and the fit before it is kept).
+    motion_smooth : float
+        Weight of the smoothness in time of Q in its fit to the reliable tracks (`MOTION_SMOOTH`;
+        0: every frame alone).
+    min_area : float
+        Least area, against its first, of the patch the model predicts (`model_warps`) for an
+        entry without a track of its own to count as seen (`MIN_AREA`).
     progress : callable, optional
         ``progress(done, total)`` after each round.
 
@@ -399,7 +431,7 @@ def rank_flow(frames, x0, tracks, known, free, *, rank: int, window: int = 11,
     previous = None
     for _ in range(4):
         mask = np.repeat(known[:, :, None, rel], 2, axis=2).reshape(2 * C * F, -1)
-        Qm, Br = low_rank_fill(Wr, mask, rank)
+        Qm, Br = low_rank_fill(Wr, mask, rank, chains=_chains(C, F), smooth=motion_smooth)
         resid = np.linalg.norm(np.swapaxes((Qm @ Br).reshape(C, F, 2, -1), 2, 3)
                                - tracks[:, :, rel], axis=-1)
         median = float(np.median(resid[known[:, :, rel]]))
@@ -494,9 +526,22 @@ def rank_flow(frames, x0, tracks, known, free, *, rank: int, window: int = 11,
     h, w = frames.shape[2:]
     inside = (uv[..., 0] >= 0) & (uv[..., 0] <= w - 1) & (uv[..., 1] >= 0) \
         & (uv[..., 1] <= h - 1)
-    observed = (known | (corr >= min_ncc)) & inside
+    _, G = local_fit(ref, B, ref)
+    area = _det2(_warps(Q, G))
+    observed = (known | ((corr >= min_ncc) & (area > min_area))) & inside
     uv[known] = tracks[known]  # the reliable features' own tracks where they have them
     return RankResult(uv=uv, observed=observed, Q=Q, B=B, history=tuple(history))
 
 
-__all__ = ["RankResult", "rank_flow", "low_rank_fill", "local_fit", "choose_rank"]
+def model_warps(result: RankResult, ref: np.ndarray) -> np.ndarray:
+    """Each feature's affine patch warp from its first-frame patch that the rank model gives,
+    (C, F, P, 2, 2): ``J_cf J_c0^-1`` with ``J_cf = Q_cf G_p`` and G_p the gradient of the
+    coefficients about the feature (`local_fit` at ``ref``, the features' first positions in
+    camera 0); the identity where that is degenerate. Its determinant is the patch's area
+    against its first: near 0 the surface is seen edge-on, below 0 it has turned away."""
+    _, G = local_fit(ref, result.B, ref)
+    return _warps(result.Q, G)
+
+
+__all__ = ["RankResult", "rank_flow", "low_rank_fill", "local_fit", "choose_rank",
+           "model_warps"]
