@@ -111,6 +111,7 @@ def scores(rig, folders: dict, *, progress=None) -> dict:
     per camera in the rig's order): calibration, tracking, matching and Table 4 rows."""
     from skel.cameras.match import match_quality
     from skel.pipeline.cameras import calibrate_sources
+    from skel.pipeline.track import read_video
     from .video import table4_models
 
     start = time.perf_counter()
@@ -127,13 +128,17 @@ def scores(rig, folders: dict, *, progress=None) -> dict:
 
     n_cam = len(rig.cameras)
     start = time.perf_counter()
-    rows, m = table4_models(cal.cameras, uv, vis, truth_of,
+    images = [read_video(folder)[0] for folder in folders["shoe"]]
+    rows, m = table4_models(cal.cameras, uv, vis, truth_of, images=images,
                             progress=lambda d, n: _tick(progress, n_cam + d, n_cam + n))
     seconds["table4"] = time.perf_counter() - start
+    # recall over the true pairs trusted together in >= 10 frames, and in >= 1 (every pair a
+    # matcher could have seen together; the stricter figure)
     precision, recall = match_quality(m.index, order, vis, min_frames=10)
+    _, recall_any = match_quality(m.index, order, vis, min_frames=1)
     return {"calibration": calibration_rows(rig.cameras, cal), "tracking": tracking,
             "matching": {"precision": precision, "recall": recall,
-                         "points": int(m.index.shape[1])},
+                         "recall_seen_once": recall_any, "points": int(m.index.shape[1])},
             "table4": rows, "seconds": seconds}
 
 
@@ -186,7 +191,8 @@ def report_section(out, rig, folders: dict, result: dict) -> dict:
         "cameras the scene was rendered with); each camera's video is tracked on its own "
         "from the features it sees in the first frame, in a shuffled order; the cameras' "
         f"tracks are matched automatically (precision {mat['precision']:.3f}, recall "
-        f"{mat['recall']:.3f} over the pairs seen together in at least 10 frames; "
+        f"{mat['recall']:.3f} over the pairs seen together in at least 10 frames, "
+        f"{mat['recall_seen_once']:.3f} over those seen together at all; "
         f"{mat['points']} points), triangulated with the calibrated rig and factorised. "
         "Error: RMS 3D distance (mm) to the true lab position, no alignment, over the "
         "triangulated entries and over every matched point of every frame. Lowest where "

@@ -166,20 +166,22 @@ def table4_scores(cameras, *, frames: int, points: int, seed: int = 0,
     return rows, match_quality(m.index, rt.order, rt.visible, min_frames=10)
 
 
-def table4_models(cameras, uv, visible, truth_of, *, progress=None):
+def table4_models(cameras, uv, visible, truth_of, *, images=None, progress=None):
     """The models of Table 4 on a rig's tracks (each camera's in its own order): automatic
     matching (once), then per K the triangulation and homogeneous factorisation of the matched
     points (`skel.pipeline.cameras.calibrated_pipeline`), a Spoor & Veldpaus rigid fit of the
     triangulated points (`rigid_reconstruction`) and the triangulated points themselves.
 
-    ``truth_of(matching)`` gives the true lab positions (F, G, 3) of the matched points.
-    Returns ``(rows, matching)``; the rows as `table4_scores` describes them.
+    ``truth_of(matching)`` gives the true lab positions (F, G, 3) of the matched points;
+    ``images[c][f]`` (grey), when given, add appearance to the matching, which then also
+    drops the frames where a matched track disagrees with the others. Returns
+    ``(rows, matching)``; the rows as `table4_scores` describes them.
     """
     from skel.cameras.match import match_tracks, reorder
     from skel.pipeline.cameras import calibrated_pipeline, rigid_reconstruction
 
-    m = match_tracks(cameras, uv, visible)
-    uv_m, vis_m = reorder(uv, visible, m.index)
+    m = match_tracks(cameras, uv, visible, images=images)
+    uv_m, vis_m = reorder(uv, visible, m.index, m.agree)     # agree: None without images
     truth = truth_of(m)
     rows = []
     for i, k in enumerate(KS):
