@@ -1,17 +1,27 @@
 """Render a calibrated rig scene (`skel.synth.rig_video.RigScene`) with Blender: a checkerboard
-pass for calibration and a shoe pass for tracking, one folder of grey PNGs per camera.
+pass for calibration and an object pass (the shoe, torso or face) for tracking, one folder of
+grey PNGs per camera.
 
 The scene is built from the arrays it is given (no algorithm here): the board a textured plane,
-the shoe a textured mesh whose basis shapes are shape keys, both keyframed (location +
+the object a textured mesh whose basis shapes are shape keys, both keyframed (location +
 quaternion, shape-key values, written in bulk by `skel_addon.scene`), and one Blender camera
 per rig camera (`skel_addon.units.blender_camera`). Workbench renders the texture colour (view
 transform Standard, so texture values come out unchanged) with anti-aliasing (`ANTIALIASING`);
 ``light`` "FLAT" shows the albedo alone, "STUDIO" (the default) shades it by Workbench's studio
 light, which turns with each camera.
 
+``engine="cycles"`` (or "eevee") renders it like footage instead: the texture as the base
+colour of a rough Principled BSDF, lit by a sun from above and to the right of the first
+camera (soft shadows) and by the world's grey as ambient light, few samples with a seed that
+changes every frame (sampling noise as camera noise), optional denoising, view transform
+Standard. Cycles runs on the CPU;
+EEVEE under the bpy wheel needs an OpenGL context (EGL); headless, in software, it renders but
+is slower than Cycles at 8 samples (bpy 5.0.1 on 2 CPU cores, a sphere at 640 x 480: ~6 s a
+frame against ~1 s; the torso in Cycles ~2 s). Denoising (OpenImageDenoise) adds ~5 s a frame.
+
 Folders: ``OUT/board/cam_1/0001.png ...`` (one image per board pose) and
-``OUT/shoe/cam_1/0001.png ...`` (one per frame). Saving the .blend is the caller's (the demo
-saves ``out/rig/rig.blend``).
+``OUT/shoe/cam_1/0001.png ...`` (one per frame; ``OUT/torso/...`` for a torso). Saving the
+.blend is the caller's (the demo saves ``out/rig/rig.blend``).
 """
 
 from __future__ import annotations
@@ -21,10 +31,13 @@ from pathlib import Path
 import bpy
 import numpy as np
 
+from .render import engine_id
 from .scene import _enum_value, _Keyer, _key_fcurve
 from .units import MM_PER_M, blender_camera
 
 PASSES = ("board", "shoe")
+LIT_ENGINES = ("cycles", "eevee")
+WORLD_GREY = 0.25
 # Multisampling on the board, whose corners are its measurement; FXAA on the shoe, whose
 # features lie inside its surface (texture filtering smooths them) and whose frames are many:
 # on a CPU-only machine 8 samples cost about 3x FXAA.
@@ -45,7 +58,8 @@ def _image(name: str, grey: np.ndarray) -> bpy.types.Image:
     return image
 
 
-def _material(name: str, image: bpy.types.Image) -> bpy.types.Material:
+def _material(name: str, image: bpy.types.Image, *, lit: bool = False) -> bpy.types.Material:
+    """The image as base colour; ``lit``: a rough, slightly glossy surface (skin, cloth)."""
     material = bpy.data.materials.new(name)
     if bpy.app.version < (5, 0, 0):   # always on (and deprecated) in 5.x
         material.use_nodes = True
@@ -56,7 +70,54 @@ def _material(name: str, image: bpy.types.Image) -> bpy.types.Material:
     bsdf = next(n for n in nodes if n.type == 'BSDF_PRINCIPLED')
     material.node_tree.links.new(tex.outputs["Color"], bsdf.inputs["Base Color"])
     nodes.active = tex                # Workbench's texture colour reads the active image node
+    if lit:
+        bsdf.inputs["Roughness"].default_value = 0.6
+        specular = "Specular IOR Level" if "Specular IOR Level" in bsdf.inputs else "Specular"
+        bsdf.inputs[specular].default_value = 0.3
     return material
+
+
+def _light(scene, rig_scene) -> None:
+    """A sun on the first camera's side of the object, above it and to its right, and the
+    world's grey as an even ambient light."""
+    from mathutils import Vector
+
+    camera = rig_scene.cameras[0]
+    target = rig_scene.T_lab_object[0, :3, 3]
+    back = camera.center - target
+    back /= np.linalg.norm(back)
+    right = np.cross(back, [0.0, 0.0, 1.0])
+    right = right / np.linalg.norm(right) if np.linalg.norm(right) > 1e-6 else np.array(
+        [1.0, 0.0, 0.0])
+    towards = back + 0.7 * np.array([0.0, 0.0, 1.0]) + 0.6 * right   # from the object
+    sun = bpy.data.objects.new("sun", bpy.data.lights.new("sun", 'SUN'))
+    sun.data.energy = 3.5
+    sun.data.angle = np.deg2rad(8.0)                           # soft shadow edges
+    # a sun shines down its -Z: its +Z points from the object to the light
+    sun.rotation_mode = 'QUATERNION'
+    sun.rotation_quaternion = Vector(towards.tolist()).to_track_quat('Z', 'Y')
+    scene.collection.objects.link(sun)
+    world = scene.world
+    if bpy.app.version < (5, 0, 0):
+        world.use_nodes = True
+    background = next(n for n in world.node_tree.nodes if n.type == 'BACKGROUND')
+    background.inputs["Color"].default_value = (WORLD_GREY, WORLD_GREY, WORLD_GREY, 1.0)
+    background.inputs["Strength"].default_value = 1.0
+
+
+def _lit_engine(scene, engine: str, *, samples: int, denoise: bool) -> None:
+    scene.render.engine = engine_id(engine)
+    if engine == "cycles":
+        cycles = scene.cycles
+        cycles.device = 'CPU'
+        cycles.samples = samples
+        cycles.use_adaptive_sampling = False          # the same noise level in every frame
+        cycles.use_denoising = denoise
+        cycles.seed = 0
+        cycles.use_animated_seed = True               # fresh noise each frame, like a camera
+        cycles.max_bounces = 4
+    elif hasattr(scene, "eevee"):
+        scene.eevee.taa_render_samples = samples
 
 
 def _mesh(name: str, vertices_m: np.ndarray, faces: np.ndarray, uv: np.ndarray):
@@ -109,47 +170,61 @@ def _camera(scene, view: dict) -> bpy.types.Object:
     return cam
 
 
-def build(rig_scene, *, light: str = "STUDIO", name: str = "Skel rig") -> bpy.types.Scene:
-    """A new Blender scene holding the board, the shoe and the cameras of ``rig_scene``
-    (a `skel.synth.rig_video.RigScene`); frame 1 + i shows board pose i and shoe frame i."""
+def build(rig_scene, *, light: str = "STUDIO", name: str = "Skel rig",
+          engine: str = "workbench", samples: int = 8, denoise: bool = False
+          ) -> bpy.types.Scene:
+    """A new Blender scene holding the board, the object (the shoe, torso or face) and the
+    cameras of ``rig_scene`` (a `skel.synth.rig_video.RigScene`); frame 1 + i shows board pose
+    i and object frame i. ``engine``: "workbench" (``light`` its studio or flat light) or a lit
+    engine of `LIT_ENGINES` with ``samples`` per pixel and ``denoise`` (module notes)."""
+    if engine != "workbench" and engine not in LIT_ENGINES:
+        raise ValueError(f"engine must be 'workbench' or one of {LIT_ENGINES}, got {engine!r}")
+    lit = engine != "workbench"
     scene = bpy.data.scenes.new(name)
     linear = _enum_value(bpy.types.Keyframe, "interpolation", "LINEAR")
     keyer = _Keyer(f"{name} | motion")
     width, height = rig_scene.cameras[0].size
 
     # the board: a plane over the texture's extent, in the board frame (mm -> m)
-    x0, y0, x1, y1 = (v / MM_PER_M for v in rig_scene.board_extent_mm)
-    corners = np.array([[x0, y0, 0], [x1, y0, 0], [x1, y1, 0], [x0, y1, 0]])
-    faces = np.array([[0, 1, 2], [0, 2, 3]])
-    uv = np.array([[0, 0], [1, 0], [1, 1], [0, 1]], float)
-    board = bpy.data.objects.new("board", _mesh("board", corners, faces, uv))
-    board.data.materials.append(_material("board", _image("board", rig_scene.board_texture)))
-    scene.collection.objects.link(board)
     n_board = len(rig_scene.T_lab_board)
-    _key_pose(keyer, board, 1.0 + np.arange(n_board), rig_scene.T_lab_board, linear)
+    if rig_scene.board is not None:
+        x0, y0, x1, y1 = (v / MM_PER_M for v in rig_scene.board_extent_mm)
+        corners = np.array([[x0, y0, 0], [x1, y0, 0], [x1, y1, 0], [x0, y1, 0]])
+        faces = np.array([[0, 1, 2], [0, 2, 3]])
+        uv = np.array([[0, 0], [1, 0], [1, 1], [0, 1]], float)
+        board = bpy.data.objects.new("board", _mesh("board", corners, faces, uv))
+        board.data.materials.append(_material("board", _image("board",
+                                                              rig_scene.board_texture),
+                                              lit=lit))
+        scene.collection.objects.link(board)
+        scene["skel_board_name"] = board.name
+        _key_pose(keyer, board, 1.0 + np.arange(n_board), rig_scene.T_lab_board, linear)
 
-    # the shoe: basis shape 0 the mesh, the others shape keys keyed to the coefficients
+    # the object: basis shape 0 the mesh, the others shape keys keyed to the coefficients
+    label = getattr(rig_scene, "name", "shoe")
     fields = np.asarray(rig_scene.fields) / MM_PER_M
-    mesh = _mesh("shoe", fields[0], np.asarray(rig_scene.faces), np.asarray(rig_scene.uv_map))
-    shoe = bpy.data.objects.new("shoe", mesh)
-    scene.collection.objects.link(shoe)
-    mesh.materials.append(_material("shoe", _image("shoe", rig_scene.atlas)))
-    shoe.shape_key_add(name="Basis", from_mix=False)
+    mesh = _mesh(label, fields[0], np.asarray(rig_scene.faces), np.asarray(rig_scene.uv_map))
+    obj = bpy.data.objects.new(label, mesh)
+    scene.collection.objects.link(obj)
+    scene["skel_object"], scene["skel_object_name"] = label, obj.name
+    mesh.materials.append(_material(label, _image(label, rig_scene.atlas), lit=lit))
+    obj.shape_key_add(name="Basis", from_mix=False)
     frames = 1.0 + np.arange(len(rig_scene.coeffs))
     for k in range(1, len(fields)):
-        key = shoe.shape_key_add(name=f"B{k + 1}", from_mix=False)
+        key = obj.shape_key_add(name=f"B{k + 1}", from_mix=False)
         key.slider_min, key.slider_max = -10.0, 10.0
         key.data.foreach_set("co", (fields[0] + fields[k]).astype(np.float32).ravel())
     new_fcurve = keyer.new_fcurve_fn(mesh.shape_keys)
     for k in range(1, len(fields)):
         _key_fcurve(new_fcurve, f'key_blocks["B{k + 1}"].value', 0, frames,
                     rig_scene.coeffs[:, k], linear, "coefficients")
-    _key_pose(keyer, shoe, frames, rig_scene.T_lab_object, linear)
+    _key_pose(keyer, obj, frames, rig_scene.T_lab_object, linear)
 
     views = [blender_camera(c) for c in rig_scene.cameras]
-    scene["skel_cameras"] = [v["name"] for v in views]
-    for view in views:
-        _camera(scene, view)
+    # Blender renames an object whose name is taken (a second scene's "cam_1.001"): the
+    # scene keeps its objects' names, and the rig's names for the folders
+    scene["skel_cameras"] = [_camera(scene, view).name for view in views]
+    scene["skel_camera_labels"] = [v["name"] for v in views]
 
     scene.render.engine = 'BLENDER_WORKBENCH'
     shading = scene.display.shading
@@ -160,7 +235,10 @@ def build(rig_scene, *, light: str = "STUDIO", name: str = "Skel rig") -> bpy.ty
     scene.view_settings.view_transform = 'Standard'
     scene.view_settings.look = 'None'
     scene.world = bpy.data.worlds.new(f"{name} world")
-    scene.world.color = (0.25, 0.25, 0.25)
+    scene.world.color = (WORLD_GREY, WORLD_GREY, WORLD_GREY)
+    if lit:
+        _light(scene, rig_scene)
+        _lit_engine(scene, engine, samples=samples, denoise=denoise)
     scene.render.resolution_x, scene.render.resolution_y = width, height
     scene.render.resolution_percentage = 100
     scene.render.fps = int(round(rig_scene.fps))
@@ -178,26 +256,37 @@ def build(rig_scene, *, light: str = "STUDIO", name: str = "Skel rig") -> bpy.ty
 def render(scene: bpy.types.Scene, out, *, passes=PASSES, n_board: int, n_frames: int,
            antialiasing=None, progress=None) -> dict:
     """Render the passes of `build`'s ``scene`` into ``out`` (module notes); returns
-    ``{pass: [folder of camera 1, ...]}``. ``antialiasing``: Workbench's setting per pass
-    (default `ANTIALIASING`). ``progress(done, total)`` after each camera."""
+    ``{pass: [folder of camera 1, ...]}``. ``passes``: "board" and the object's name (the
+    scene's ``skel_object``: "shoe", "torso" or "face"). ``antialiasing``: Workbench's setting
+    per pass (default `ANTIALIASING`; the object's that of "shoe"). ``progress(done, total)``
+    after each camera."""
     antialiasing = dict(ANTIALIASING, **(antialiasing or {}))
     out = Path(out)
     cameras = [scene.objects[n] for n in scene["skel_cameras"]]
-    board, shoe = scene.objects["board"], scene.objects["shoe"]
-    count = {"board": n_board, "shoe": n_frames}
+    labels = list(scene.get("skel_camera_labels", scene["skel_cameras"]))
+    label = scene.get("skel_object", "shoe")
+    board = scene.objects.get(scene.get("skel_board_name", "board"))
+    unknown = set(passes) - {"board", label}
+    if unknown or ("board" in passes and board is None):
+        raise ValueError(f"passes must be among 'board' (if the scene has one) and "
+                         f"{label!r}, got {tuple(passes)}")
+    obj = scene.objects[scene.get("skel_object_name", label)]
+    antialiasing.setdefault(label, antialiasing["shoe"])
+    count = {"board": n_board, label: n_frames}
     folders: dict[str, list[Path]] = {}
     total = len(passes) * len(cameras)
     done = 0
     full = (scene.frame_start, scene.frame_end, scene.camera)
     try:
         for name in passes:
-            board.hide_render = name != "board"
-            shoe.hide_render = name != "shoe"
+            if board is not None:
+                board.hide_render = name != "board"
+            obj.hide_render = name != label
             scene.frame_start, scene.frame_end = 1, count[name]
             scene.display.render_aa = antialiasing[name]
             folders[name] = []
-            for cam in cameras:
-                folder = out / name / cam.name
+            for cam, cam_label in zip(cameras, labels):
+                folder = out / name / cam_label
                 folder.mkdir(parents=True, exist_ok=True)
                 scene.camera = cam
                 scene.render.filepath = str(folder) + "/"
@@ -208,5 +297,7 @@ def render(scene: bpy.types.Scene, out, *, passes=PASSES, n_board: int, n_frames
                     progress(done, total)
     finally:
         scene.frame_start, scene.frame_end, scene.camera = full
-        board.hide_render = shoe.hide_render = False
+        obj.hide_render = False
+        if board is not None:
+            board.hide_render = False
     return folders

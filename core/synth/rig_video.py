@@ -11,19 +11,26 @@ Features are surface points facing at least two cameras in the first frame (with
 feature is visible while it faces the camera within `skel.synth.nrsfm.GRAZING_DEG`. Pixel
 centres are at integers (OpenCV's); texture row 0 is the bottom row of the Blender image, so a
 texture pixel (x, y) is at UV ``((x + 0.5) / width, (y + 0.5) / height)``.
+
+`object_scene` gives the same arrays for any scene of `skel.synth.video` (the torso and the
+face too) filmed by one perspective camera where `skel.synth.video.video` puts its scaled
+orthographic one (same scene, features and texture for the same seed; no board). Every surface
+of `skel.synth.nrsfm` is linear in its coefficients (its modes are fields at full activation),
+so the mesh is ``coeffs[f] @ fields`` there as well.
 """
 
 from __future__ import annotations
 
 from dataclasses import dataclass
 
+import cv2
 import numpy as np
 
 from ..cameras.rig import Camera
 from ..errors import SkelError
 from .cameras import BoardSpec, board_poses, board_texture, look_at
-from .nrsfm import GRAZING_DEG, shoe
-from .video import FACING_DEG, _farthest, _Surface
+from .nrsfm import GRAZING_DEG, R_CAMERA0_WORLD, shoe
+from .video import FACING_DEG, _farthest, _Surface, _textured
 
 ALBEDO_SCALE = 0.75
 
@@ -35,13 +42,15 @@ class RigScene:
     ----------
     cameras : list of Camera
         The true cameras (no distortion).
-    board : BoardSpec
+    board : BoardSpec or None
+        None: no board (`object_scene`; ``T_lab_board`` then has no poses and the board's
+        texture and extent are None).
     T_lab_board : ndarray (B, 4, 4)
         The board's pose in each image of the calibration pass.
     board_texture : ndarray of uint8 (h, w)
         The board's image; it spans ``board_extent_mm`` = (x0, y0, x1, y1) of the board frame.
     fields : ndarray (K, V, 3)
-        The shoe mesh's basis in the object frame (mm): vertices = ``coeffs[f] @ fields``.
+        The object mesh's basis in the object frame (mm): vertices = ``coeffs[f] @ fields``.
     faces : ndarray of int (T, 3)
     uv_map : ndarray (V, 2)
         Texture coordinates of the vertices (Blender's UV, v up).
@@ -60,6 +69,8 @@ class RigScene:
         True pixel positions.
     visible : ndarray of bool (C, F, P)
     fps : float
+    name : str
+        The object: "shoe", "torso" or "face".
     """
 
     cameras: list
@@ -79,12 +90,21 @@ class RigScene:
     uv: np.ndarray
     visible: np.ndarray
     fps: float = 30.0
+    name: str = "shoe"
 
     def features(self, camera: int):
         """``(index, uv0, kind)`` of the features camera ``camera`` tracks: their indices into
         the scene's features, their pixels in the first frame, their kinds."""
         index = np.flatnonzero(self.tracked[camera])
         return index, self.uv[camera, 0, index], self.kind[index]
+
+
+def _mesh(surface: _Surface):
+    """The mesh of ``surface`` as `RigScene` holds it: ``fields, uv_map, atlas``."""
+    fields = np.concatenate([g[0] for g in surface.fields], axis=1)     # (K, V, 3)
+    h, w = surface.atlas.shape
+    uv_map = (surface.tex + 0.5) / np.array([w, h])
+    return fields, uv_map, np.clip(surface.atlas * ALBEDO_SCALE, 0.0, 1.0)
 
 
 def studio_rig(n_cameras: int = 3, *, seed: int = 0, size=(640, 480), focal_px: float = 1000.0,
@@ -149,9 +169,7 @@ def rig_scene(cameras=None, *, frames: int = 150, reliable: int = 30, edge: int 
     scale = float(np.mean([c.matrix[0, 0] for c in cameras] / distance))   # px per mm
     rng = np.random.default_rng(np.random.SeedSequence(seed).spawn(7)[6])
     surface = _Surface(sc, index, kind, rng, scale=scale)
-    fields = np.concatenate([g[0] for g in surface.fields], axis=1)     # (K, V, 3)
-    h, w = surface.atlas.shape
-    uv_map = (surface.tex + 0.5) / np.array([w, h])
+    fields, uv_map, atlas = _mesh(surface)
     texture, (px_per_mm, lo) = board_texture(board, px_per_mm=4.0)
     extent = (lo, lo, lo + texture.shape[1] / px_per_mm, lo + texture.shape[0] / px_per_mm)
     centre = (board.cols - 1) * board.square_mm / 2, (board.rows - 1) * board.square_mm / 2
@@ -162,10 +180,54 @@ def rig_scene(cameras=None, *, frames: int = 150, reliable: int = 30, edge: int 
     visible = cosine[:, :, index] > np.cos(np.deg2rad(GRAZING_DEG))
     return RigScene(cameras=cameras, board=board, T_lab_board=T_lab_board,
                     board_texture=texture, board_extent_mm=extent, fields=fields,
-                    faces=surface.tris, uv_map=uv_map,
-                    atlas=np.clip(surface.atlas * ALBEDO_SCALE, 0.0, 1.0),
+                    faces=surface.tris, uv_map=uv_map, atlas=atlas,
                     coeffs=sc.coeffs[:frames], T_lab_object=T, xyz=pts, kind=kind,
                     tracked=facing0[:, index], uv=uv, visible=visible, fps=fps)
 
 
-__all__ = ["RigScene", "studio_rig", "rig_scene"]
+def object_scene(name: str, *, frames: int = 150, reliable: int = 30, edge: int = 80,
+                 seed: int = 0, fill: float = 0.9, fps: float = 30.0,
+                 motion_frames: int | None = None, **options) -> RigScene:
+    """The scene ``name`` ("shoe", "torso", "face") of `skel.synth.video.video` with
+    ``frames=motion_frames`` (default ``frames``) and the same ``reliable``, ``edge``,
+    ``seed``, ``fill`` and ``options``, filmed by one perspective camera (module notes); its
+    first ``frames`` frames.
+
+    The camera, ``cam_1``, is `skel.synth.video`'s camera 0 made a pinhole: it looks along the
+    lab's +Y from ``distance_mm`` away, with the focal length (px) and the image size of the
+    scene and its principal point at the image centre; the object moves as in the scene
+    (``T_lab_object`` = its rotation and position, mm). Features, kinds and texture are those
+    of `video` for the same arguments; truth is the pinhole projection of the features, visible
+    while they face the camera within `skel.synth.nrsfm.GRAZING_DEG`.
+    """
+    motion_frames = frames if motion_frames is None else int(motion_frames)
+    if frames < 2 or motion_frames < frames:
+        raise SkelError(f"expected at least 2 frames and motion_frames >= frames, got {frames} "
+                        f"and {motion_frames}", field="frames, motion_frames")
+    sc, index, kind, surface, _ = _textured(name, frames=motion_frames, cameras=1,
+                                            reliable=reliable, edge=edge, seed=seed, fill=fill,
+                                            rig_deg=40.0, **options)
+    width, height = sc.image_size
+    focal, distance = sc.params["focal_px"], sc.params["distance_mm"]
+    K = np.array([[focal, 0.0, width / 2.0], [0.0, focal, height / 2.0], [0.0, 0.0, 1.0]])
+    camera = Camera("cam_1", (width, height), K, np.zeros(5),
+                    cv2.Rodrigues(R_CAMERA0_WORLD)[0].ravel(), np.array([0.0, 0.0, distance]))
+    R, pos = sc.params["R_world_object"][:frames], sc.params["position_mm"][:frames]
+    T = np.tile(np.eye(4), (frames, 1, 1))
+    T[:, :3, :3], T[:, :3, 3] = R, pos
+    xyz = np.einsum("fij,fpj->fpi", R, sc.points[:frames, index]) + pos[:, None]
+    normals = np.einsum("fij,fpj->fpi", R, sc.normals[:frames, index])
+    ray = camera.center - xyz
+    cosine = np.sum(ray * normals, axis=-1) / np.linalg.norm(ray, axis=-1)     # (F, P)
+    fields, uv_map, atlas = _mesh(surface)
+    return RigScene(cameras=[camera], board=None, T_lab_board=np.zeros((0, 4, 4)),
+                    board_texture=None, board_extent_mm=None, fields=fields,
+                    faces=surface.tris, uv_map=uv_map, atlas=atlas,
+                    coeffs=sc.coeffs[:frames], T_lab_object=T, xyz=xyz, kind=kind,
+                    tracked=(cosine[0] > np.cos(np.deg2rad(FACING_DEG)))[None],
+                    uv=camera.project(xyz)[None],
+                    visible=(cosine > np.cos(np.deg2rad(GRAZING_DEG)))[None], fps=fps,
+                    name=name)
+
+
+__all__ = ["RigScene", "studio_rig", "rig_scene", "object_scene"]

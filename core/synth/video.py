@@ -290,6 +290,32 @@ def rasterize(xy, depth, tris, width, height):
     return tri.reshape(height, width), weights.reshape(height, width, 3)
 
 
+def _textured(name, *, frames, cameras, reliable, edge, seed, fill, rig_deg, **options):
+    """The scene of `video` and its features and textured surface: ``(sc, index, kind,
+    surface, rng)``, ``rng`` the texture's stream, which `video` goes on to draw noise from."""
+    n_features = reliable + edge
+    if reliable < 0 or edge < 0 or n_features < 1:
+        raise SkelError(f"expected non-negative counts with at least one feature, got "
+                        f"{reliable} and {edge}", field="reliable, edge")
+    for candidates in sorted({min(8 * n_features, 2000), 2000}):
+        sc = scene(name, frames=frames, cameras=cameras, seed=seed, points=candidates,
+                   self_occlusion=True, fill=fill, rig_deg=rig_deg, **options)
+        # candidates: facing every camera well in the first frame
+        view = np.einsum("cj,jk->ck", sc.params["R_camera_world"][:, 2],
+                         sc.params["R_world_object"][0])
+        facing = -view @ sc.normals[0].T  # (C, N)
+        ok = np.flatnonzero((facing > np.cos(np.radians(FACING_DEG))).all(axis=0))
+        if len(ok) >= n_features:
+            break
+    if len(ok) < n_features:
+        raise SkelError(f"only {len(ok)} surface points face the camera(s); ask for fewer "
+                        f"features", field="reliable, edge")
+    index = ok[_farthest(sc.basis[0, ok], n_features)]
+    kind = np.array(["reliable"] * reliable + ["edge"] * edge)
+    rng = np.random.default_rng(np.random.SeedSequence(seed).spawn(7)[6])
+    return sc, index, kind, _Surface(sc, index, kind, rng), rng
+
+
 def video(name: str, *, frames: int = 300, cameras: int = 1, reliable: int = 30,
           edge: int = 80, seed: int = 0, lighting: float = 0.25, noise: float = 1.0,
           fill: float = 0.9, fps: float = 30.0, rig_deg: float = 40.0,
@@ -327,27 +353,9 @@ def video(name: str, *, frames: int = 300, cameras: int = 1, reliable: int = 30,
     """
     if not 0 <= lighting <= 0.5:
         raise SkelError(f"expected a number in [0, 0.5], got {lighting!r}", field="lighting")
-    n_features = reliable + edge
-    if reliable < 0 or edge < 0 or n_features < 1:
-        raise SkelError(f"expected non-negative counts with at least one feature, got "
-                        f"{reliable} and {edge}", field="reliable, edge")
-    for candidates in sorted({min(8 * n_features, 2000), 2000}):
-        sc = scene(name, frames=frames, cameras=cameras, seed=seed, points=candidates,
-                   self_occlusion=True, fill=fill, rig_deg=rig_deg, **options)
-        # candidates: facing every camera well in the first frame
-        view = np.einsum("cj,jk->ck", sc.params["R_camera_world"][:, 2],
-                         sc.params["R_world_object"][0])
-        facing = -view @ sc.normals[0].T  # (C, N)
-        ok = np.flatnonzero((facing > np.cos(np.radians(FACING_DEG))).all(axis=0))
-        if len(ok) >= n_features:
-            break
-    if len(ok) < n_features:
-        raise SkelError(f"only {len(ok)} surface points face the camera(s); ask for fewer "
-                        f"features", field="reliable, edge")
-    index = ok[_farthest(sc.basis[0, ok], n_features)]
-    kind = np.array(["reliable"] * reliable + ["edge"] * edge)
-    rng = np.random.default_rng(np.random.SeedSequence(seed).spawn(7)[6])
-    surface = _Surface(sc, index, kind, rng)
+    sc, index, kind, surface, rng = _textured(name, frames=frames, cameras=cameras,
+                                              reliable=reliable, edge=edge, seed=seed,
+                                              fill=fill, rig_deg=rig_deg, **options)
     width, height = sc.image_size
     t = np.linspace(0.0, 1.0, frames)
     turn = np.radians(60.0 * lighting / 0.25) * np.sin(2 * np.pi * 0.8 * t)

@@ -138,3 +138,41 @@ def test_blender_camera_refuses_what_blender_cannot_render(addon):
     SkelError = importlib.import_module(f"{addon.__name__}.core.errors").SkelError
     with pytest.raises(SkelError, match="no distortion"):
         blender_camera(rig(1, seed=0)[0])            # with lens distortion
+
+
+def test_cycles_renders_the_face_shaded_and_noisy(bpy, addon, tmp_path):
+    """The lit engine (`build(engine="cycles")`) with no board: a few tiny frames of the face,
+    lit (a range of greys on the face, not the flat world grey), where the truth puts it, and
+    with noise that changes from frame to frame (the seed is animated)."""
+    import cv2
+
+    from skel.synth.rig_video import object_scene
+
+    rig_render = importlib.import_module(f"{addon.__name__}.skel_addon.rig_render")
+    face = object_scene("face", frames=3, motion_frames=3, reliable=4, edge=4, seed=1)
+    scene = rig_render.build(face, engine="cycles", samples=2)
+    assert scene.render.engine == 'CYCLES' and scene.cycles.use_animated_seed
+    assert any(o.type == 'LIGHT' for o in scene.objects) and "board" not in scene.objects
+    scene.render.resolution_percentage = 25                        # 160 x 120
+    with pytest.raises(ValueError, match="passes"):
+        rig_render.render(scene, tmp_path, passes=("board", "face"), n_board=0, n_frames=2)
+    folders = rig_render.render(scene, tmp_path, passes=("face",), n_board=0, n_frames=2)
+    files = sorted(folders["face"][0].glob("*.png"))
+    assert len(files) == 2
+    first, second = (cv2.imread(str(f), cv2.IMREAD_GRAYSCALE) for f in files)
+    assert first.shape == (120, 160)
+    background = np.median(np.r_[first[0], first[-1]])
+    x, y = np.rint((face.uv[0, 0] + 0.5) / 4 - 0.5).astype(int).T
+    near = np.stack([first[y + dy, x + dx] for dy in (-1, 0, 1) for dx in (-1, 0, 1)])
+    assert np.all(np.any(near != background, axis=0))             # the face is there
+    lit = first[np.abs(first.astype(float) - background) > 3]
+    assert lit.size > 0.1 * first.size and np.ptp(lit) > 60       # shading, not one grey
+    assert np.abs(second.astype(float) - first).mean() > 0.5
+
+
+def test_build_refuses_an_unknown_engine(bpy, addon):
+    from skel.synth.rig_video import object_scene
+
+    rig_render = importlib.import_module(f"{addon.__name__}.skel_addon.rig_render")
+    with pytest.raises(ValueError, match="engine"):
+        rig_render.build(object_scene("face", frames=2, reliable=2, edge=2), engine="povray")
