@@ -39,7 +39,7 @@ from pathlib import Path
 import numpy as np
 
 from common import report
-from skel.pipeline.nrsfm import read_tracks
+from skel.io.tracks import read_tracks
 from skel_study.study.video import tracking_rms_px as rms
 from skel_study.study.video import video_3d_error
 from skel.pipeline.track import read_video, track, write_tracks
@@ -131,7 +131,9 @@ def main() -> None:
                         "3d_error_from_tracks": error_3d(result.uv, sc, k),
                         "3d_error_from_true_2d": error_3d(sc.uv, sc, k),
                         "3d_error_from_plain_lk": error_3d(plain, sc, k),
-                        "tracks_file_points_seen_%": 100 * float(tracks.visible.mean())})
+                        "tracks_file_points_seen_%": 100 * float(tracks.visible.mean()),
+                        # frames where the tracker trusts no feature: `skel nrsfm` refuses them
+                        "frames_with_none_seen": int((~tracks.visible.any(axis=(0, 2))).sum())})
                 if name == "shoe" and rank is None and seed == seeds[0]:
                     speed.append({"what": "110 features, 500 frames 640x480", "plain_lk_s":
                                   plain_s, "skel_s": track_s, "ratio": track_s / plain_s,
