@@ -238,13 +238,28 @@ def _match(args) -> int:
     _refuse_existing(args.out, args.overwrite)       # before the work, not after it
     cameras = load_rig(args.rig)
     tracks, source = read_tracks_of_rig(args.tracks)
-    uv, vis, m = match(tracks, cameras, threshold_px=args.threshold, source=source)
+    uv, vis, m = match(tracks, cameras, threshold_px=args.threshold, source=source,
+                       frames=_rig_frames(args, tracks))
     write_matched(args.out, uv, vis, m, overwrite=args.overwrite)
     median = float(np.nanmedian(m.score_px)) if len(m.score_px) else float("nan")
     print(f"wrote {args.out}: {m.index.shape[1]} matched points, median score {median:.3g} px")
     args.report.update(outputs=[str(args.out)], matched_points=int(m.index.shape[1]),
                        median_score_px=median)
     return 0
+
+
+FRAMES_HELP = ("the videos the tracks came from (one video or folder of images per camera, "
+               "in the rig's order): adds the patches' appearance to the matching, and leaves "
+               "out the frames where a matched track disagrees with the other cameras")
+
+
+def _rig_frames(args, tracks):
+    """The cameras' frames of ``--frames`` (None without), checked against the tracks."""
+    if not args.frames:
+        return None
+    from .pipeline.cameras import read_frames_of_rig
+
+    return read_frames_of_rig(args.frames, tracks.n_cameras, tracks.n_frames)
 
 
 def _triangulate(args) -> int:
@@ -265,7 +280,10 @@ def _triangulate(args) -> int:
     cameras = load_rig(args.rig)
     tracks, source = read_tracks_of_rig(args.tracks)
     if args.match:
-        uv, vis, _ = match(tracks, cameras, threshold_px=args.threshold, source=source)
+        uv, vis, _ = match(tracks, cameras, threshold_px=args.threshold, source=source,
+                           frames=_rig_frames(args, tracks))
+    elif args.frames:
+        raise SkelError("--frames is used by the matching: give --match too", field="--frames")
     else:
         from .cameras.triangulate import check_tracks_for_rig
         uv, vis = check_tracks_for_rig(cameras, tracks.uv, tracks.visible, source=source)
@@ -734,7 +752,10 @@ def build_parser() -> argparse.ArgumentParser:
     mat.add_argument("tracks", type=Path, nargs="+", metavar="TRACKS.npz")
     mat.add_argument("--rig", type=Path, required=True, metavar="RIG.toml")
     mat.add_argument("--threshold", type=float, default=3.0, metavar="PX",
-                     help="largest mean symmetric epipolar distance of a match (default 3)")
+                     help="largest mean symmetric epipolar distance of a match (default 3; "
+                          "with --frames, the first per-frame gate)")
+    mat.add_argument("--frames", type=Path, nargs="+", default=None, metavar="VIDEO",
+                     help=FRAMES_HELP)
     mat.add_argument("--out", type=Path, required=True, metavar="MATCHED.npz")
     mat.add_argument("--overwrite", action="store_true", help="replace an existing output")
     mat.set_defaults(func=_match)
@@ -752,6 +773,8 @@ def build_parser() -> argparse.ArgumentParser:
                      help="correspond the tracks between cameras first (as skel match)")
     tri.add_argument("--threshold", type=float, default=3.0, metavar="PX",
                      help="with --match: largest mean epipolar distance of a match")
+    tri.add_argument("--frames", type=Path, nargs="+", default=None, metavar="VIDEO",
+                     help="with --match: " + FRAMES_HELP)
     tri.add_argument("--max-reprojection", type=float, default=3.0, metavar="PX",
                      help="leave out (NaN) entries reprojecting worse than this (default 3; "
                           "0 keeps all)")

@@ -159,3 +159,42 @@ def test_rig_missing_a_field_is_one_line(rig_and_tracks, capsys):
     assert main(["triangulate", str(d / "tracks.npz"), "--rig", str(d / "bad.toml"),
                  "--out", str(d / "p.npz")]) == 2
     _one_line_error(capsys, "missing matrix")
+
+
+def test_match_with_frames_gives_the_matching_the_images(rig_and_tracks, capsys):
+    """--frames: the videos of the tracks (here one folder of PNGs per camera) go to the
+    matching as its images, so the command's order is that of `match_tracks` with the same
+    images (and still right); a wrong number of videos, or --frames without --match, is one
+    line."""
+    from skel.cameras.match import match_tracks
+    from skel.pipeline.cameras import read_frames
+
+    d, rt = rig_and_tracks
+    cameras = read_rig(d / "rig.toml")
+    rng = np.random.default_rng(5)
+    folders = []
+    for c, cam in enumerate(cameras):
+        width, height = cam.size
+        texture = cv2.GaussianBlur(rng.random((height, width)).astype(np.float32), (0, 0), 2.0)
+        image = cv2.normalize(texture, None, 0, 255, cv2.NORM_MINMAX).astype(np.uint8)
+        folder = d / f"video{c}"
+        folder.mkdir()
+        for f in range(rt.uv.shape[1]):
+            cv2.imwrite(str(folder / f"{f:03d}.png"), image)
+        folders.append(str(folder))
+    assert main(["match", str(d / "tracks.npz"), "--rig", str(d / "rig.toml"),
+                 "--frames", *folders, "--out", str(d / "matched.npz")]) == 0
+    with np.load(d / "matched.npz", allow_pickle=False) as f:
+        index = f["index"]
+    expected = match_tracks(cameras, rt.uv, rt.visible,
+                            images=[read_frames(folder) for folder in folders])
+    np.testing.assert_array_equal(index, expected.index)
+    assert index.shape[1] >= 20
+    for g in range(index.shape[1]):
+        assert len({rt.order[c, index[c, g]] for c in range(3) if index[c, g] >= 0}) == 1
+    assert main(["match", str(d / "tracks.npz"), "--rig", str(d / "rig.toml"),
+                 "--frames", *folders[:2], "--out", str(d / "m2.npz")]) == 2
+    _one_line_error(capsys, "--frames: expected one video or folder of images per camera (3)")
+    assert main(["triangulate", str(d / "tracks.npz"), "--rig", str(d / "rig.toml"),
+                 "--frames", *folders, "--out", str(d / "p.npz")]) == 2
+    _one_line_error(capsys, "give --match too")

@@ -115,11 +115,31 @@ def _tracks_for_rig(tracks: Tracks, cameras, source=None):
     return uv, vis
 
 
-def match(tracks: Tracks, cameras, *, threshold_px: float = 3.0, source=None):
-    """``(uv, visible, Matching)``: the tracks re-ordered so that features correspond."""
+def read_frames_of_rig(sources, n_cameras: int, n_frames: int) -> list[list[np.ndarray]]:
+    """Grey frames of every camera (`read_frames`: one folder of images or one video per
+    camera, in the rig's order), checked against the tracks' cameras and frames."""
+    if len(sources) != n_cameras:
+        raise SkelError(f"expected one video or folder of images per camera ({n_cameras}), "
+                        f"got {len(sources)}", field="frames")
+    frames = []
+    for src in sources:
+        images = read_frames(src)
+        if len(images) != n_frames:
+            raise SkelError(f"expected {n_frames} frames (as many as the tracks), found "
+                            f"{len(images)}", source=src, field="frames")
+        frames.append(images)
+    return frames
+
+
+def match(tracks: Tracks, cameras, *, threshold_px: float = 3.0, source=None, frames=None):
+    """``(uv, visible, Matching)``: the tracks re-ordered so that features correspond.
+
+    ``frames`` (`read_frames_of_rig`), when given, add the patches' appearance to the matching,
+    which then also leaves out (unseen) the frames where a matched track disagrees with the
+    others (`skel.cameras.match.match_tracks`, docs/cameras.md)."""
     uv, vis = _tracks_for_rig(tracks, cameras, source)
-    m = match_tracks(cameras, uv, vis, threshold_px=threshold_px)
-    uv_m, vis_m = reorder(uv, vis, m.index)
+    m = match_tracks(cameras, uv, vis, threshold_px=threshold_px, images=frames)
+    uv_m, vis_m = reorder(uv, vis, m.index, m.agree)
     return uv_m, vis_m, m
 
 
@@ -221,6 +241,6 @@ def rigid_reconstruction(xyz) -> np.ndarray:
 
 
 __all__ = ["stack_tracks", "read_tracks_of_rig", "drop_outliers", "write_lab_shapes",
-           "read_frames", "calibrate_sources", "write_calibration", "match", "write_matched",
+           "read_frames", "read_frames_of_rig", "calibrate_sources", "write_calibration", "match", "write_matched",
            "write_points", "load_rig", "calibrated_pipeline", "CalibratedResult",
            "rigid_reconstruction", "triangulate"]
