@@ -79,7 +79,8 @@ def summary(accuracy):
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--seeds", default="0,1,2", help="comma-separated scene seeds")
-    seeds = [int(v) for v in parser.parse_args().seeds.split(",")]
+    # parse_known_args: under run_all, sys.argv holds run_all's own arguments
+    seeds = [int(v) for v in parser.parse_known_args()[0].seeds.split(",")]
     accuracy, end_to_end, speed = [], [], []
     with tempfile.TemporaryDirectory() as folder:
         for (name, frames, cameras), seed in ((scene, seed) for scene in SCENES

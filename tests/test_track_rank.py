@@ -202,3 +202,18 @@ def test_a_refit_that_fails_after_dropping_drift_keeps_the_fit_before(turning_pl
     assert len(fits) == 2 and fits[1] < fits[0]        # refitted without the drift, once
     error = np.linalg.norm(result.uv[0] - video.uv, axis=-1)
     assert np.sqrt(np.mean(error[:, video.kind == "edge"] ** 2)) < 0.2
+
+
+def test_model_patch_area_is_zero_where_the_warp_is_degenerate():
+    """det A_cfp = det J_cf / det J_c0 (J_cf = Q_cf G_p): the patch's area against its first;
+    where the model squashes the patch to a line or blows it up tenfold the warp falls back to
+    the identity for the flow, but the area is 0, so the occlusion gate does not count it seen."""
+    from skel.track.rank import _warps
+
+    G = np.array([[[1.0, 0.0], [0.0, 1.0], [0.0, 0.0]]])                   # (P=1, r=3, 2)
+    scales = [(1.0, 1.0), (0.5, 0.5), (1.0, -1.0), (1.0, 0.001), (20.0, 20.0)]
+    Q = np.array([[[[a, 0.0, 0.0], [0.0, b, 0.0]] for a, b in scales]])     # (C=1, F=5, 2, 3)
+    A, area = _warps(Q, G, areas=True)
+    np.testing.assert_allclose(area[0, :, 0], [1.0, 0.25, -1.0, 0.0, 0.0])
+    np.testing.assert_allclose(A[0, 3, 0], np.eye(2))
+    np.testing.assert_allclose(A[0, 1, 0], 0.5 * np.eye(2))

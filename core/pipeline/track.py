@@ -32,7 +32,8 @@ REDETECT_PASSES = 1
 # (beyond 3 px, two in three more than 2 px from the truth).
 SEARCH_PX = 3.0
 # A patch the rank model shows at less than `skel.track.rank.MIN_AREA` of its first area (the
-# surface within about 75 degrees of edge-on, or turned away) is not looked for.
+# surface within about 15 degrees of edge-on, turned away, or a warp the model cannot give) is
+# not looked for.
 
 
 @dataclass(frozen=True)
@@ -189,8 +190,7 @@ def track(videos, features, *, rank: int | None, kind=None, window: int = 15,
         # the reliable features lost by Lucas-Kanade (most of them after turning away and back)
         # looked for where the rank model puts them, tracked on from there; then the flow again
         for n in range(redetect_passes):
-            A = model_warps(result, x0[0])
-            det = A[..., 0, 0] * A[..., 1, 1] - A[..., 0, 1] * A[..., 1, 0]
+            A, det = model_warps(result, x0[0])
             for c in range(C):
                 def step_lk(done, total, c=c, n=n):
                     if progress is not None:

@@ -28,7 +28,8 @@ from ..geometry import low_rank_fill
 # seen) it fills Q from the neighbouring frames. docs/track.md.
 MOTION_SMOOTH = 1.0
 # A patch that the model shows at less than this of its first area is not counted seen by its
-# correlation alone: the surface is within about 75 degrees of edge-on there, or has turned
+# correlation alone: the surface has turned more than about 75 degrees from its first view
+# (within about 15 degrees of edge-on), or has turned
 # away (a negative area: the warp is a reflection), and a squashed patch correlates with
 # whatever texture it is dragged over. On bench/bench_track.py's scenes it halves the entries
 # reported seen that were hidden (the shoe: 12.9 to 5.6 %) for 1.5 % of the seen ones.
@@ -287,8 +288,10 @@ def _chunk_terms(images, x, A, template, half, corr_only=False):
     return H, e, corr
 
 
-def _warps(Q, G):
-    """A_cfp = J_cf J_c0^-1 with J_cf = Q_cf G_p; identity where J_c0 or A is degenerate."""
+def _warps(Q, G, *, areas: bool = False):
+    """A_cfp = J_cf J_c0^-1 with J_cf = Q_cf G_p; identity where J_c0 or A is degenerate.
+    With ``areas``, also det A (the patch's area against its first), 0 where degenerate: a
+    patch the model cannot place, squashed to a line or blown up tenfold, shows no area."""
     J = np.einsum("cfir,prj->cfpij", Q, G)                                     # (C, F, P, 2, 2)
     J0 = J[:, :1]
     det0 = _det2(J0)
@@ -303,7 +306,8 @@ def _warps(Q, G):
     # a patch squashed to a line or blown up tenfold is a failed fit of G: no warp
     det = _det2(A)
     good = good & (np.abs(det) > 0.01) & (np.abs(det) < 100)
-    return np.where(good[..., None, None], A, np.eye(2))
+    A = np.where(good[..., None, None], A, np.eye(2))
+    return (A, np.where(good, det, 0.0)) if areas else A
 
 
 def _b_step(Q, B, H, e, wgt, s, rho, tracks, known, prior, smooth):
@@ -527,20 +531,21 @@ def rank_flow(frames, x0, tracks, known, free, *, rank: int, window: int = 11,
     inside = (uv[..., 0] >= 0) & (uv[..., 0] <= w - 1) & (uv[..., 1] >= 0) \
         & (uv[..., 1] <= h - 1)
     _, G = local_fit(ref, B, ref)
-    area = _det2(_warps(Q, G))
+    _, area = _warps(Q, G, areas=True)
     observed = (known | ((corr >= min_ncc) & (area > min_area))) & inside
     uv[known] = tracks[known]  # the reliable features' own tracks where they have them
     return RankResult(uv=uv, observed=observed, Q=Q, B=B, history=tuple(history))
 
 
-def model_warps(result: RankResult, ref: np.ndarray) -> np.ndarray:
+def model_warps(result: RankResult, ref: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Each feature's affine patch warp from its first-frame patch that the rank model gives,
     (C, F, P, 2, 2): ``J_cf J_c0^-1`` with ``J_cf = Q_cf G_p`` and G_p the gradient of the
     coefficients about the feature (`local_fit` at ``ref``, the features' first positions in
-    camera 0); the identity where that is degenerate. Its determinant is the patch's area
-    against its first: near 0 the surface is seen edge-on, below 0 it has turned away."""
+    camera 0), the identity where that is degenerate; and its determinant (C, F, P), the
+    patch's area against its first: near 0 the surface is seen edge-on, below 0 it has turned
+    away, and 0 where the warp is degenerate (the model cannot place the patch)."""
     _, G = local_fit(ref, result.B, ref)
-    return _warps(result.Q, G)
+    return _warps(result.Q, G, areas=True)
 
 
 __all__ = ["RankResult", "rank_flow", "low_rank_fill", "local_fit", "choose_rank",
