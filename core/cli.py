@@ -239,7 +239,7 @@ def _match(args) -> int:
     cameras = load_rig(args.rig)
     tracks, source = read_tracks_of_rig(args.tracks)
     uv, vis, m = match(tracks, cameras, threshold_px=args.threshold, source=source,
-                       frames=_rig_frames(args, tracks))
+                       frames=_rig_frames(args, cameras, tracks))
     write_matched(args.out, uv, vis, m, overwrite=args.overwrite)
     median = float(np.nanmedian(m.score_px)) if len(m.score_px) else float("nan")
     print(f"wrote {args.out}: {m.index.shape[1]} matched points, median score {median:.3g} px")
@@ -253,13 +253,14 @@ FRAMES_HELP = ("the videos the tracks came from (one video or folder of images p
                "out the frames where a matched track disagrees with the other cameras")
 
 
-def _rig_frames(args, tracks):
-    """The cameras' frames of ``--frames`` (None without), checked against the tracks."""
+def _rig_frames(args, cameras, tracks):
+    """The cameras' frames of ``--frames`` (None without), checked against the rig and the
+    tracks."""
     if not args.frames:
         return None
     from .pipeline.cameras import read_frames_of_rig
 
-    return read_frames_of_rig(args.frames, tracks.n_cameras, tracks.n_frames)
+    return read_frames_of_rig(args.frames, cameras, tracks.n_frames)
 
 
 def _triangulate(args) -> int:
@@ -281,7 +282,7 @@ def _triangulate(args) -> int:
     tracks, source = read_tracks_of_rig(args.tracks)
     if args.match:
         uv, vis, _ = match(tracks, cameras, threshold_px=args.threshold, source=source,
-                           frames=_rig_frames(args, tracks))
+                           frames=_rig_frames(args, cameras, tracks))
     elif args.frames:
         raise SkelError("--frames is used by the matching: give --match too", field="--frames")
     else:

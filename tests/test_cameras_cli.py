@@ -164,8 +164,8 @@ def test_rig_missing_a_field_is_one_line(rig_and_tracks, capsys):
 def test_match_with_frames_gives_the_matching_the_images(rig_and_tracks, capsys):
     """--frames: the videos of the tracks (here one folder of PNGs per camera) go to the
     matching as its images, so the command's order is that of `match_tracks` with the same
-    images (and still right); a wrong number of videos, or --frames without --match, is one
-    line."""
+    images (and still right); a wrong number of videos, images of another size than the
+    rig's camera, or --frames without --match, is one line."""
     from skel.cameras.match import match_tracks
     from skel.pipeline.cameras import read_frames
 
@@ -198,3 +198,10 @@ def test_match_with_frames_gives_the_matching_the_images(rig_and_tracks, capsys)
     assert main(["triangulate", str(d / "tracks.npz"), "--rig", str(d / "rig.toml"),
                  "--frames", *folders, "--out", str(d / "p.npz")]) == 2
     _one_line_error(capsys, "give --match too")
+    small = d / "small"
+    small.mkdir()
+    for f in range(rt.uv.shape[1]):
+        cv2.imwrite(str(small / f"{f:03d}.png"), np.zeros((120, 160), np.uint8))
+    assert main(["match", str(d / "tracks.npz"), "--rig", str(d / "rig.toml"),
+                 "--frames", *folders[:2], str(small), "--out", str(d / "m3.npz")]) == 2
+    _one_line_error(capsys, "found 160 x 120")

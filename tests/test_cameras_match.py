@@ -280,3 +280,13 @@ def test_rectified_patches_agree_where_raw_patches_do_not():
     raw = 1.0 - patch_ncc_cost([[im[0]] for im in images], uv, half=7, frames=[0],
                                weight_px=1.0)(0, 1)
     assert np.median(np.diag(raw)) < 0.6
+
+
+def test_extra_cost_with_images_is_refused(cameras):
+    """extra_cost belongs to the image-less matching: with appearance it would be ignored."""
+    from skel.errors import SkelError
+
+    rt = shoe_tracks(cameras, frames=20, points=10, seed=3)
+    with pytest.raises(SkelError, match="extra_cost"):
+        match_tracks(cameras, rt.uv, rt.visible, appearance=lambda a, b: None,
+                     extra_cost=lambda a, b: 0.0)

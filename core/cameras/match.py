@@ -26,7 +26,7 @@ SPREAD_Z = 3.0  # standard errors above the typical cost that a true pair may re
 NOISE_Z = 3.0  # gate (sigma) of the pairs the noise is estimated from (99.7 % of a pair's)
 INLIER_Z = 4.5  # the matching's per-frame gate, sigma: 3 sigma of a track 1.5 x as noisy
 APPEARANCE_WEIGHT = 0.5  # of the appearance term (1 - NCC) / 2 in a pair's cost
-MAX_COST = 0.8  # largest pair cost: at chance appearance, < 55 % of its frames off the line
+MAX_COST = 0.8  # largest pair cost: at chance appearance, < ~45 % of its frames off the line
 MIN_SIGMA_PX = 0.05  # floor of the noise estimate (sub-pixel limit of any tracker), pixels
 NOISE_PASSES = 5  # at most, of the noise estimate
 MIN_FRAMES = 8  # inlier frames a pair needs with images (see docs/cameras.md)
@@ -144,6 +144,9 @@ def match_tracks(cameras, uv, visible=None, *, threshold_px: float = 3.0,
     if images is not None and len(images) != len(cameras):
         raise SkelError(f"expected images for {len(cameras)} cameras, got {len(images)}",
                         field="images")
+    if extra_cost is not None and (images is not None or appearance is not None):
+        raise SkelError("extra_cost is the image-less matching's; with images or appearance "
+                        "the patches' NCC is already in the cost", field="extra_cost")
     if appearance is None and images is not None:
         def appearance(a, b):
             return rectified_ncc(cameras[a], cameras[b], images[a], images[b], uv[a], vis[a],
@@ -178,7 +181,7 @@ def match_tracks(cameras, uv, visible=None, *, threshold_px: float = 3.0,
                     ok = inlier & np.isfinite(s)
                     app += np.where(ok, 0.5 * (1.0 - np.nan_to_num(s)), 0.0).sum(axis=0)
                     app_n += ok.sum(axis=0)
-            if extra_cost is not None and not with_appearance and appearance is None:
+            if extra_cost is not None:
                 epi[a, b] = epi[a, b] + extra_cost(a, b) * frames[a, b]
             if sim is not None:
                 with np.errstate(invalid="ignore", divide="ignore"):

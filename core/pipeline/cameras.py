@@ -115,18 +115,24 @@ def _tracks_for_rig(tracks: Tracks, cameras, source=None):
     return uv, vis
 
 
-def read_frames_of_rig(sources, n_cameras: int, n_frames: int) -> list[list[np.ndarray]]:
+def read_frames_of_rig(sources, cameras, n_frames: int) -> list[list[np.ndarray]]:
     """Grey frames of every camera (`read_frames`: one folder of images or one video per
-    camera, in the rig's order), checked against the tracks' cameras and frames."""
-    if len(sources) != n_cameras:
-        raise SkelError(f"expected one video or folder of images per camera ({n_cameras}), "
+    camera, in the rig's order), checked against the rig's cameras (their number and image
+    size) and the tracks' frames."""
+    if len(sources) != len(cameras):
+        raise SkelError(f"expected one video or folder of images per camera ({len(cameras)}), "
                         f"got {len(sources)}", field="frames")
     frames = []
-    for src in sources:
+    for src, cam in zip(sources, cameras):
         images = read_frames(src)
         if len(images) != n_frames:
             raise SkelError(f"expected {n_frames} frames (as many as the tracks), found "
                             f"{len(images)}", source=src, field="frames")
+        width, height = cam.size
+        if images[0].shape[:2] != (height, width):
+            raise SkelError(f"expected images of {width} x {height} pixels (camera "
+                            f"{cam.name} of the rig), found {images[0].shape[1]} x "
+                            f"{images[0].shape[0]}", source=src, field="frames")
         frames.append(images)
     return frames
 
