@@ -8,7 +8,7 @@ bench_speed (the demo, the test suite, the tracker, `skel mri` and `skel nrsfm -
 each in a Python of its own; `--before CHECKOUT` measures another checkout too) takes about 20
 minutes: `python bench/run_all.py speed`, or `python bench/bench_speed.py --parts mri,track`.
 bench_track_render (the torso and face rendered by Blender Cycles, tracked beside the rasterised
-videos) takes about 18 minutes on the shared machine: `python bench/run_all.py track_render`.
+videos) takes 15-18 minutes on the shared machine: `python bench/run_all.py track_render`.
 """
 
 from __future__ import annotations

@@ -11,7 +11,7 @@ transform Standard, so texture values come out unchanged) with anti-aliasing (`A
 light, which turns with each camera.
 
 ``engine="cycles"`` (or "eevee") renders it like footage instead: the texture as the base
-colour of a rough Principled BSDF, lit by a sun from above and to the right of the first
+colour of a rough Principled BSDF, lit by a sun from above and to the left of the first
 camera (soft shadows) and by the world's grey as ambient light, few samples with a seed that
 changes every frame (sampling noise as camera noise), optional denoising, view transform
 Standard. Cycles runs on the CPU;
@@ -78,18 +78,18 @@ def _material(name: str, image: bpy.types.Image, *, lit: bool = False) -> bpy.ty
 
 
 def _light(scene, rig_scene) -> None:
-    """A sun on the first camera's side of the object, above it and to its right, and the
-    world's grey as an even ambient light."""
+    """A sun on the first camera's side of the object, above it and to its left (as the
+    camera sees it), and the world's grey as an even ambient light."""
     from mathutils import Vector
 
     camera = rig_scene.cameras[0]
     target = rig_scene.T_lab_object[0, :3, 3]
     back = camera.center - target
     back /= np.linalg.norm(back)
-    right = np.cross(back, [0.0, 0.0, 1.0])
-    right = right / np.linalg.norm(right) if np.linalg.norm(right) > 1e-6 else np.array(
+    left = np.cross(back, [0.0, 0.0, 1.0])        # the camera looks along -back
+    left = left / np.linalg.norm(left) if np.linalg.norm(left) > 1e-6 else np.array(
         [1.0, 0.0, 0.0])
-    towards = back + 0.7 * np.array([0.0, 0.0, 1.0]) + 0.6 * right   # from the object
+    towards = back + 0.7 * np.array([0.0, 0.0, 1.0]) + 0.6 * left   # from the object
     sun = bpy.data.objects.new("sun", bpy.data.lights.new("sun", 'SUN'))
     sun.data.energy = 3.5
     sun.data.angle = np.deg2rad(8.0)                           # soft shadow edges

@@ -41,7 +41,7 @@ class Matching:
         ``index[c, g]``: the track of camera c that is point g, or -1.
     score_px : ndarray (G,)
         The point's mean symmetric epipolar distance over its pairs of cameras and their
-        co-visible frames, pixels (smaller is better).
+        co-visible frames (with images: their inlier frames), pixels (smaller is better).
     frames : ndarray (G,), int
         The number of (pair, frame) observations behind the score: co-visible ones without
         appearance, inlier ones (within ``gate_px``) with it.

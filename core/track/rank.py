@@ -94,7 +94,7 @@ def choose_rank(tracks: np.ndarray, known: np.ndarray, *, ranks=None, runs: floa
     motion_smooth : float
         `MOTION_SMOOTH`'s weight for these fits; 0 (the default) fits every frame's row of Q
         alone. The prior makes the held-out fits of high ranks well posed (the face of
-        `bench/bench_track.py`: 64 px at every rank alone, 0.5 px at rank 12 with 1.0), and so
+        `bench/bench_track.py`: 64-1000 px at every rank alone, 0.5 px at rank 12 with 1.0), and so
         it picks ranks (11-12) at which `rank_flow` itself is less accurate than at the low ranks
         chosen without it (docs/track.md).
 
