@@ -21,7 +21,7 @@ from ..io.atomic import atomic_path
 from ..io.points import KINDS, read_features  # noqa: F401 (re-exported)
 from ..io.tracks import write_tracks as _write_tracks
 from ..track.features import auto_features, classify  # noqa: F401 (re-exported)
-from ..track.lk import check_points, track_affine
+from ..track.lk import check_points, inside, track_affine
 from ..track.rank import MIN_AREA, choose_rank, model_warps, rank_flow
 
 BLUE, RED = (255, 0, 0), (0, 0, 255)  # BGR
@@ -205,12 +205,6 @@ def track(videos, features, *, rank: int | None, kind=None, window: int = 15,
             result = rank_flow(frames, x0, tracks, known, ~reliable, rank=rank,
                                progress=lambda d, t, n=n: step(d, t, f" (pass {n + 2})"))
     return TrackResult(uv=result.uv, visible=result.observed, kind=kind, rank=rank, fps=fps)
-
-
-def inside(uv, width: int, height: int, margin: int = 0) -> np.ndarray:
-    """Positions (..., 2) at least ``margin`` pixels inside a width x height image."""
-    return (uv[..., 0] >= margin) & (uv[..., 0] <= width - 1 - margin) \
-        & (uv[..., 1] >= margin) & (uv[..., 1] <= height - 1 - margin)
 
 
 def write_tracks(path, result: TrackResult, *, overwrite: bool = False) -> None:

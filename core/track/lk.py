@@ -47,14 +47,19 @@ def check_frames(frames) -> np.ndarray:
     return frames
 
 
+def inside(uv, width: int, height: int, margin: float = 0) -> np.ndarray:
+    """Positions (..., 2) at least ``margin`` pixels inside a width x height image (False for
+    NaN)."""
+    return (uv[..., 0] >= margin) & (uv[..., 0] <= width - 1 - margin) \
+        & (uv[..., 1] >= margin) & (uv[..., 1] <= height - 1 - margin)
+
+
 def check_points(points, width: int, height: int, *, field: str = "points") -> np.ndarray:
     """Points (P, 2) inside the image [0, width - 1] x [0, height - 1]."""
     points = np.asarray(points, dtype=float)
     if points.ndim != 2 or points.shape[1] != 2:
         raise SkelError(f"expected (P, 2) pixel positions, got shape {points.shape}", field=field)
-    outside = ~(np.isfinite(points).all(axis=1) & (points[:, 0] >= 0)
-                & (points[:, 0] <= width - 1) & (points[:, 1] >= 0)
-                & (points[:, 1] <= height - 1))
+    outside = ~inside(points, width, height)
     if outside.any():
         i = int(np.argmax(outside))
         raise SkelError(f"{int(outside.sum())} feature(s) outside the {width} x {height} image, "
@@ -343,9 +348,7 @@ def track_affine(frames, points, *, window: int = 15, levels: int = 3, refresh: 
             img = _prepare(frames[f], sigma)
             xn, An, corr = align(img, template[idx], grid, p1.reshape(-1, 2).astype(float),
                                  A_rel[idx])
-            inside = (xn[:, 0] >= 0) & (xn[:, 0] <= width - 1) & (xn[:, 1] >= 0) \
-                & (xn[:, 1] <= height - 1)
-            followed = (st1.ravel() == 1) & inside
+            followed = (st1.ravel() == 1) & inside(xn, width, height)
             ok = followed & (st2.ravel() == 1) & (fb <= fb_px) & (corr >= min_ncc) \
                 & (np.linalg.norm(xn - p1.reshape(-1, 2), axis=1) < fb_px + 1.0)
             # a feature that fails the checks is not seen in this frame; pyramidal LK keeps

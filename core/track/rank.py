@@ -20,6 +20,7 @@ import numpy as np
 
 from ..errors import SkelError
 from ..geometry import low_rank_fill
+from .lk import inside
 
 # Weight of the smoothness in time of the motion factor Q (`skel.geometry.low_rank_fill`'s
 # ``smooth``): an RMS acceleration of the tracks of 1 px / frame^2 costs as much as a 1 px error
@@ -491,9 +492,7 @@ def rank_flow(frames, x0, tracks, known, free, *, rank: int, window: int = 11,
             return _terms(images, x, _warps(Q, G), templates[level], half, corr_only=True)[0]
         H, e, corr = _terms(images, x, _warps(Q, G), templates[level], half)
         h, w = images.shape[2:]
-        inside = (x[..., 0] >= half) & (x[..., 0] <= w - 1 - half) \
-            & (x[..., 1] >= half) & (x[..., 1] <= h - 1 - half)
-        return H, e, corr, inside & (corr >= threshold)
+        return H, e, corr, inside(x, w, h, half) & (corr >= threshold)
 
     history = []
     total, done = levels * iterations + 2 * alternations, 0
@@ -528,11 +527,9 @@ def rank_flow(frames, x0, tracks, known, free, *, rank: int, window: int = 11,
     history.append(("final", float(np.median(corr[:, :, free]))))
     uv = np.swapaxes(Q @ B.T, -1, -2)
     h, w = frames.shape[2:]
-    inside = (uv[..., 0] >= 0) & (uv[..., 0] <= w - 1) & (uv[..., 1] >= 0) \
-        & (uv[..., 1] <= h - 1)
     _, G = local_fit(ref, B, ref)
     _, area = _warps(Q, G, areas=True)
-    observed = (known | ((corr >= min_ncc) & (area > min_area))) & inside
+    observed = (known | ((corr >= min_ncc) & (area > min_area))) & inside(uv, w, h)
     uv[known] = tracks[known]  # the reliable features' own tracks where they have them
     return RankResult(uv=uv, observed=observed, Q=Q, B=B, history=tuple(history))
 
