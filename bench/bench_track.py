@@ -103,7 +103,7 @@ def main() -> None:
                 start = time.perf_counter()
                 result = track(videos, list(sc.uv[:, 0]), rank=rank, kind=sc.kind, fps=sc.fps)
                 track_s = time.perf_counter() - start
-                out = Path(folder) / f"{name}_{result.rank}.npz"
+                out = Path(folder) / f"{name}_seed{seed}_{result.rank}.npz"
                 write_tracks(out, result)
                 tracks = read_tracks(out)
                 accuracy.append({
