@@ -3,7 +3,8 @@
 Includes bench_mocap_global (thigh + shank with a knee model against the STA pins; it reuses
 bench_mocap_sta's methods and error definitions). `python bench/run_all.py mocap_global` runs it
 alone. bench_track (video tracking on rendered scenes, plain LK against the rank-constrained
-tracker, end to end through nrsfm, speed) takes about 7 minutes: `python bench/run_all.py track`.
+tracker, end to end through nrsfm, speed) takes 10-20 minutes a seed on the shared machine (three
+seeds by default): `python bench/run_all.py track`.
 bench_speed (the demo, the test suite, the tracker, `skel mri` and `skel nrsfm --basis auto`,
 each in a Python of its own; `--before CHECKOUT` measures another checkout too) takes about 20
 minutes: `python bench/run_all.py speed`, or `python bench/bench_speed.py --parts mri,track`.
